@@ -1,0 +1,1 @@
+"""KF board digital twin and hardware bridge."""

@@ -1,0 +1,1 @@
+"""kf_board_ros.ident."""
