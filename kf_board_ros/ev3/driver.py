@@ -1,0 +1,154 @@
+"""Pure cores of the motor driver's two back ends (no rclpy): sim actuator and EV3 driver."""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from kf_board_ros.ev3.link import Ev3Link
+from kf_board_ros.ev3.motor import DcMotorModel
+
+
+class CommandWatchdog:
+    """Holds the latest torque command and forgets it after ``timeout`` [s]."""
+
+    def __init__(self, timeout: float) -> None:
+        if not timeout > 0:
+            raise ValueError(f'command timeout must be > 0 s, got {timeout}')
+        self.timeout = timeout
+        self._value: float | None = None
+        self._stamp = -math.inf
+        self.rejected = 0
+
+    def update(self, value: float, now: float) -> bool:
+        """Accept a command [N m] received at ``now`` [s]; non-finite values are rejected (False)."""
+        if not math.isfinite(value):
+            self.rejected += 1
+            return False
+        self._value = float(value)
+        self._stamp = now
+        return True
+
+    def current(self, now: float) -> float | None:
+        """The command if it is fresh at ``now``, else None (stale or never received)."""
+        if self._value is None or now - self._stamp > self.timeout:
+            return None
+        return self._value
+
+    def age(self, now: float) -> float:
+        """Seconds since the last accepted command (inf if none)."""
+        return now - self._stamp
+
+    def clear(self) -> None:
+        """Forget the command (e.g. on deactivate)."""
+        self._value = None
+        self._stamp = -math.inf
+
+
+def clamp(value: float, limit: float) -> float:
+    """``value`` limited to [-limit, limit]."""
+    return max(-limit, min(limit, value))
+
+
+@dataclass
+class SimActuator:
+    """The sim back end: applied torque = command clamped to ``max_torque`` [N m], cut to the
+    motor's torque-speed band when ``torque_speed_curve`` is set, zero when stale."""
+
+    motor: DcMotorModel
+    max_torque: float
+    watchdog: CommandWatchdog
+    torque_speed_curve: bool = False
+
+    def applied_torque(self, now: float, crank_speed: float = 0.0) -> float:
+        """Torque the actuator applies at ``now`` [s] with the crank at ``crank_speed`` [rad/s]."""
+        command = self.watchdog.current(now)
+        if command is None:
+            return 0.0
+        torque = clamp(command, self.max_torque)
+        if self.torque_speed_curve and math.isfinite(crank_speed):
+            low, high = self.motor.torque_limits(crank_speed)
+            torque = max(low, min(high, torque))
+        return torque
+
+
+class VelocityFilter:
+    """Crank speed from successive angles: finite difference through a first-order low pass.
+
+    ``time_constant`` [s]; 0 gives the raw difference.
+    """
+
+    def __init__(self, time_constant: float) -> None:
+        self.time_constant = max(0.0, time_constant)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the history (after a reconnect, whose count may jump)."""
+        self._last: tuple[float, float] | None = None
+        self.value = 0.0
+
+    def update(self, t: float, angle: float) -> float:
+        """Feed the angle [rad] sampled at ``t`` [s]; return the filtered speed [rad/s]."""
+        if self._last is not None:
+            dt = t - self._last[0]
+            if dt > 0:
+                raw = (angle - self._last[1]) / dt
+                alpha = dt / (self.time_constant + dt)
+                self.value += alpha * (raw - self.value)
+        self._last = (t, angle)
+        return self.value
+
+
+@dataclass(frozen=True)
+class JointSample:
+    """What the EV3 back end publishes per tick (all SI)."""
+
+    time: float          # sample time on the link clock [s]
+    angle: float         # unwrapped crank angle [rad]
+    velocity: float      # filtered crank speed [rad/s]
+    effort: float        # crank torque applied by the motor (model) [N m]
+    power: int | None    # power sent [%], None = stopped
+    rtt: float           # round trip of this exchange [s]
+
+
+class Ev3Driver:
+    """The EV3 back end: torque command -> power -> one exchange -> crank joint sample."""
+
+    def __init__(self, link: Ev3Link, motor: DcMotorModel, max_torque: float,
+                 watchdog: CommandWatchdog, velocity_time_constant: float = 0.02,
+                 compensate_back_emf: bool = True) -> None:
+        self.link = link
+        self.motor = motor
+        self.max_torque = max_torque
+        self.watchdog = watchdog
+        self.velocity = VelocityFilter(velocity_time_constant)
+        self.compensate_back_emf = compensate_back_emf
+        self._connects_seen = 0
+
+    def power_for(self, now: float, drive: bool) -> int | None:
+        """Power [%] for the current command, None (stop) when not driving or stale."""
+        command = self.watchdog.current(now) if drive else None
+        if command is None:
+            return None
+        torque = clamp(command, min(self.max_torque, self.motor.max_crank_torque))
+        return int(round(self.motor.power_for_crank_torque(
+            torque, self.velocity.value, self.compensate_back_emf)))
+
+    def tick(self, now: float, drive: bool) -> JointSample:
+        """One control tick at ``now`` [s]; ``drive`` False sends stops but still measures.
+
+        Raises Ev3Error on a drop (the link counted it and stopped the motor).
+        """
+        power = self.power_for(now, drive)
+        sample = self.link.exchange(power)
+        if self.link.stats.connects != self._connects_seen:
+            self._connects_seen = self.link.stats.connects
+            self.velocity.reset()
+        angle = self.motor.count_to_crank_angle(sample.count)
+        velocity = self.velocity.update(sample.time, angle)
+        effort = 0.0 if power is None else self.motor.crank_torque(power, velocity)
+        return JointSample(sample.time, angle, velocity, effort, power, sample.rtt)
+
+    def stop(self) -> None:
+        """Best-effort motor stop (never raises)."""
+        self.watchdog.clear()
+        self.link.stop()
