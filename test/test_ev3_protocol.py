@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 from kf_board_ros.ev3 import protocol as P
-from kf_board_ros.ev3.emulator import BenchCrank, VirtualBrick
+from kf_board_ros.ev3.emulator import bench_plant, VirtualBrick
 from kf_board_ros.ev3.errors import CounterMismatchError, ProtocolError, ReplyStatusError
 from kf_board_ros.ev3.motor import DcMotorModel
 
@@ -17,7 +17,7 @@ def hx(text):
 
 
 def brick(clock=None):
-    return VirtualBrick(BenchCrank(), DcMotorModel(), clock or (lambda: 0.0))
+    return VirtualBrick(bench_plant(DcMotorModel()), DcMotorModel(), clock or (lambda: 0.0))
 
 
 # --- byte-exact frames -------------------------------------------------------------------------

@@ -63,15 +63,20 @@ class BenchCrank:
         self.t += dt
 
 
-def board_plant(params_file: str | None = None) -> tuple[Plant, float]:
-    """The twin's BoardStepper (model core) and its crank inertia [kg m^2].
+def bench_plant(motor: DcMotorModel, inertia: float = 2.0e-5, damping: float = 0.01) -> BenchCrank:
+    """A bench crank whose damping includes the motor's back-EMF damping (see VirtualBrick)."""
+    return BenchCrank(inertia, damping + motor.crank_damping())
+
+
+def board_plant(motor: DcMotorModel, params_file: str | None = None) -> Plant:
+    """The twin's BoardStepper (model core) with the motor's back-EMF damping added to d_c.
 
     Raises ImportError when the model core is not installed.
     """
     from kf_board_ros.model.params import BoardParams, load_params
     from kf_board_ros.model.simulator import BoardStepper
     params = load_params(params_file) if params_file else BoardParams.paper_experiment()
-    return BoardStepper(params), float(params.I)
+    return BoardStepper(params.replace(d_c=params.d_c + motor.crank_damping()))
 
 
 @dataclass
@@ -133,13 +138,17 @@ class VirtualBrick:
         motor: motor model (its gear_ratio maps motor to crank).
         clock: time source [s].
         motor_port: 'A'..'D'; the other outputs have no motor attached.
-        plant_inertia: crank-side inertia [kg m^2], used to integrate the back-EMF term implicitly.
+
+    The motor's torque-speed curve T = T_drive - b w (b = motor.crank_damping()) is linear in the
+    crank speed, so the back-EMF part b is integrated exactly as extra viscous crank damping that
+    the plant must already contain (``bench_plant`` / ``board_plant`` add it). While the output is
+    stopped (coasting, open circuit) the emulator cancels that damping with an explicit +b w.
         substep: plant integration step [s].
         battery_voltage: reported by GET_VBATT [V].
     """
 
     def __init__(self, plant: Plant, motor: DcMotorModel, clock: Clock, motor_port: str = 'A',
-                 plant_inertia: float = 2.0e-5, substep: float = 1e-3,
+                 substep: float = 1e-3,
                  battery_voltage: float = 7.8) -> None:
         if motor_port not in protocol.PORT_INDEX:
             raise ValueError(f'motor port must be A..D, got {motor_port!r}')
@@ -147,7 +156,6 @@ class VirtualBrick:
         self.motor = motor
         self.clock = clock
         self.motor_port = motor_port
-        self.plant_inertia = plant_inertia
         self.substep = substep
         self.battery_voltage = battery_voltage
         self.outputs = [_Output() for _ in range(4)]
@@ -162,17 +170,14 @@ class VirtualBrick:
         out = self.outputs[protocol.PORT_INDEX[self.motor_port]]
         return float(out.power * out.polarity) if out.running else 0.0
 
-    def _motor_torque(self, dt: float) -> float:
-        """Crank torque over the next substep; back-EMF part implicit (stable for any dt)."""
+    def _plant_torque(self) -> tuple[float, float]:
+        """(torque handed to the plant, torque the motor really applies) [N m] for the next substep."""
         out = self.outputs[protocol.PORT_INDEX[self.motor_port]]
+        cancel = self.motor.crank_damping() * self.plant.omega
         if not out.running:
-            return 0.0                          # coasting: output floating, no torque
-        power = self._drive_power()
-        drive = self.motor.crank_torque(power, 0.0)
-        damping = self.motor.crank_damping()
-        speed = (self.plant.omega + dt * drive / self.plant_inertia) / (
-            1.0 + dt * damping / self.plant_inertia)
-        return drive - damping * speed
+            return cancel, 0.0                  # coasting: open circuit, no back-EMF torque
+        drive = self.motor.crank_torque(self._drive_power(), 0.0)
+        return drive, drive - cancel
 
     def advance_to(self, now: float) -> None:
         """Integrate the plant from the last time up to ``now`` [s]."""
@@ -182,8 +187,7 @@ class VirtualBrick:
                 remaining = 60.0
             while remaining > 1e-12:
                 dt = min(self.substep, remaining)
-                torque = self._motor_torque(dt)
-                self.applied_torque = torque
+                torque, self.applied_torque = self._plant_torque()
                 self.plant.advance(dt, torque)
                 remaining -= dt
             self.time = max(self.time, now)

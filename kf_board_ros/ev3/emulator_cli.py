@@ -13,7 +13,8 @@ import threading
 import time
 from typing import Sequence
 
-from kf_board_ros.ev3.emulator import BenchCrank, Faults, PtyEndpoint, TcpEndpoint, VirtualBrick, board_plant
+from kf_board_ros.ev3.emulator import (
+    Faults, PtyEndpoint, TcpEndpoint, VirtualBrick, bench_plant, board_plant)
 from kf_board_ros.ev3.motor import DcMotorModel
 
 
@@ -59,7 +60,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     if args.plant == 'board':
         try:
-            plant, inertia = board_plant(args.params)
+            plant = board_plant(motor, args.params)
         except ImportError as err:
             print(f'ev3_emulator: the board plant needs the model core ({err}); use --plant bench',
                   file=sys.stderr)
@@ -68,8 +69,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f'ev3_emulator: cannot load board parameters: {err}', file=sys.stderr)
             return 2
     else:
-        plant, inertia = BenchCrank(), 2.0e-5
-    brick = VirtualBrick(plant, motor, time.monotonic, args.motor_port, inertia,
+        plant = bench_plant(motor)
+    brick = VirtualBrick(plant, motor, time.monotonic, args.motor_port,
                          battery_voltage=args.battery)
     endpoints: list[TcpEndpoint | PtyEndpoint] = []
     try:

@@ -16,7 +16,8 @@ from typing import Callable
 
 from kf_board_ros.ev3 import protocol
 from kf_board_ros.ev3.errors import (
-    CounterMismatchError, Ev3Error, LinkError, ProtocolError, TransportError, TransportTimeoutError)
+    CounterMismatchError, Ev3Error, LinkError, ProtocolError, ReplyStatusError, TransportError,
+    TransportTimeoutError)
 from kf_board_ros.ev3.transport import Transport
 
 Clock = Callable[[], float]
@@ -211,6 +212,8 @@ class Ev3Link:
                 if err.received in self._abandoned:      # late answer to a command we gave up on
                     self.stats.stale_replies += 1
                     continue
+                raise
+            except ReplyStatusError:
                 raise
             except ProtocolError as err:
                 raise ProtocolError(f'reply to command {counter} ({protocol.hexdump(reply[:16])}): '

@@ -1,0 +1,363 @@
+"""EV3 link, transports, motor model and sim actuator against the emulator on loopback (no ROS)."""
+import math
+import socket
+import struct
+import threading
+import time
+
+import pytest
+
+from kf_board_ros.ev3 import protocol as P
+from kf_board_ros.ev3.driver import CommandWatchdog, Ev3Driver, SimActuator, VelocityFilter
+from kf_board_ros.ev3.emulator import bench_plant, Faults, PtyEndpoint, TcpEndpoint, VirtualBrick
+from kf_board_ros.ev3.errors import (
+    CounterMismatchError, Ev3Error, LinkError, ProtocolError, ReplyStatusError, TransportError,
+    TransportTimeoutError, TransportUnavailableError)
+from kf_board_ros.ev3.link import Backoff, Ev3Link
+from kf_board_ros.ev3.motor import DcMotorModel
+from kf_board_ros.ev3.transport import (
+    Beacon, HidTransport, SerialTransport, TcpTransport, hid_available, listen_for_beacon)
+
+MOTOR = DcMotorModel()
+
+
+@pytest.fixture
+def endpoints():
+    started = []
+
+    def _start(endpoint):
+        started.append(endpoint.start())
+        return endpoint
+    yield _start
+    for endpoint in started:
+        endpoint.stop()
+
+
+def make_brick(**kwargs):
+    motor = DcMotorModel(**kwargs)
+    return VirtualBrick(bench_plant(motor), motor, time.monotonic)
+
+
+def tcp_link(endpoint, **kwargs):
+    link = Ev3Link(TcpTransport('127.0.0.1', endpoint.port, connect_timeout=1.0), 'A',
+                   time.monotonic, **kwargs)
+    assert link.connect(), link.stats.last_error
+    return link
+
+
+# --- motor model -----------------------------------------------------------------------------------
+def test_motor_model_curve_and_inverse():
+    assert MOTOR.crank_torque(100, 0.0) == pytest.approx(0.4)
+    assert MOTOR.crank_torque(100, MOTOR.no_load_speed) == pytest.approx(0.0, abs=1e-12)
+    assert MOTOR.no_load_speed == pytest.approx(170 * 2 * math.pi / 60)
+    for torque, speed in [(0.1, 0.0), (-0.2, 5.0), (0.05, -3.0)]:
+        power = MOTOR.power_for_crank_torque(torque, speed)
+        assert MOTOR.crank_torque(power, speed) == pytest.approx(torque)
+    assert MOTOR.power_for_crank_torque(1.0, 0.0) == 100.0          # saturates
+    assert MOTOR.power_for_crank_torque(0.1, 10.0, compensate_back_emf=False) == pytest.approx(25.0)
+
+
+def test_gear_ratio_scales_torque_speed_and_angle():
+    geared = DcMotorModel(gear_ratio=0.5)                 # crank turns half per motor turn
+    assert geared.max_crank_torque == pytest.approx(0.8)
+    assert geared.crank_no_load_speed == pytest.approx(MOTOR.no_load_speed / 2)
+    assert geared.count_to_crank_angle(360) == pytest.approx(math.pi)
+    assert geared.crank_angle_to_count(math.pi) == 360
+    assert DcMotorModel(gear_ratio=-1).count_to_crank_angle(90) == pytest.approx(-math.pi / 2)
+    with pytest.raises(ValueError):
+        DcMotorModel(gear_ratio=0.0)
+
+
+# --- sim back end core -----------------------------------------------------------------------------
+def test_sim_actuator_clamps_and_watchdog():
+    watchdog = CommandWatchdog(0.2)
+    actuator = SimActuator(MOTOR, 0.3, watchdog)
+    assert actuator.applied_torque(0.0) == 0.0                      # no command yet
+    watchdog.update(1.0, 10.0)
+    assert actuator.applied_torque(10.1) == 0.3                     # clamped
+    watchdog.update(-5.0, 10.1)
+    assert actuator.applied_torque(10.2) == -0.3
+    assert actuator.applied_torque(10.31) == 0.0                    # stale after 0.2 s
+    assert not watchdog.update(math.nan, 11.0) and watchdog.rejected == 1
+
+
+def test_sim_actuator_torque_speed_curve():
+    watchdog = CommandWatchdog(1.0)
+    actuator = SimActuator(MOTOR, 0.4, watchdog, torque_speed_curve=True)
+    watchdog.update(0.4, 0.0)
+    half = MOTOR.no_load_speed / 2
+    assert actuator.applied_torque(0.0, 0.0) == pytest.approx(0.4)
+    assert actuator.applied_torque(0.0, half) == pytest.approx(0.2)
+    assert actuator.applied_torque(0.0, 2 * MOTOR.no_load_speed) == pytest.approx(-0.4)  # back-EMF brakes
+    watchdog.update(-0.4, 0.0)
+    assert actuator.applied_torque(0.0, half) == pytest.approx(-0.4)   # braking side has headroom
+
+
+def test_velocity_filter_converges():
+    filt = VelocityFilter(0.02)
+    for k in range(200):
+        value = filt.update(k * 0.01, 3.0 * k * 0.01)
+    assert value == pytest.approx(3.0, rel=1e-6)
+
+
+# --- link over TCP and pty ---------------------------------------------------------------------------
+def test_link_tcp_drives_emulated_motor(endpoints):
+    brick = make_brick()
+    endpoint = endpoints(TcpEndpoint(brick))
+    link = tcp_link(endpoint)
+    for _ in range(30):
+        sample = link.exchange(80)
+        time.sleep(0.002)
+    assert endpoint.unlocks == 1
+    assert sample.count > 0 and sample.battery_voltage == pytest.approx(7.8, abs=1e-5)
+    assert abs(math.floor(brick.motor_angle_deg()) - sample.count) <= 60
+    assert link.stats.replies == 31 and link.stats.drops == 0
+    assert 0 < link.stats.rtt_percentile(0.5) <= link.stats.rtt_percentile(0.99) < 0.1
+    link.exchange(None)
+    assert not brick.outputs[0].running
+
+
+def test_link_over_pty(endpoints):
+    brick = make_brick()
+    endpoint = endpoints(PtyEndpoint(brick))
+    link = Ev3Link(SerialTransport(endpoint.device), 'A', time.monotonic)
+    samples = [link.exchange(-60) for _ in range(20)]
+    assert samples[-1].count < 0 and link.stats.drops == 0
+    assert brick.outputs[0].power == -60 and brick.outputs[0].running
+
+
+def test_driver_applies_torque_and_reports_angle(endpoints):
+    brick = VirtualBrick(bench_plant(MOTOR, damping=0.1), MOTOR, time.monotonic)   # steady at 3 rad/s
+    endpoint = endpoints(TcpEndpoint(brick))
+    watchdog = CommandWatchdog(0.5)
+    driver = Ev3Driver(tcp_link(endpoint), MOTOR, 0.3, watchdog)
+    watchdog.update(1.0, time.monotonic())                           # clamped to 0.3 N m
+    for _ in range(60):
+        sample = driver.tick(time.monotonic(), drive=True)
+        time.sleep(0.005)
+    assert 75 < sample.power < 100 and sample.effort == pytest.approx(0.3, abs=0.01)
+    assert brick.applied_torque == pytest.approx(0.3, abs=0.05)     # back-EMF compensated
+    assert sample.angle == pytest.approx(brick.crank_angle(), abs=0.3)
+    stopped = driver.tick(time.monotonic() + 1.0, drive=True)        # command now stale
+    assert stopped.power is None and stopped.effort == 0.0 and not brick.outputs[0].running
+
+
+@pytest.mark.parametrize('fault, error', [
+    (Faults(garbage=1.0, seed=1), ProtocolError),
+    (Faults(wrong_counter=1.0), CounterMismatchError),
+    (Faults(error_status=1.0), ReplyStatusError),
+    (Faults(drop=1.0), TransportTimeoutError),
+])
+def test_bad_replies_are_counted_drops_and_stop_the_motor(endpoints, fault, error):
+    brick = make_brick()
+    endpoint = endpoints(TcpEndpoint(brick, faults=Faults()))
+    link = tcp_link(endpoint, reply_timeout=0.05)
+    link.exchange(50)
+    assert brick.outputs[0].running
+    endpoint.faults = fault
+    with pytest.raises(error):
+        link.exchange(50)
+    assert link.stats.drops == 1 and isinstance(link.stats.last_error, str)
+    deadline = time.monotonic() + 2.0
+    while brick.outputs[0].running and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert not brick.outputs[0].running                                # stop got through
+
+
+def test_link_recovers_after_transient_faults(endpoints):
+    brick = make_brick()
+    endpoint = endpoints(TcpEndpoint(brick, faults=Faults(drop=0.2, garbage=0.1, seed=3)))
+    link = Ev3Link(TcpTransport('127.0.0.1', endpoint.port, connect_timeout=1.0), 'A',
+                   time.monotonic, reply_timeout=0.03, backoff=Backoff(initial=0.01, maximum=0.05))
+    good = errors = 0
+    deadline = time.monotonic() + 3.0
+    while good < 100 and time.monotonic() < deadline:
+        try:
+            link.exchange(20)
+            good += 1
+        except Ev3Error:
+            errors += 1
+    assert good == 100 and errors > 0
+    assert link.stats.drops + link.stats.connect_failures >= 1 and link.stats.drops <= errors
+
+
+def test_late_reply_is_discarded_not_misread(endpoints):
+    brick = make_brick()
+    endpoint = endpoints(TcpEndpoint(brick, faults=Faults(latency=0.08)))
+    link = tcp_link(endpoint, reply_timeout=0.5)
+    link.reply_timeout = 0.02
+    with pytest.raises(TransportTimeoutError):
+        link.exchange(10)
+    endpoint.faults = Faults()
+    link.reply_timeout = 0.5
+    time.sleep(0.1)                                                     # late reply arrives
+    sample = link.exchange(10)
+    assert sample.count >= 0 and link.stats.drops == 1
+
+
+def _one_shot_server(behaviour):
+    """A TCP server that unlocks, reads one command and then does ``behaviour(conn, frame)``."""
+    server = socket.socket()
+    server.bind(('127.0.0.1', 0))
+    server.listen(1)
+
+    def run():
+        conn, _ = server.accept()
+        with conn:
+            conn.recv(256)
+            conn.sendall(b'Accept:EV340\r\n\r\n')
+            conn.settimeout(2.0)
+            try:
+                while True:
+                    data = conn.recv(1024)
+                    if not data:
+                        return
+                    if data[0] == 0x10 or data[4] == 0x00:        # a reply-wanted command
+                        if behaviour(conn, data):
+                            return
+            except OSError:
+                return
+    thread = threading.Thread(target=run, daemon=True)
+    thread.start()
+    return server, thread
+
+
+def test_socket_closed_mid_reply_is_a_transport_error():
+    calls = []
+
+    def behaviour(conn, frame):
+        calls.append(frame)
+        counter = frame[2:4]
+        if len(calls) == 1:                                             # the connect probe
+            conn.sendall(P.build_reply(int.from_bytes(counter, 'little'), bytes(8)))
+            return False
+        conn.sendall(P.build_reply(int.from_bytes(counter, 'little'), bytes(8))[:6])
+        return True                                                      # close mid-reply
+    server, thread = _one_shot_server(behaviour)
+    try:
+        link = Ev3Link(TcpTransport('127.0.0.1', server.getsockname()[1], connect_timeout=1.0),
+                       'A', time.monotonic, reply_timeout=1.0)
+        assert link.connect()
+        t0 = time.monotonic()
+        with pytest.raises(TransportError, match='closed'):
+            link.exchange(30)
+        assert time.monotonic() - t0 < 0.9 and not link.connected and link.stats.drops == 1
+        with pytest.raises(LinkError):                                   # backoff: no instant retry
+            link.exchange(30)
+    finally:
+        server.close()
+        thread.join(2)
+
+
+def test_reconnect_with_backoff_after_emulator_restart():
+    brick = make_brick()
+    endpoint = TcpEndpoint(brick).start()
+    port = endpoint.port
+    link = Ev3Link(TcpTransport('127.0.0.1', port, connect_timeout=0.5), 'A', time.monotonic,
+                   reply_timeout=0.1, backoff=Backoff(initial=0.05, maximum=0.2))
+    try:
+        assert link.connect()
+        link.exchange(40)
+        endpoint.stop()
+        failures = 0
+        t_end = time.monotonic() + 0.6
+        while time.monotonic() < t_end:
+            try:
+                link.exchange(40)
+            except Ev3Error:
+                failures += 1
+            time.sleep(0.01)
+        assert failures > 0 and not link.connected
+        assert link.stats.connect_failures < failures                    # backoff skipped attempts
+        endpoint = TcpEndpoint(brick, port=port).start()
+        deadline = time.monotonic() + 3.0
+        while time.monotonic() < deadline:
+            try:
+                link.exchange(40)
+                break
+            except Ev3Error:
+                time.sleep(0.02)
+        assert link.connected and link.stats.reconnects == 1
+    finally:
+        endpoint.stop()
+
+
+def test_unlock_refused_and_connect_refused_are_transport_errors():
+    server = socket.socket()
+    server.bind(('127.0.0.1', 0))
+    server.listen(1)
+
+    def refuse():
+        conn, _ = server.accept()
+        conn.recv(256)
+        conn.sendall(b'HTTP/1.0 404\r\n\r\n')
+        conn.close()
+    thread = threading.Thread(target=refuse, daemon=True)
+    thread.start()
+    try:
+        with pytest.raises(TransportError, match='refused the unlock'):
+            TcpTransport('127.0.0.1', server.getsockname()[1], connect_timeout=1.0).open()
+    finally:
+        server.close()
+        thread.join(2)
+    free = socket.socket()
+    free.bind(('127.0.0.1', 0))
+    port = free.getsockname()[1]
+    free.close()
+    with pytest.raises(TransportError):
+        TcpTransport('127.0.0.1', port, connect_timeout=0.5).open()
+
+
+def test_wifi_beacon_discovery_and_unlock(endpoints):
+    listener = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    listener.bind(('127.0.0.1', 0))
+    beacon_port = listener.getsockname()[1]
+    listener.close()
+    brick = make_brick()
+    endpoint = endpoints(TcpEndpoint(brick, serial_number='0016533F0C1E', name='Hugo',
+                                     beacon_target=('127.0.0.1', beacon_port), beacon_period=0.05))
+    transport = TcpTransport('', 0, serial_number='00:16:53:3F:0C:1E', connect_timeout=2.0,
+                             discover=True, beacon_bind='127.0.0.1', beacon_port=beacon_port)
+    link = Ev3Link(transport, 'A', time.monotonic)
+    assert link.connect(), link.stats.last_error
+    assert transport.port == endpoint.port and endpoint.unlocks == 1
+    deadline = time.monotonic() + 1.0
+    while endpoint.beacon_replies == 0 and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert endpoint.beacon_replies >= 1
+    link.close()
+
+
+def test_beacon_parse():
+    beacon = Beacon.parse(b'Serial-Number: 0016533f0c1e\r\nPort: 5555\r\nName: EV3\r\nProtocol: EV3\r\n',
+                          ('127.0.0.1', 1))
+    assert (beacon.serial_number, beacon.port, beacon.name) == ('0016533F0C1E', 5555, 'EV3')
+    assert Beacon.parse(beacon.to_bytes()).port == 5555
+    for bad in (b'', b'\xff\xfe', b'Serial-Number: xyz\r\n', b'Serial-Number: 0016533F0C1E\r\nPort: 99999\r\n'
+                b'Name: a\r\nProtocol: EV3'):
+        with pytest.raises(ProtocolError):
+            Beacon.parse(bad)
+    with pytest.raises(TransportTimeoutError):
+        listen_for_beacon('127.0.0.1', 0, 0.05)
+
+
+def test_serial_open_missing_device_and_vanishing_pty():
+    with pytest.raises(TransportError):
+        SerialTransport('/nonexistent/rfcomm9').open()
+    brick = make_brick()
+    endpoint = PtyEndpoint(brick).start()
+    link = Ev3Link(SerialTransport(endpoint.device), 'A', time.monotonic, reply_timeout=0.1)
+    link.exchange(10)
+    endpoint.stop()
+    with pytest.raises(Ev3Error):
+        for _ in range(5):
+            link.exchange(10)
+
+
+def test_usb_hid_transport():
+    if not hid_available():
+        with pytest.raises(TransportUnavailableError):
+            HidTransport().open()
+        pytest.skip('hidapi not installed: USB transport reports unavailable cleanly')
+    with pytest.raises(TransportError):          # no brick on the CI machine
+        HidTransport(vendor_id=0x0694, product_id=0xFFFF).open()
