@@ -1,0 +1,285 @@
+"""Equations of motion of the KF board (paper Eq. 6-19, gravity sign corrected), per contact mode.
+
+Independent coordinates q = (x1, theta) (paper Eq. 15); state y = (x1, theta, v, omega, W_in,
+W_diss) with v = x1dot, omega = thetadot, W_in the work done by the commanded torque and
+W_diss the work dissipated (crank damping, motor torque-speed loss, guide friction, floor
+friction) [J], so that E(t) - E(0) = W_in - W_diss is a check of the model.
+
+The internal mass is a set of point masses on the mechanism (the slider, and optionally a part
+on the connecting rod, paper Sec. 3.3): with xi_j(theta), eta_j(theta) their horizontal and
+vertical positions relative to the crank axis (kinematics.rod_point), Lagrange's equations give
+
+    M_in vdot + A omegadot = Qx + F                 (board, horizontal)
+    A vdot + (I + Jm) omegadot = Qtheta             (crank)
+    N = M_t g_z + G1 omegadot + G2 omega^2          (normal force, Eq. 7)
+
+with A = sum m_j xi_j', Jm = sum m_j (xi_j'^2 + eta_j'^2), G1 = sum m_j eta_j',
+G2 = sum m_j eta_j'', Qx = -sum m_j xi_j'' omega^2 - c v - M_t g_x,
+Qtheta = u_app - d_c omega - tau_guide - g_z G1 - g_x A - sum m_j (xi_j' xi_j'' + eta_j' eta_j'')
+omega^2, M_t = M + m (weight), M_in = M_t + wheel_inertia, (g_x, g_z) = g (sin, cos) of the
+floor slope. For one slider mass this is the paper's Eq. 18 term by term, except the gravity
+term of the crank row: +m r g sin(varphi) X(theta) (NOTES erratum 1; the printed sign is
+available as ``gravity_sign_erratum`` to show that it breaks the energy balance).
+
+Friction F on the board, by mode:
+    STICK  v = 0, vdot = 0, F = F_req = A omegadot - Qx, valid while |F_req| <= mu_s N, N > 0
+    SLIP_POS / SLIP_NEG  F = -s mu_k(s) N (s = +1 / -1), solved with the asymmetric matrix
+        of Eq. 18 (the friction depends on omegadot through N)
+    FLIGHT  N <= 0 (contact_loss 'free'): F = 0
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from kf_board_ros.model._jit import njit
+from kf_board_ros.model.kinematics import ellipse_point, rod_point
+from kf_board_ros.model.params import BoardParams
+
+STICK = 0
+SLIP_POS = 1
+SLIP_NEG = 2
+FLIGHT = 3
+MODE_NAMES = ('stick', 'slip+', 'slip-', 'flight')
+
+# indices into the packed parameter vector
+P_M, P_MS, P_R, P_L, P_I, P_DC, P_G, P_MU, P_MUS, P_PHI = range(10)
+(P_GAIN, P_SMALL, P_K, P_CONTACT, P_ERRATUM, P_VISC, P_MUBACK, P_SLOPE, P_MWHEEL,
+ P_RODFRAC, P_RODK, P_MUGUIDE, P_KOMEGA, P_MECH, P_DRIVE, P_ALPHA, P_BETA, P_PHASE,
+ P_TORQUE, P_SPEED) = range(10, 30)
+N_PARAMS = 30
+
+CONTACT_FREE = 0
+CONTACT_LITERAL = 1
+CONTACT_STOP = 2
+GUIDE_EPS = 0.05  # [rad/s] crank-speed band over which the guide friction sign is smoothed
+
+
+def pack(params: BoardParams) -> np.ndarray:
+    """Pack BoardParams into the float64 vector the compiled kernels read (shape (N_PARAMS,))."""
+    pv = np.zeros(N_PARAMS)
+    pv[P_M] = params.M
+    pv[P_MS] = params.m
+    pv[P_R] = params.r
+    pv[P_L] = params.l
+    pv[P_I] = params.I
+    pv[P_DC] = params.d_c
+    pv[P_G] = params.g
+    pv[P_MU] = params.mu
+    pv[P_MUS] = params.mu_static
+    pv[P_PHI] = params.slider_angle
+    pv[P_GAIN] = params.torque_gain
+    pv[P_SMALL] = 1.0 if params.kinematics == 'small_lambda' else 0.0
+    pv[P_K] = params.mass_position_k
+    pv[P_CONTACT] = {'free': CONTACT_FREE, 'literal': CONTACT_LITERAL,
+                     'stop': CONTACT_STOP}[params.contact_loss]
+    pv[P_ERRATUM] = 1.0 if params.gravity_sign_erratum else 0.0
+    pv[P_VISC] = params.viscous_friction
+    pv[P_MUBACK] = params.mu_backward_delta
+    pv[P_SLOPE] = params.floor_slope
+    pv[P_MWHEEL] = params.wheel_inertia
+    pv[P_RODFRAC] = params.rod_mass_fraction
+    pv[P_RODK] = params.rod_mass_k
+    pv[P_MUGUIDE] = params.guide_friction
+    pv[P_KOMEGA] = params.motor_torque_speed
+    pv[P_MECH] = 1.0 if params.mechanism == 'ellipse' else 0.0
+    pv[P_DRIVE] = 1.0 if params.crank_drive == 'speed' else 0.0
+    pv[P_ALPHA] = params.ellipse_alpha
+    pv[P_BETA] = params.ellipse_beta
+    pv[P_PHASE] = params.ellipse_phase
+    pv[P_TORQUE] = params.torque
+    pv[P_SPEED] = params.crank_speed
+    return pv
+
+
+@njit(nogil=True)
+def geometry(theta, pv):
+    """Mass-weighted mechanism terms at crank angle theta.
+
+    Returns (A, B, C, G1, G2, Jm, guide_ratio): A = sum m xi' [kg m], B = sum m xi'',
+    C = sum m (xi' xi'' + eta' eta''), G1 = sum m eta', G2 = sum m eta'', Jm = sum m (xi'^2 +
+    eta'^2) [kg m^2], guide_ratio = |dp/dtheta| of the slider along its guide [m/rad].
+    """
+    m = pv[P_MS]
+    small = pv[P_SMALL] > 0.5
+    if pv[P_MECH] > 0.5:
+        xi, dxi, ddxi, eta, deta, ddeta = ellipse_point(theta, pv[P_ALPHA], pv[P_BETA],
+                                                        pv[P_PHASE])
+        A = m * dxi
+        return (A, m * ddxi, m * (dxi * ddxi + deta * ddeta), m * deta, m * ddeta,
+                m * (dxi * dxi + deta * deta), 0.0)
+    frac = pv[P_RODFRAC]
+    ms = m * (1.0 - frac)
+    xi, dxi, ddxi, eta, deta, ddeta = rod_point(theta, pv[P_R], pv[P_L], pv[P_K], pv[P_PHI],
+                                                small)
+    A = ms * dxi
+    B = ms * ddxi
+    C = ms * (dxi * ddxi + deta * ddeta)
+    G1 = ms * deta
+    G2 = ms * ddeta
+    Jm = ms * (dxi * dxi + deta * deta)
+    if frac > 0.0:
+        mr = m * frac
+        xi, dxi, ddxi, eta, deta, ddeta = rod_point(theta, pv[P_R], pv[P_L], pv[P_RODK],
+                                                    pv[P_PHI], small)
+        A += mr * dxi
+        B += mr * ddxi
+        C += mr * (dxi * ddxi + deta * ddeta)
+        G1 += mr * deta
+        G2 += mr * ddeta
+        Jm += mr * (dxi * dxi + deta * deta)
+    guide = 0.0
+    if pv[P_MUGUIDE] > 0.0:
+        xi, dxi, ddxi, eta, deta, ddeta = rod_point(theta, pv[P_R], pv[P_L], 1.0, 0.0, small)
+        guide = abs(dxi)
+    return A, B, C, G1, G2, Jm, guide
+
+
+@njit(nogil=True)
+def friction_coefficients(s, pv):
+    """(mu_k, mu_s) for motion (or impending motion) in direction s = +1 / -1."""
+    if s < 0:
+        return pv[P_MU] + pv[P_MUBACK], pv[P_MUS] + pv[P_MUBACK]
+    return pv[P_MU], pv[P_MUS]
+
+
+@njit(nogil=True)
+def accelerations(mode, y, u_cmd, pv):
+    """Accelerations and contact forces in a given mode.
+
+    Args:
+        mode: STICK, SLIP_POS, SLIP_NEG or FLIGHT.
+        y: state, shape (>= 4,): x1 [m], theta [rad], v [m/s], omega [rad/s].
+        u_cmd: commanded crank torque [N m].
+        pv: packed parameters (see :func:`pack`).
+
+    Returns:
+        (vdot [m/s^2], omegadot [rad/s^2], N [N], F [N] friction on the board,
+         F_req [N] friction a stick would need, p_in [W], p_diss [W]).
+    """
+    theta = y[1]
+    v = y[2]
+    w = y[3]
+    A, B, C, G1, G2, Jm, guide = geometry(theta, pv)
+    mt = pv[P_M] + pv[P_MS]
+    m_in = mt + pv[P_MWHEEL]
+    g = pv[P_G]
+    gx = g * math.sin(pv[P_SLOPE])
+    gz = g * math.cos(pv[P_SLOPE])
+    ieff = pv[P_I] + Jm
+    speed_drive = pv[P_DRIVE] > 0.5
+    # crank generalized forces
+    u_in = pv[P_GAIN] * u_cmd
+    sat = w / GUIDE_EPS
+    if sat > 1.0:
+        sat = 1.0
+    elif sat < -1.0:
+        sat = -1.0
+    tau_guide = pv[P_MUGUIDE] * pv[P_MS] * (1.0 - pv[P_RODFRAC]) * g * math.cos(pv[P_PHI]) \
+        * guide * sat
+    grav_theta = -gz * G1
+    if pv[P_ERRATUM] > 0.5:
+        grav_theta = gz * G1
+    q_theta = u_in - pv[P_KOMEGA] * w - pv[P_DC] * w - tau_guide + grav_theta - gx * A \
+        - C * w * w
+    q_x = -B * w * w - pv[P_VISC] * v - mt * gx
+    if mode == STICK:
+        vdot = 0.0
+        wdot = 0.0 if speed_drive else q_theta / ieff
+        n = mt * gz + G1 * wdot + G2 * w * w
+        f_req = A * wdot - q_x
+        f = f_req
+    elif mode == FLIGHT:
+        if speed_drive:
+            wdot = 0.0
+            vdot = q_x / m_in
+        else:
+            det = m_in * ieff - A * A
+            vdot = (q_x * ieff - A * q_theta) / det
+            wdot = (m_in * q_theta - A * q_x) / det
+        n = mt * gz + G1 * wdot + G2 * w * w
+        f = 0.0
+        f_req = A * wdot - q_x
+    else:
+        s = 1.0 if mode == SLIP_POS else -1.0
+        muk, mus = friction_coefficients(s, pv)
+        b1 = q_x - s * muk * (mt * gz + G2 * w * w)
+        if speed_drive:
+            wdot = 0.0
+            vdot = b1 / m_in
+        else:
+            a12 = A + s * muk * G1
+            det = m_in * ieff - a12 * A
+            vdot = (b1 * ieff - a12 * q_theta) / det
+            wdot = (m_in * q_theta - A * b1) / det
+        n = mt * gz + G1 * wdot + G2 * w * w
+        f = -s * muk * n
+        f_req = A * wdot - q_x
+    if speed_drive:
+        p_in = 0.0
+        p_diss = pv[P_VISC] * v * v - f * v
+    else:
+        p_in = u_in * w
+        p_diss = (pv[P_KOMEGA] + pv[P_DC]) * w * w + tau_guide * w + pv[P_VISC] * v * v - f * v
+    return vdot, wdot, n, f, f_req, p_in, p_diss
+
+
+@njit(nogil=True)
+def rhs(mode, y, u_cmd, pv, out):
+    """Write dy/dt (shape (6,)) of the hybrid model in ``mode`` into ``out``; return N [N]."""
+    vdot, wdot, n, f, f_req, p_in, p_diss = accelerations(mode, y, u_cmd, pv)
+    out[0] = y[2]
+    out[1] = y[3]
+    out[2] = vdot
+    out[3] = wdot
+    out[4] = p_in
+    out[5] = p_diss
+    return n
+
+
+@njit(nogil=True)
+def mechanical_energy(y, pv):
+    """Kinetic + potential energy [J] of the state y (zero potential at the crank axis)."""
+    theta = y[1]
+    v = y[2]
+    w = y[3]
+    m = pv[P_MS]
+    g = pv[P_G]
+    gx = g * math.sin(pv[P_SLOPE])
+    gz = g * math.cos(pv[P_SLOPE])
+    small = pv[P_SMALL] > 0.5
+    kin = 0.5 * (pv[P_M] + pv[P_MWHEEL]) * v * v + 0.5 * pv[P_I] * w * w
+    pot = gx * pv[P_M] * y[0]
+    if pv[P_MECH] > 0.5:
+        xi, dxi, ddxi, eta, deta, ddeta = ellipse_point(theta, pv[P_ALPHA], pv[P_BETA],
+                                                        pv[P_PHASE])
+        kin += 0.5 * m * ((v + dxi * w) ** 2 + (deta * w) ** 2)
+        pot += m * (gx * (y[0] + xi) + gz * eta)
+        return kin + pot
+    frac = pv[P_RODFRAC]
+    for j in range(2):
+        mj = m * (1.0 - frac) if j == 0 else m * frac
+        if mj == 0.0:
+            continue
+        k = pv[P_K] if j == 0 else pv[P_RODK]
+        xi, dxi, ddxi, eta, deta, ddeta = rod_point(theta, pv[P_R], pv[P_L], k, pv[P_PHI],
+                                                    small)
+        kin += 0.5 * mj * ((v + dxi * w) ** 2 + (deta * w) ** 2)
+        pot += mj * (gx * (y[0] + xi) + gz * eta)
+    return kin + pot
+
+
+@njit(nogil=True)
+def mass_positions(y, pv):
+    """World position of the internal mass centre (x2, z2) [m] (board reference = crank axis)."""
+    theta = y[1]
+    m = pv[P_MS]
+    if pv[P_MECH] > 0.5:
+        xi, dxi, ddxi, eta, deta, ddeta = ellipse_point(theta, pv[P_ALPHA], pv[P_BETA],
+                                                        pv[P_PHASE])
+        return y[0] + xi, eta
+    small = pv[P_SMALL] > 0.5
+    xi, dxi, ddxi, eta, deta, ddeta = rod_point(theta, pv[P_R], pv[P_L], pv[P_K], pv[P_PHI],
+                                                small)
+    return y[0] + xi, eta
