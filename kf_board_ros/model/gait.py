@@ -66,14 +66,16 @@ def cycle_times(t: np.ndarray, theta: np.ndarray, t_start: float) -> np.ndarray:
 
 
 def gait_metrics(t: np.ndarray, x1: np.ndarray, theta: np.ndarray, omega: np.ndarray,
-                 mode: np.ndarray | None = None, *, settle: float | None = None
-                 ) -> GaitMetrics:
+                 mode: np.ndarray | None = None, *, settle: float | None = None,
+                 normal: np.ndarray | None = None) -> GaitMetrics:
     """Gait metrics from sampled signals of shape (n,).
 
     Args:
         t: times [s]; x1: board position [m]; theta: crank angle [rad] (unwrapped);
         omega: crank rate [rad/s]; mode: contact mode codes (None: stick from x1 at rest).
         settle: start of the steady window [s] (default: 40 % of the run, at least 1 s).
+        normal: normal force [N]; when given, the flight fraction counts N <= 0 too (the
+            'literal' contact policy integrates through such phases without a mode change).
     """
     t = np.asarray(t, float)
     if t.size < 10:
@@ -95,7 +97,10 @@ def gait_metrics(t: np.ndarray, x1: np.ndarray, theta: np.ndarray, omega: np.nda
     if mode is not None:
         ms = np.asarray(mode)[sel]
         stick = float(np.mean(ms == STICK))
-        flight = float(np.mean(ms == FLIGHT))
+        no_contact = ms == FLIGHT
+        if normal is not None:
+            no_contact |= np.asarray(normal)[sel] <= 0.0
+        flight = float(np.mean(no_contact))
     else:
         stick = float(np.mean(np.abs(dx) < 1e-9))
         flight = float('nan')
@@ -110,4 +115,5 @@ def gait_metrics(t: np.ndarray, x1: np.ndarray, theta: np.ndarray, omega: np.nda
 
 def trajectory_gait(traj, *, settle: float | None = None) -> GaitMetrics:
     """Gait metrics of a simulator Trajectory."""
-    return gait_metrics(traj.t, traj.x1, traj.theta, traj.omega, traj.mode, settle=settle)
+    return gait_metrics(traj.t, traj.x1, traj.theta, traj.omega, traj.mode, settle=settle,
+                        normal=traj.normal)

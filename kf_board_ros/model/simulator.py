@@ -73,7 +73,6 @@ def _input(t, tu, uu, interp, pv):
 def _guards(mode, y, u, pv):
     """Guard values of ``mode`` (positive inside the mode): (g_a, g_b) and their event kinds."""
     vdot, wdot, n, f, f_req, p_in, p_diss = accelerations(mode, y, u, pv)
-    contact_guard = pv[P_CONTACT] != CONTACT_LITERAL
     ga = np.inf
     gb = np.inf
     if mode == SLIP_POS:
@@ -84,10 +83,8 @@ def _guards(mode, y, u, pv):
         s = -1.0 if f_req > 0.0 else 1.0
         muk, mus = friction_coefficients(s, pv)
         ga = mus * n - abs(f_req)
-    if mode == FLIGHT:
-        gb = -n
-    elif contact_guard:
-        gb = n
+    # contact guard: active in every policy, so that a loss of contact is always recorded
+    gb = -n if mode == FLIGHT else n
     return ga, gb
 
 
@@ -384,7 +381,8 @@ def _integrate(y0, mode0, t0, t_end, pv, tu, uu, interp, t_out, rtol, h_init, ou
                             ev_y[n_ev, i] = y[i]
                         n_ev += 1
                     return ST_CONTACT_STOP, t, y, mode, n_out, n_ev, h, n_steps, n_rej
-                mode = FLIGHT
+                if pv[P_CONTACT] != CONTACT_LITERAL:
+                    mode = FLIGHT
             else:
                 mode = _contact_mode(y, u, pv)
             if mode == STICK:
@@ -427,7 +425,9 @@ def _integrate(y0, mode0, t0, t_end, pv, tu, uu, interp, t_out, rtol, h_init, ou
                             mode = SLIP_NEG if freq > 0.0 else SLIP_POS
                         elif mode == FLIGHT:
                             mode = _contact_mode(y, u, pv)
-                        elif gb <= 0.0:
+                        elif gb <= 0.0 and pv[P_CONTACT] == CONTACT_STOP:
+                            return ST_CONTACT_STOP, t, y, mode, n_out, n_ev, h, n_steps, n_rej
+                        elif gb <= 0.0 and pv[P_CONTACT] != CONTACT_LITERAL:
                             mode = FLIGHT
                         if mode != old:
                             if n_ev < cap:
@@ -504,8 +504,8 @@ class Trajectory:
 
     @property
     def flight_fraction(self) -> float:
-        """Fraction of samples without contact (N <= 0)."""
-        return float(np.mean(self.mode == FLIGHT))
+        """Fraction of samples without contact (N <= 0; in FLIGHT, N is the would-be force)."""
+        return float(np.mean((self.mode == FLIGHT) | (self.normal <= 0.0)))
 
 
 TorqueInput = float | Callable[[float], float] | tuple[np.ndarray, np.ndarray] | None

@@ -1,0 +1,69 @@
+"""Batch gait analysis over many parameter sets (the paper's Fig. 10, 11 and 20 sweeps).
+
+The compiled integrator releases the GIL, so a thread pool runs one simulation per core
+without pickling or re-compiling in worker processes.
+"""
+from __future__ import annotations
+
+import dataclasses
+import os
+from collections.abc import Iterable, Sequence
+from concurrent.futures import ThreadPoolExecutor
+
+import numpy as np
+
+from kf_board_ros.model.errors import ModelError
+from kf_board_ros.model.gait import GaitMetrics, trajectory_gait
+from kf_board_ros.model.params import BoardParams
+from kf_board_ros.model.simulator import simulate
+
+
+@dataclasses.dataclass(frozen=True)
+class SweepResult:
+    """One parameter set of a sweep: the params, its metrics (None if it failed), an error."""
+
+    params: BoardParams
+    metrics: GaitMetrics | None
+    error: str | None = None
+
+
+def run_one(params: BoardParams, t_end: float, settle: float | None, rtol: float,
+            dt_out: float) -> SweepResult:
+    """Simulate one parameter set and measure its gait; failures are returned, not raised."""
+    try:
+        traj = simulate(params, t_end, rtol=rtol, dt_out=dt_out)
+        return SweepResult(params, trajectory_gait(traj, settle=settle))
+    except ModelError as err:
+        return SweepResult(params, None, str(err))
+
+
+def run_batch(param_sets: Iterable[BoardParams], *, t_end: float = 10.0,
+              settle: float | None = None, rtol: float = 1e-8, dt_out: float = 1e-3,
+              workers: int | None = None) -> list[SweepResult]:
+    """Gait metrics of every parameter set, in order, on ``workers`` threads (default: cores)."""
+    sets = list(param_sets)
+    if not sets:
+        return []
+    # compile once before the threads start
+    simulate(sets[0].replace(), 0.01, rtol=rtol, dt_out=dt_out)
+    n = workers or os.cpu_count() or 1
+    with ThreadPoolExecutor(max_workers=n) as pool:
+        return list(pool.map(lambda p: run_one(p, t_end, settle, rtol, dt_out), sets))
+
+
+def sweep(base: BoardParams, name: str, values: Sequence[float], **kwargs) -> list[SweepResult]:
+    """Vary one parameter ``name`` over ``values`` around ``base``."""
+    return run_batch((base.replace(**{name: float(v)}) for v in values), **kwargs)
+
+
+def metrics_table(results: Sequence[SweepResult], name: str) -> dict[str, np.ndarray]:
+    """Columns for CSV/plots: the swept value and every metric (NaN where a run failed)."""
+    cols: dict[str, list[float]] = {name: []}
+    fields = [f.name for f in dataclasses.fields(GaitMetrics)]
+    for f in fields:
+        cols[f] = []
+    for res in results:
+        cols[name].append(getattr(res.params, name))
+        for f in fields:
+            cols[f].append(getattr(res.metrics, f) if res.metrics else np.nan)
+    return {k: np.asarray(v, dtype=float) for k, v in cols.items()}
