@@ -69,14 +69,19 @@ def bench_plant(motor: DcMotorModel, inertia: float = 2.0e-5, damping: float = 0
 
 
 def board_plant(motor: DcMotorModel, params_file: str | None = None) -> Plant:
-    """The twin's BoardStepper (model core) with the motor's back-EMF damping added to d_c.
+    """The twin's BoardStepper (model core) whose torque-speed slope is the motor's back-EMF.
 
+    The board parameters come from ``params_file`` (a ROS parameters YAML) or the paper's
+    Sec. 3.2 experiment; their ``motor_torque_speed`` is replaced by the motor's, so the same
+    physics also drives the twin (sim_node) when it is given the same slope.
     Raises ImportError when the model core is not installed.
     """
     from kf_board_ros.model.params import BoardParams, load_params
     from kf_board_ros.model.simulator import BoardStepper
     params = load_params(params_file) if params_file else BoardParams.paper_experiment()
-    return BoardStepper(params.replace(d_c=params.d_c + motor.crank_damping()))
+    params = params.replace(motor_torque_speed=motor.crank_damping(), torque_gain=1.0)
+    BoardStepper(params).advance(1e-4, 0.0)     # compile (numba) now, not inside the first reply
+    return BoardStepper(params)
 
 
 @dataclass
@@ -164,6 +169,7 @@ class VirtualBrick:
         self.commands = 0
         self.errors = 0
         self.applied_torque = 0.0
+        self.plant_error: str | None = None   # set when the physics failed; the crank then freezes
 
     # physics -----------------------------------------------------------------------------------
     def _drive_power(self) -> float:
@@ -185,10 +191,13 @@ class VirtualBrick:
             remaining = now - self.time
             if remaining > 60.0:                 # clock jump: do not freeze integrating an hour
                 remaining = 60.0
-            while remaining > 1e-12:
+            while remaining > 1e-12 and self.plant_error is None:
                 dt = min(self.substep, remaining)
                 torque, self.applied_torque = self._plant_torque()
-                self.plant.advance(dt, torque)
+                try:
+                    self.plant.advance(dt, torque)
+                except (ValueError, RuntimeError) as err:   # the model core's SimulationError
+                    self.plant_error = f'plant stopped at t = {self.time:.3f} s: {err}'
                 remaining -= dt
             self.time = max(self.time, now)
 
