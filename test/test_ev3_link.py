@@ -361,3 +361,41 @@ def test_usb_hid_transport():
         pytest.skip('hidapi not installed: USB transport reports unavailable cleanly')
     with pytest.raises(TransportError):          # no brick on the CI machine
         HidTransport(vendor_id=0x0694, product_id=0xFFFF).open()
+
+
+def test_pty_reconnect_through_stable_link(tmp_path):
+    brick = make_brick()
+    path = str(tmp_path / 'ev3-rfcomm')
+    endpoint = PtyEndpoint(brick, link=path).start()
+    link = Ev3Link(SerialTransport(path), 'A', time.monotonic, reply_timeout=0.1,
+                   backoff=Backoff(initial=0.02, maximum=0.1))
+    try:
+        link.exchange(30)
+        endpoint.stop()
+        assert not (tmp_path / 'ev3-rfcomm').exists()
+        with pytest.raises(Ev3Error):
+            for _ in range(5):
+                link.exchange(30)
+        endpoint = PtyEndpoint(brick, link=path).start()
+        assert wait_until(lambda: _try(link, 30), 3.0)
+        assert link.stats.reconnects == 1 and brick.outputs[0].power == 30
+    finally:
+        endpoint.stop()
+        link.close()
+
+
+def _try(link, power):
+    try:
+        link.exchange(power)
+    except Ev3Error:
+        return False
+    return True
+
+
+def wait_until(predicate, timeout):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(0.02)
+    return False

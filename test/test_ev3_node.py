@@ -237,7 +237,7 @@ def _read_endpoint(proc, prefix, timeout=10.0):
 def test_hil_emulator_killed_stops_output_and_reconnects(probe, spawn):
     plant = ['--plant', 'board' if HAVE_MODEL else 'bench']
     emulator = spawn('kf_board_ros.ev3.emulator_cli', '--port', 0, *plant)
-    port = int(_read_endpoint(emulator, 'tcp').rsplit(':', 1)[1])
+    port = int(_read_endpoint(emulator, 'tcp', timeout=90.0).rsplit(':', 1)[1])   # cold numba
     p = probe(backend='ev3', transport='tcp', port=port, reconnect_max_delay=0.3,
               reply_timeout=0.05, diagnostics_period=0.2)
     p.drive(0.1)
@@ -250,7 +250,7 @@ def test_hil_emulator_killed_stops_output_and_reconnects(probe, spawn):
     time.sleep(0.3)
     assert len(p.joints) <= n + 1                                        # no more samples
     emulator = spawn('kf_board_ros.ev3.emulator_cli', '--port', port, *plant)
-    _read_endpoint(emulator, 'ready')
+    _read_endpoint(emulator, 'ready', timeout=60.0)
     assert wait_for(lambda: len(p.joints) > n + 20, 5.0)
     assert wait_for(lambda: p.diag_values().get('link_state') == 'connected'
                     and int(p.diag_values()['reconnects']) >= 1, 3.0)

@@ -114,13 +114,13 @@ class Ev3Driver:
     """The EV3 back end: torque command -> power -> one exchange -> crank joint sample."""
 
     def __init__(self, link: Ev3Link, motor: DcMotorModel, max_torque: float,
-                 watchdog: CommandWatchdog, velocity_time_constant: float = 0.02,
+                 watchdog: CommandWatchdog, velocity_filter: float = 0.02,
                  compensate_back_emf: bool = True) -> None:
         self.link = link
         self.motor = motor
         self.max_torque = max_torque
         self.watchdog = watchdog
-        self.velocity = VelocityFilter(velocity_time_constant)
+        self.velocity = VelocityFilter(velocity_filter)
         self.compensate_back_emf = compensate_back_emf
         self._connects_seen = 0
 

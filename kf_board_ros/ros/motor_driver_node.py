@@ -66,7 +66,7 @@ PARAMETERS: dict[str, tuple[Any, str, tuple[float, float] | None]] = {
     'reconnect_max_delay': (2.0, 'ev3: longest reconnect backoff [s]', (0.05, 60.0)),
     'compensate_back_emf': (True, 'ev3: add the back-EMF term to the power so torque ~ command', None),
     'torque_speed_curve': (False, 'sim: limit the applied torque to the DC motor torque-speed band', None),
-    'velocity_time_constant': (0.02, 'ev3: low-pass time constant of the crank speed [s]', (0.0, 1.0)),
+    'velocity_filter': (0.02, 'ev3: low-pass time constant of the crank speed [s]', (0.0, 1.0)),
     'diagnostics_period': (1.0, 'period of /diagnostics messages [s]', (0.05, 60.0)),
     'autostart': (True, 'configure and activate at start-up', None),
 }
@@ -169,7 +169,7 @@ class MotorDriverNode(LifecycleNode):
                            self._param('reply_timeout'),
                            Backoff(maximum=self._param('reconnect_max_delay')))
             self._driver = Ev3Driver(link, motor, self._param('max_torque'), self._watchdog,
-                                     self._param('velocity_time_constant'),
+                                     self._param('velocity_filter'),
                                      self._param('compensate_back_emf'))
             self._pubs['joints'] = self.create_publisher(JointState, 'joint_states', 10)
             if link.connect():
