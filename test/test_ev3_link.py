@@ -1,7 +1,6 @@
 """EV3 link, transports, motor model and sim actuator against the emulator on loopback (no ROS)."""
 import math
 import socket
-import struct
 import threading
 import time
 

@@ -1,7 +1,6 @@
 """EV3 direct-command codec: byte-exact frames from the LEGO / ev3_dc documentation, round trips, fuzz."""
 import math
 import struct
-import time
 
 import pytest
 from hypothesis import given, settings, strategies as st

@@ -35,7 +35,7 @@ from kf_board_ros.ev3.driver import CommandWatchdog, Ev3Driver, SimActuator
 from kf_board_ros.ev3.errors import Ev3Error
 from kf_board_ros.ev3.link import Backoff, Ev3Link
 from kf_board_ros.ev3.motor import DcMotorModel
-from kf_board_ros.ev3.transport import make_transport
+from kf_board_ros.ev3.transport import hid_available, make_transport
 
 _STRING_CHOICES = {
     'backend': ('sim', 'ev3'),
@@ -160,6 +160,10 @@ class MotorDriverNode(LifecycleNode):
                 JointState, 'joint_states', self.joint_states_callback, 10))
             self._timers.append(self.create_timer(period, self.sim_timer_callback))
         else:
+            if self._param('transport') == 'usb' and not hid_available():
+                self.get_logger().error('transport usb needs the hidapi module (pip install hidapi)')
+                self._teardown()
+                return TransitionCallbackReturn.FAILURE
             transport = make_transport(
                 self._param('transport'), host=self._param('host'), port=self._param('port'),
                 serial_device=self._param('serial_device'), serial_number=self._param('serial_number'),
