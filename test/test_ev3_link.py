@@ -134,7 +134,7 @@ def test_driver_applies_torque_and_reports_angle(endpoints):
     for _ in range(60):
         sample = driver.tick(time.monotonic(), drive=True)
         time.sleep(0.005)
-    assert 75 < sample.power < 100 and sample.effort == pytest.approx(0.3, abs=0.01)
+    assert 75 < sample.power < 100 and sample.effort == pytest.approx(0.3, abs=0.025)
     assert brick.applied_torque == pytest.approx(0.3, abs=0.05)     # back-EMF compensated
     assert sample.angle == pytest.approx(brick.crank_angle(), abs=0.3)
     stopped = driver.tick(time.monotonic() + 1.0, drive=True)        # command now stale

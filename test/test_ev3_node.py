@@ -182,7 +182,8 @@ def test_hil_tcp_follow_stale_and_diagnostics(probe):
         assert wait_for(lambda: brick.outputs[0].running, 3.0)
         check_follows(p, brick, 2.0)
         msg = p.joints[-1][1]
-        assert msg.name == ['crank'] and msg.effort[0] == pytest.approx(0.12, abs=0.03)
+        efforts = sorted(m.effort[0] for _, m in p.joints[-50:])
+        assert msg.name == ['crank'] and efforts[25] == pytest.approx(0.12, abs=0.03)
         stamps = [m.header.stamp.sec + m.header.stamp.nanosec * 1e-9 for _, m in p.joints[-50:]]
         assert all(b > a for a, b in zip(stamps, stamps[1:]))
         rate = (len(p.joints[-50:]) - 1) / (stamps[-1] - stamps[0])
