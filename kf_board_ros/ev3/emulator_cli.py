@@ -7,6 +7,7 @@ or a bare crank on the bench (``--plant bench``).
 from __future__ import annotations
 
 import argparse
+import math
 import signal
 import sys
 import threading
@@ -33,7 +34,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument('--motor-port', default='A', choices='ABCD')
     parser.add_argument('--gear-ratio', type=float, default=1.0, help='crank turns per motor turn')
     parser.add_argument('--stall-torque', type=float, default=0.4, help='motor stall torque [N m]')
-    parser.add_argument('--no-load-rpm', type=float, default=170.0, help='motor no-load speed [rpm]')
+    parser.add_argument('--no-load-speed', type=float, default=170.0 * 2.0 * math.pi / 60.0,
+                        help='motor no-load speed [rad/s] (default 170 rpm = 17.8 rad/s)')
     parser.add_argument('--plant', choices=('board', 'bench'), default='board')
     parser.add_argument('--params', default=None, help='board parameters YAML (default paper_experiment)')
     parser.add_argument('--battery', type=float, default=7.8, help='battery voltage [V]')
@@ -51,8 +53,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point; returns the exit status."""
     args = build_parser().parse_args(argv)
     try:
-        motor = DcMotorModel(args.stall_torque, args.no_load_rpm * 2 * 3.141592653589793 / 60,
-                             args.gear_ratio)
+        motor = DcMotorModel(args.stall_torque, args.no_load_speed, args.gear_ratio)
         faults = Faults(args.latency, args.jitter, args.drop, args.garbage, args.wrong_counter,
                         args.error_status, args.seed)
     except ValueError as err:

@@ -57,7 +57,8 @@ PARAMETERS: dict[str, tuple[Any, str, tuple[float, float] | None]] = {
     'motor_port': ('A', 'EV3 output port of the crank motor, A..D', None),
     'gear_ratio': (1.0, 'crank turns per motor turn (negative reverses)', (-100.0, 100.0)),
     'stall_torque': (0.4, 'motor stall torque at 100 % power [N m]', (0.01, 10.0)),
-    'no_load_speed': (170.0, 'motor no-load speed at 100 % power [rpm]', (1.0, 2000.0)),
+    'no_load_speed': (170.0 * 2.0 * math.pi / 60.0,
+                      'motor no-load speed at 100 % power [rad/s] (EV3 large: 170 rpm)', (0.1, 200.0)),
     'command_timeout': (0.5, 'a torque command older than this stops the motor [s]', (0.01, 10.0)),
     'max_torque': (0.4, 'commands are clamped to +-max_torque [N m]', (0.0, 10.0)),
     'rate': (100.0, 'control loop / publish rate [Hz]', (1.0, 1000.0)),
@@ -138,8 +139,7 @@ class MotorDriverNode(LifecycleNode):
     # lifecycle ----------------------------------------------------------------------------------
     def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
         try:
-            motor = DcMotorModel(self._param('stall_torque'),
-                                 self._param('no_load_speed') * 2.0 * math.pi / 60.0,
+            motor = DcMotorModel(self._param('stall_torque'), self._param('no_load_speed'),
                                  self._param('gear_ratio'))
         except ValueError as err:
             self.get_logger().error(f'bad motor parameters: {err}')
