@@ -138,6 +138,11 @@ class MotorDriverNode(LifecycleNode):
 
     # lifecycle ----------------------------------------------------------------------------------
     def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
+        # start-up overrides bypass the set-parameters callback: check them all here
+        check = self.parameters_callback([self.get_parameter(name) for name in PARAMETERS])
+        if not check.successful:
+            self.get_logger().error(f'bad parameter: {check.reason}')
+            return TransitionCallbackReturn.FAILURE
         try:
             motor = DcMotorModel(self._param('stall_torque'), self._param('no_load_speed'),
                                  self._param('gear_ratio'))
