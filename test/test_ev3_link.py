@@ -398,3 +398,27 @@ def wait_until(predicate, timeout):
             return True
         time.sleep(0.02)
     return False
+
+
+@pytest.mark.parametrize('argv', [
+    ['--port', '0', '--drop', '2'],
+    ['--port', '0', '--gear-ratio', '0'],
+    ['--port', '0', '--plant', 'board', '--params', '/nonexistent/params.yaml'],
+])
+def test_emulator_cli_rejects_bad_arguments(argv, capsys):
+    from kf_board_ros.ev3.emulator_cli import main
+    assert main(argv) == 2
+    assert 'ev3_emulator:' in capsys.readouterr().err
+
+
+def test_emulator_board_plant_from_params_file():
+    pytest.importorskip('kf_board_ros.model.simulator')
+    from kf_board_ros.ev3.emulator import board_plant
+    plant = board_plant(MOTOR, 'config/paper_experiment.yaml')
+    assert plant.params.motor_torque_speed == pytest.approx(MOTOR.crank_damping())
+    now = [0.0]
+    brick = VirtualBrick(plant, MOTOR, lambda: now[0])
+    brick.outputs[0].power, brick.outputs[0].running = 60, True
+    now[0] = 0.5
+    assert brick.crank_angle() == plant.theta
+    assert brick.plant_error is None and plant.theta > 0.5 and plant.omega > 0
