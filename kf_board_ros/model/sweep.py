@@ -38,7 +38,7 @@ def run_one(params: BoardParams, t_end: float, settle: float | None, rtol: float
 
 
 def run_batch(param_sets: Iterable[BoardParams], *, t_end: float = 10.0,
-              settle: float | None = None, rtol: float = 1e-8, dt_out: float = 1e-3,
+              settle: float | None = None, rtol: float = 1e-8, dt_out: float = 2e-3,
               workers: int | None = None) -> list[SweepResult]:
     """Gait metrics of every parameter set, in order, on ``workers`` threads (default: cores)."""
     sets = list(param_sets)
