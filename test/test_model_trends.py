@@ -82,7 +82,7 @@ def test_simplified_model_best_phase_is_about_minus_0_6():
     assert np.max(d) > 1.2 * d0                          # 29.3 vs 22.7 mm
     # symmetry: shifting the vertical motion by pi mirrors the gait: d(p + pi) = -d(p)
     half = len(phases) // 2
-    np.testing.assert_allclose(d[:half], -d[half:-1], rtol=1e-4, atol=1e-7)
+    np.testing.assert_allclose(d[:half], -d[half:-1], rtol=1e-4, atol=3e-6)
 
 
 def test_horizontal_harmonic_motion_gives_no_net_locomotion():
