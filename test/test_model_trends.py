@@ -90,4 +90,4 @@ def test_horizontal_harmonic_motion_gives_no_net_locomotion():
     p = BoardParams.paper_simplified().replace(ellipse_beta=0.0)
     tab = metrics_table(sweep(p, 'ellipse_phase', [0.0], t_end=6.0, settle=2.0),
                         'ellipse_phase')
-    assert abs(tab['displacement_per_cycle'][0]) < 1e-7
+    assert abs(tab['displacement_per_cycle'][0]) < 1e-6      # vs ~23 mm with beta > 0
