@@ -8,8 +8,10 @@ mid-exposure mapped to the node clock), published with the sensor-data QoS, in R
 (``up_axis`` says what Motive streams).  Bodies without valid tracking are not published.
 ``/diagnostics`` reports frame rate, drops, latency, last frame number and the bodies seen.
 
-``rigid_bodies`` is a string list of ``MOTIVE_NAME:TOPIC`` entries, e.g.
-``['board:board/pose', 'slider:slider/pose']`` (relative topics resolve in the node namespace).
+``rigid_bodies`` is a string list of ``MOTIVE_NAME:TOPIC`` (or ``MOTIVE_NAME=TOPIC``) entries,
+e.g. ``['board:board/pose', 'slider:slider/pose']`` (relative topics resolve in the node
+namespace).  On the command line quote the ':' form (``-p "rigid_bodies:=['board:board/pose']"``)
+or use '=' (``-p rigid_bodies:=[board=board/pose]``).
 """
 from __future__ import annotations
 
@@ -53,9 +55,10 @@ def parse_rigid_bodies(entries: list[str]) -> dict[str, str]:
     """Turn ['name:topic', ...] into {name: topic}; raise ValueError on a bad entry."""
     out: dict[str, str] = {}
     for entry in entries:
-        name, sep, topic = str(entry).partition(':')
-        name, topic = name.strip(), topic.strip()
-        if not sep or not name or not topic:
+        entry = str(entry)
+        cut = max(entry.rfind(':'), entry.rfind('='))  # topics contain neither
+        name, topic = entry[:max(cut, 0)].strip(), entry[cut + 1:].strip()
+        if cut < 0 or not name or not topic:
             raise ValueError(f"rigid_bodies entry {entry!r} is not 'MOTIVE_NAME:TOPIC'")
         if name in out:
             raise ValueError(f'rigid body {name!r} mapped twice')
@@ -135,7 +138,7 @@ class MocapNode(LifecycleNode):
             description='Motive data port (frames); 0 in unicast picks a free local port'))
         self.declare_parameter('rigid_bodies', DEFAULT_RIGID_BODIES, ParameterDescriptor(
             type=ParameterType.PARAMETER_STRING_ARRAY,
-            description="Motive rigid-body name -> topic, entries 'NAME:TOPIC'"))
+            description="Motive rigid-body name -> topic, entries 'NAME:TOPIC' or 'NAME=TOPIC'"))
         self.declare_parameter('frame_id', 'world', ParameterDescriptor(
             type=string, description='header.frame_id of the poses'))
         self.declare_parameter('up_axis', 'y', ParameterDescriptor(
@@ -271,6 +274,8 @@ class MocapNode(LifecycleNode):
                     if pub is not None:
                         pub.publish(fill_pose(msg, sample, config.frame_id))
             except Exception as err:  # outermost boundary of the thread: log, count, go on
+                if not self.context.ok():  # shutting down: publishers are gone
+                    break
                 self._errors += 1
                 self.get_logger().error(f'NatNet receive failed: {err}',
                                         throttle_duration_sec=5.0)

@@ -1,0 +1,179 @@
+"""mocap_node end to end on loopback: emulator -> node -> topics; parameters and lifecycle."""
+import math
+import socket
+import time
+
+import pytest
+
+from kf_board_ros.mocap.emulator import BodyPose, EmulatorConfig, NatNetEmulator
+
+pytestmark = pytest.mark.ros
+
+S15, C15 = math.sin(math.radians(15)), math.cos(math.radians(15))
+
+
+def free_udp_port():
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(('127.0.0.1', 0))
+        return s.getsockname()[1]
+
+
+def motive_source(t):
+    """Raw Motive (Y-up) poses: board moves along x with t; slider yawed 30 deg about Motive y."""
+    return {'board': BodyPose((t, 0.0, 0.0)),
+            'slider': BodyPose((0.1, 0.05, -0.02), (0.0, S15, 0.0, C15)),
+            'ghost': BodyPose((1.0, 1.0, 1.0), valid=False)}
+
+
+class Collector:
+    """A subscriber node on the plant topics (sensor-data QoS) and /diagnostics."""
+
+    def __init__(self, context, topics):
+        from diagnostic_msgs.msg import DiagnosticArray
+        from geometry_msgs.msg import PoseStamped
+        import rclpy
+        from rclpy.executors import SingleThreadedExecutor
+        from rclpy.qos import qos_profile_sensor_data
+        self.node = rclpy.create_node('mocap_test_collector', context=context)
+        self.messages = {t: [] for t in topics}
+        self.diagnostics = []
+        for topic in topics:
+            self.node.create_subscription(
+                PoseStamped, topic, lambda m, t=topic: self.messages[t].append(m),
+                qos_profile_sensor_data)
+        self.node.create_subscription(DiagnosticArray, '/diagnostics',
+                                      self.diagnostics.append, 10)
+        self.executor = SingleThreadedExecutor(context=context)
+        self.executor.add_node(self.node)
+
+    def spin_until(self, predicate, timeout):
+        end = time.monotonic() + timeout
+        while time.monotonic() < end and not predicate():
+            self.executor.spin_once(timeout_sec=0.05)
+        return predicate()
+
+    def close(self):
+        self.executor.shutdown()
+        self.node.destroy_node()
+
+
+def diag_values(collector):
+    for array in reversed(collector.diagnostics):
+        for status in array.status:
+            if 'NatNet' in status.name:
+                return {kv.key: kv.value for kv in status.values}
+    return {}
+
+
+def stamp_seconds(msg):
+    return msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
+
+
+@pytest.mark.parametrize('multicast, version', [(True, '4.1'), (False, '3.1')])
+def test_emulator_to_node_to_topics(ros_context, spawn, multicast, version):
+    data_port = free_udp_port()
+    cfg = EmulatorConfig(version=tuple(int(v) for v in version.split('.')) + (0, 0),
+                         multicast=multicast, data_port=data_port, rate=120.0, up_axis='z',
+                         loss=0.1, seed=7)
+    topics = ['/kf_board/board/pose', '/kf_board/slider/pose', '/kf_board/ghost/pose']
+    # Motive order differs from the map order: ids 1 = slider, 2 = ghost, 3 = board
+    with NatNetEmulator(motive_source, ['slider', 'ghost', 'board'], cfg) as emu:
+        spawn('kf_board_ros.ros.mocap_node', '--ros-args', '-r', '__ns:=/kf_board',
+              '-p', f'command_port:={emu.command_port}',
+              '-p', f'data_port:={data_port if multicast else 0}',
+              '-p', f'multicast:={"true" if multicast else "false"}',
+              '-p', 'rigid_bodies:=[board=board/pose, "slider:slider/pose", ghost=ghost/pose]')
+        collector = Collector(ros_context, topics)
+        try:
+            assert collector.spin_until(
+                lambda: len(collector.messages[topics[0]]) >= 150 and diag_values(collector)
+                and int(diag_values(collector).get('frames', 0)) > 150, 30.0), \
+                f'received {[len(v) for v in collector.messages.values()]}'
+            captures = dict(emu.captures)
+            emu_lost = emu.stats.lost
+        finally:
+            collector.close()
+    board = collector.messages[topics[0]]
+    slider = collector.messages[topics[1]]
+    assert collector.messages[topics[2]] == []          # never tracked -> never published
+    # stamps = capture time (matched by the board x, which encodes the capture time)
+    by_x = {round(poses['board'].position[0], 4): c for c, poses in captures.values()}
+    errors = []
+    for msg in board:
+        capture = by_x.get(round(msg.pose.position.x, 4))
+        if capture is not None:
+            errors.append(abs(stamp_seconds(msg) - capture))
+    assert len(errors) > 100
+    assert sorted(errors)[len(errors) // 2] < 1e-3 and max(errors) < 2e-3
+    # axis conversion: Motive (0.1, 0.05, -0.02), yaw about +y -> ROS (0.1, 0.02, 0.05), yaw z
+    m = slider[-1]
+    assert m.header.frame_id == 'world'
+    assert (m.pose.position.x, m.pose.position.y, m.pose.position.z) == \
+        pytest.approx((0.1, 0.02, 0.05), abs=1e-6)
+    assert (m.pose.orientation.x, m.pose.orientation.y, m.pose.orientation.z,
+            m.pose.orientation.w) == pytest.approx((0.0, 0.0, S15, C15), abs=1e-6)
+    diag = diag_values(collector)
+    assert int(diag['lost']) > 0 and int(diag['lost']) <= emu_lost
+    assert diag['bodies_seen'] == 'board,slider'
+    assert diag['natnet_version'].startswith(version)
+    assert 3.0 < float(diag['latency_ms']) < 5.0        # emulator: 4 ms capture -> transmit
+    assert int(diag['last_frame_number']) > 1000
+
+
+def test_emulator_cli_csv_unicast_to_node(ros_context, spawn, tmp_path):
+    from test_mocap_csv import motive_take
+
+    from kf_board_ros.ros.mocap_node import MocapNode
+    from rclpy.parameter import Parameter
+    take = tmp_path / 'take.csv'
+    take.write_text(motive_take())
+    port = free_udp_port()
+    proc = spawn('kf_board_ros.mocap.emulator_cli', '--source', 'csv', '--csv', take,
+                 '--unicast', '--version', '4.0', '--command-port', port, '--rate', '200')
+    line = proc.stdout.readline().decode()
+    assert f'command port {port}' in line, line
+    node = MocapNode(context=ros_context, namespace='kf_board', parameter_overrides=[
+        Parameter('command_port', value=port), Parameter('multicast', value=False),
+        Parameter('data_port', value=0)])
+    collector = Collector(ros_context, ['/kf_board/slider/pose', '/kf_board/board/pose'])
+    collector.executor.add_node(node)
+    try:
+        assert collector.spin_until(
+            lambda: min(len(v) for v in collector.messages.values()) >= 20, 20.0)
+    finally:
+        collector.executor.remove_node(node)
+        node.destroy_node()
+        collector.close()
+    xs = {round(m.pose.position.x, 6) for m in collector.messages['/kf_board/slider/pose']}
+    assert xs <= {0.1, 0.11, 0.12} and len(xs) >= 2
+    zs = {round(m.pose.position.z, 6) for m in collector.messages['/kf_board/slider/pose']}
+    assert zs <= {0.05, 0.06, 0.07}                    # mm, Y-up take -> m, Z-up
+
+
+def test_parameters_and_lifecycle(ros_context):
+    from lifecycle_msgs.msg import State
+    from rclpy.lifecycle import TransitionCallbackReturn
+    from rclpy.parameter import Parameter
+
+    from kf_board_ros.ros.mocap_node import MocapNode, parse_rigid_bodies
+    node = MocapNode(context=ros_context, parameter_overrides=[
+        Parameter('autostart', value=False), Parameter('data_port', value=0),
+        Parameter('multicast', value=False)])
+    try:
+        assert node._state_machine.current_state[0] == State.PRIMARY_STATE_UNCONFIGURED
+        for name, value in [('up_axis', 'x'), ('server_address', 'motive.local'),
+                            ('multicast_group', '10.0.0.1'), ('rigid_bodies', ['board']),
+                            ('rigid_bodies', ['a:x/pose', 'a:y/pose']),
+                            ('rigid_bodies', ['a:bad topic']), ('frame_id', ' ')]:
+            result = node.set_parameters([Parameter(name, value=value)])[0]
+            assert not result.successful, (name, value)
+        assert not node.set_parameters([Parameter('command_port', value=70000)])[0].successful
+        assert node.set_parameters([Parameter('up_axis', value='z')])[0].successful
+        assert node.trigger_configure() == TransitionCallbackReturn.SUCCESS
+        assert node.trigger_activate() == TransitionCallbackReturn.SUCCESS
+        assert node.trigger_deactivate() == TransitionCallbackReturn.SUCCESS
+        assert node.trigger_cleanup() == TransitionCallbackReturn.SUCCESS
+    finally:
+        node.destroy_node()
+    assert parse_rigid_bodies(['board:board/pose', ' slider : slider/pose ']) == \
+        {'board': 'board/pose', 'slider': 'slider/pose'}
