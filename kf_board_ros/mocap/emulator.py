@@ -212,7 +212,7 @@ class NatNetEmulator:
         self._clients: dict[tuple[str, int], float] = {}
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
-        self._host_epoch = clock() - 1000.0 * self._rng.random() - 100.0
+        self._host_epoch = clock() - 10_000.0 * self._rng.random() - 1000.0  # > 2**32 ticks
         self._start = clock()
         self.frame_number = 1000 + int(self._rng.random() * 1000)
         try:

@@ -24,7 +24,7 @@ from __future__ import annotations
 import enum
 import math
 import struct
-from typing import Iterable, NamedTuple, Sequence
+from typing import Any, Iterable, NamedTuple, Sequence
 
 from kf_board_ros.mocap.errors import NatNetError, UnsupportedVersionError
 
@@ -456,7 +456,19 @@ def pack_frame(frame: FrameOfData, version: Version, *,
     markers, skeletons, assets, labeled markers (id, pos, size, params, residual), force plates
     and devices (id, channels of float samples)); parsers must step over them.
     """
-    version = check_version(tuple(version))  # type: ignore[arg-type]
+    try:
+        return _pack_frame(frame, check_version(tuple(version)), marker_sets, unlabeled_markers,
+                           skeletons, assets, labeled_markers, force_plates, devices,
+                           end_of_data)
+    except (struct.error, TypeError, ValueError) as err:
+        if isinstance(err, NatNetError):
+            raise
+        raise NatNetError(f'cannot pack frame {frame.frame_number}: {err}') from err
+
+
+def _pack_frame(frame: FrameOfData, version: Version, marker_sets: Any, unlabeled_markers: Any,
+                skeletons: Any, assets: Any, labeled_markers: Any, force_plates: Any,
+                devices: Any, end_of_data: bool) -> bytes:
     sizes = version >= (4, 1)
     out = [_I32.pack(frame.frame_number)]
     body = b''.join(_pack_cstring(name) + _I32.pack(len(ms)) + b''.join(_VEC3.pack(*m) for m in ms)
@@ -498,10 +510,7 @@ def pack_frame(frame: FrameOfData, version: Version, *,
                                    frame.transmit_ticks, frame.params))
     if end_of_data:
         out.append(_I32.pack(0))
-    try:
-        return pack_packet(MessageId.NAT_FRAMEOFDATA, b''.join(out))
-    except struct.error as err:
-        raise NatNetError(f'cannot pack frame {frame.frame_number}: {err}') from err
+    return pack_packet(MessageId.NAT_FRAMEOFDATA, b''.join(out))
 
 
 def _walk_channels(buf: bytes, off: int, end: int, count: int, what: str) -> int:
