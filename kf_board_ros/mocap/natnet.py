@@ -45,6 +45,7 @@ QUATERNION_NORM_TOLERANCE = 1.0e-3
 _HEADER = struct.Struct('<HH')
 _I32 = struct.Struct('<i')
 _I32x2 = struct.Struct('<ii')
+_I32x3 = struct.Struct('<iii')
 _F32 = struct.Struct('<f')
 _U64 = struct.Struct('<Q')
 _VEC3 = struct.Struct('<fff')
@@ -523,6 +524,75 @@ def _walk_channels(buf: bytes, off: int, end: int, count: int, what: str) -> int
     return off
 
 
+def _check_body(rb_id: int, x: float, y: float, z: float, qx: float, qy: float, qz: float,
+                qw: float, err: float) -> None:
+    """Raise NatNetError if a tracking-valid body's pose is non-finite, absurd or non-unit."""
+    if not (abs(x) < MAX_ABS_POSITION and abs(y) < MAX_ABS_POSITION
+            and abs(z) < MAX_ABS_POSITION):
+        raise NatNetError(f'rigid body {rb_id}: position ({x}, {y}, {z}) invalid')
+    norm2 = qx * qx + qy * qy + qz * qz + qw * qw
+    if not abs(norm2 - 1.0) < 2.0 * QUATERNION_NORM_TOLERANCE:
+        raise NatNetError(f'rigid body {rb_id}: quaternion norm^2 {norm2} not 1')
+    if not 0.0 <= err < MAX_ABS_POSITION:
+        raise NatNetError(f'rigid body {rb_id}: mean error {err} invalid')
+
+
+#: 4.1 sections after the rigid bodies: (name, minimum record size, exact record size or 0)
+_TAIL_SECTIONS_41 = (('skeleton', 8, 0), ('asset', 12, 0), ('labeled marker', 26, 26),
+                     ('force plate', 8, 0), ('device', 8, 0))
+
+
+def _unpack_frame_41(buf: bytes) -> FrameOfData:
+    """unpack_frame for bitstream >= 4.1: every section skipped by its byte size."""
+    end = len(buf)
+    unpack_ii = _I32x2.unpack_from
+    try:
+        frame_number, count, size = _I32x3.unpack_from(buf, 0)
+        off = 12
+        # marker sets: cstring + int32 + floats, at least 5 bytes each
+        if count < 0 or size < 5 * count or size > end - off:
+            raise NatNetError(f'marker set section: {count} sets in {size} bytes')
+        off += size
+        count, size = unpack_ii(buf, off)
+        off += 8
+        if count < 0 or size != 12 * count or size > end - off:
+            raise NatNetError(f'unlabeled marker section: {count} markers in {size} bytes')
+        off += size
+        count, size = unpack_ii(buf, off)
+        off += 8
+        if count < 0 or size != 38 * count or size > end - off:
+            raise NatNetError(f'rigid body section: {count} bodies in {size} bytes')
+        bodies = []
+        for rb_id, x, y, z, qx, qy, qz, qw, err, params in _RIGID_BODY.iter_unpack(
+                buf[off:off + size]):
+            valid = bool(params & 1)
+            if valid:
+                _check_body(rb_id, x, y, z, qx, qy, qz, qw, err)
+            bodies.append(RigidBodyData(rb_id, (x, y, z), (qx, qy, qz, qw), err, valid))
+        off += size
+        if count > 1 and len({b.id for b in bodies}) != count:
+            raise NatNetError('duplicate rigid body ids in frame')
+        for what, least, exact in _TAIL_SECTIONS_41:
+            count, size = unpack_ii(buf, off)
+            off += 8
+            if (count < 0 or size < least * count or size > end - off
+                    or (exact and size != exact * count)):
+                raise NatNetError(f'{what} section: {count} records in {size} bytes')
+            off += size
+        (timecode, timecode_sub, timestamp, mid, received, transmit, p_sec, p_frac,
+         params) = _SUFFIX_41.unpack_from(buf, off)
+        off += _SUFFIX_41.size
+    except struct.error as err:
+        raise NatNetError(f'truncated frame: {err}') from err
+    rest = end - off
+    if rest not in (0, 4):
+        raise NatNetError(f'{rest} unexpected bytes after the frame suffix')
+    if not math.isfinite(timestamp):
+        raise NatNetError(f'frame {frame_number}: non-finite timestamp {timestamp}')
+    return FrameOfData(frame_number, tuple(bodies), timecode, timecode_sub, timestamp, mid,
+                       received, transmit, p_sec, p_frac, params)
+
+
 def unpack_frame(payload: bytes, version: Version) -> FrameOfData:
     """Parse a NAT_FRAMEOFDATA payload of bitstream version (3.0 .. 4.x).
 
@@ -533,93 +603,47 @@ def unpack_frame(payload: bytes, version: Version) -> FrameOfData:
     """
     if not MIN_VERSION <= version <= MAX_VERSION:
         check_version(version)
-    sizes = version >= (4, 1)
     buf = payload if isinstance(payload, bytes) else bytes(payload)
+    if version >= (4, 1):
+        return _unpack_frame_41(buf)
+    return _unpack_frame_30(buf)
+
+
+def _unpack_frame_30(buf: bytes) -> FrameOfData:
+    """unpack_frame for bitstream 3.0 .. 4.0: sections walked record by record."""
     end = len(buf)
-    unpack_i32 = _I32.unpack_from
     try:
-        (frame_number,) = unpack_i32(buf, 0)
-        off = 4
-        # marker sets
-        count, off = _count(buf, off, end, 5, 'marker set')
-        if sizes:
-            size, off = _count(buf, off, end, 1, 'marker set byte')
-            off += size
-        else:
-            for _ in range(count):
-                _, off = _cstring(buf, off, end)
-                n, off = _count(buf, off, end, 12, 'marker set marker')
-                off += 12 * n
-        # legacy unlabeled markers
-        count, off = _count(buf, off, end, 12, 'unlabeled marker')
-        if sizes:
-            size, off = _count(buf, off, end, 1, 'unlabeled marker byte')
-            if size != 12 * count:
-                raise NatNetError(f'unlabeled marker section of {size} bytes for {count} markers')
-        off += 12 * count
-        # rigid bodies
-        count, off = _count(buf, off, end, 38, 'rigid body')
-        if sizes:
-            size, off = _count(buf, off, end, 1, 'rigid body byte')
-            if size != 38 * count:
-                raise NatNetError(f'rigid body section of {size} bytes for {count} bodies')
-        bodies = []
-        unpack_rb = _RIGID_BODY.unpack_from
+        (frame_number,) = _I32.unpack_from(buf, 0)
+        count, off = _count(buf, 4, end, 5, 'marker set')
         for _ in range(count):
-            rb_id, x, y, z, qx, qy, qz, qw, err, params = unpack_rb(buf, off)
-            off += 38
+            _, off = _cstring(buf, off, end)
+            n, off = _count(buf, off, end, 12, 'marker set marker')
+            off += 12 * n
+        count, off = _count(buf, off, end, 12, 'unlabeled marker')
+        off += 12 * count
+        count, off = _count(buf, off, end, 38, 'rigid body')
+        bodies = []
+        for rb_id, x, y, z, qx, qy, qz, qw, err, params in _RIGID_BODY.iter_unpack(
+                buf[off:off + 38 * count]):
             valid = bool(params & 1)
             if valid:
-                if not (abs(x) < MAX_ABS_POSITION and abs(y) < MAX_ABS_POSITION
-                        and abs(z) < MAX_ABS_POSITION):
-                    raise NatNetError(f'rigid body {rb_id}: position ({x}, {y}, {z}) invalid')
-                norm2 = qx * qx + qy * qy + qz * qz + qw * qw
-                if not abs(norm2 - 1.0) < 2.0 * QUATERNION_NORM_TOLERANCE:
-                    raise NatNetError(f'rigid body {rb_id}: quaternion norm^2 {norm2} not 1')
-                if not 0.0 <= err < MAX_ABS_POSITION:
-                    raise NatNetError(f'rigid body {rb_id}: mean error {err} invalid')
+                _check_body(rb_id, x, y, z, qx, qy, qz, qw, err)
             bodies.append(RigidBodyData(rb_id, (x, y, z), (qx, qy, qz, qw), err, valid))
-        if len(bodies) > 1 and len({b.id for b in bodies}) != len(bodies):
+        off += 38 * count
+        if count > 1 and len({b.id for b in bodies}) != count:
             raise NatNetError('duplicate rigid body ids in frame')
-        # skeletons
         count, off = _count(buf, off, end, 8, 'skeleton')
-        if sizes:
-            size, off = _count(buf, off, end, 1, 'skeleton byte')
-            off += size
-        else:
-            for _ in range(count):
-                n, off = _count(buf, off + 4, end, 38, 'skeleton rigid body')
-                off += 38 * n
-        # assets (4.1+)
-        if sizes:
-            count, off = _count(buf, off, end, 12, 'asset')
-            size, off = _count(buf, off, end, 1, 'asset byte')
-            off += size
-        # labeled markers
+        for _ in range(count):
+            n, off = _count(buf, off + 4, end, 38, 'skeleton rigid body')
+            off += 38 * n
         count, off = _count(buf, off, end, 26, 'labeled marker')
-        if sizes:
-            size, off = _count(buf, off, end, 1, 'labeled marker byte')
-            if size != 26 * count:
-                raise NatNetError(f'labeled marker section of {size} bytes for {count} markers')
         off += 26 * count
-        # force plates, devices
         for what in ('force plate', 'device'):
             count, off = _count(buf, off, end, 8, what)
-            if sizes:
-                size, off = _count(buf, off, end, 1, f'{what} byte')
-                off += size
-            else:
-                off = _walk_channels(buf, off, end, count, what)
-        # suffix
-        if sizes:
-            (timecode, timecode_sub, timestamp, mid, received, transmit, p_sec, p_frac,
-             params) = _SUFFIX_41.unpack_from(buf, off)
-            off += _SUFFIX_41.size
-        else:
-            timecode, timecode_sub, timestamp, mid, received, transmit, params = \
-                _SUFFIX_30.unpack_from(buf, off)
-            p_sec = p_frac = 0
-            off += _SUFFIX_30.size
+            off = _walk_channels(buf, off, end, count, what)
+        timecode, timecode_sub, timestamp, mid, received, transmit, params = \
+            _SUFFIX_30.unpack_from(buf, off)
+        off += _SUFFIX_30.size
     except struct.error as err:
         raise NatNetError(f'truncated frame: {err}') from err
     rest = end - off
@@ -628,7 +652,7 @@ def unpack_frame(payload: bytes, version: Version) -> FrameOfData:
     if not math.isfinite(timestamp):
         raise NatNetError(f'frame {frame_number}: non-finite timestamp {timestamp}')
     return FrameOfData(frame_number, tuple(bodies), timecode, timecode_sub, timestamp, mid,
-                       received, transmit, p_sec, p_frac, params)
+                       received, transmit, 0, 0, params)
 
 
 def valid_bodies(frame: FrameOfData) -> Iterable[RigidBodyData]:
