@@ -108,8 +108,8 @@ def test_session_handshake_and_stamps():
     session.handle(modeldef, 1.0)
     assert session.ready
     # host time 5.000 s captured, 5.004 s transmitted; arrives at local 100.0043 (0.3 ms transit)
-    samples = session.handle(frame_packet(11, 5_000_000, 5_004_000, [body(3), body(9, valid=False)]),
-                             100.0043)
+    packet = frame_packet(11, 5_000_000, 5_004_000, [body(3), body(9, valid=False)])
+    samples = session.handle(packet, 100.0043)
     assert [s.name for s in samples] == ['board']
     assert samples[0].stamp == pytest.approx(100.0003, abs=1e-9)
     assert samples[0].position == pytest.approx((0.1, -0.3, 0.2))  # Y-up -> Z-up

@@ -60,7 +60,8 @@ def test_built_frames_have_realistic_ticks(version):
         packet, _ = emu.build_frame(now - 0.004, now)
         frame = natnet.unpack_frame(natnet.unpack_packet(packet)[1], version)
         assert frame.mid_exposure_ticks < frame.data_received_ticks < frame.transmit_ticks
-        assert (frame.transmit_ticks - frame.mid_exposure_ticks) / 1e7 == pytest.approx(0.004, abs=2e-7)
+        system_latency = (frame.transmit_ticks - frame.mid_exposure_ticks) / 1e7
+        assert system_latency == pytest.approx(0.004, abs=2e-7)
         assert frame.transmit_ticks > 2**32   # host epoch far back: exercises the u64 path
         assert [rb.id for rb in frame.rigid_bodies] == [1, 2]
         # Y-up on the wire: slider height 0.05 is Motive y

@@ -272,10 +272,12 @@ def handmade_modeldef(version):
 
     ms = b'board\0' + struct.pack('<i', 2) + b'board_1\0board_2\0'
     rb = b'board\0' + struct.pack('<ii', 1, -1) + struct.pack('<3f', 0, 0, 0)
-    rb += struct.pack('<i', 2) + struct.pack('<6f', 0.01, 0, 0, 0, 0.01, 0) + struct.pack('<ii', 1, 2)
+    rb += struct.pack('<i', 2) + struct.pack('<6f', 0.01, 0, 0, 0, 0.01, 0)
+    rb += struct.pack('<ii', 1, 2)
     if version >= (4, 0):
         rb += b'Marker1\0Marker2\0'
-    rb2 = b'slider\0' + struct.pack('<ii', 2, -1) + struct.pack('<3f', 0, 0, 0) + struct.pack('<i', 0)
+    rb2 = b'slider\0' + struct.pack('<ii', 2, -1) + struct.pack('<3f', 0, 0, 0)
+    rb2 += struct.pack('<i', 0)
     parts = [dataset(0, ms), dataset(1, rb)]
     if v41:
         parts.append(dataset(5, b'Cam1\0' + struct.pack('<7f', 0, 2, 0, 0, 0, 0, 1)))

@@ -123,7 +123,8 @@ class NatNetSession:
     """
 
     def __init__(self, *, up_axis: UpAxis = 'y', multicast: bool = True,
-                 client_name: str = 'kf_board_ros', requested_version: natnet.Version = (4, 1, 0, 0),
+                 client_name: str = 'kf_board_ros',
+                 requested_version: natnet.Version = (4, 1, 0, 0),
                  retry_interval: float = 1.0, keepalive_interval: float = 1.0,
                  capture_clock: CaptureClock | None = None) -> None:
         self.up_axis = check_up_axis(up_axis)

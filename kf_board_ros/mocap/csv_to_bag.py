@@ -74,7 +74,8 @@ def write_bag(take: MotiveTake, out: str | Path, *, topics: dict[str, str],
 
     missing = sorted(set(topics) - set(take.bodies))
     if missing:
-        raise ConversionError(f'rigid bodies {missing} not in the take (has {sorted(take.bodies)})')
+        raise ConversionError(
+            f'rigid bodies {missing} not in the take (has {sorted(take.bodies)})')
     t0 = start_time if start_time is not None else (take.start_time or 0.0)
     ts = get_typestore(Stores.ROS2_JAZZY)
     types = ts.types
@@ -140,7 +141,8 @@ def parse_topics(entries: Sequence[str]) -> dict[str, str]:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Command-line entry point; returns the exit status (0 ok, 2 bad input)."""
-    parser = argparse.ArgumentParser(prog='motive_csv_to_bag', description=__doc__.split('\n\n')[0])
+    parser = argparse.ArgumentParser(prog='motive_csv_to_bag',
+                                     description=__doc__.split('\n\n')[0])
     parser.add_argument('take', help='Motive CSV export')
     parser.add_argument('out', help='output bag directory (must not exist)')
     parser.add_argument('--log', help='encoder/command log CSV with columns t,theta,omega,torque')

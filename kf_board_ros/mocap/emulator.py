@@ -81,7 +81,8 @@ class TwinPoseSource:
         s = self._stepper
         target = self._t0 + t
         while s.t < target - 1e-12:  # type: ignore[attr-defined]
-            s.advance(min(self._max_step, target - s.t), self._torque)  # type: ignore[attr-defined]
+            step = min(self._max_step, target - s.t)  # type: ignore[attr-defined]
+            s.advance(step, self._torque)  # type: ignore[attr-defined]
         x2, z2 = s.slider_position()  # type: ignore[attr-defined]
         return {self._names[0]: BodyPose((float(s.x1), 0.0, 0.0)),  # type: ignore[attr-defined]
                 self._names[1]: BodyPose((float(x2), 0.0, float(z2)))}
@@ -255,8 +256,8 @@ class NatNetEmulator:
     # -- command channel ----------------------------------------------------------------------
     def modeldef_packet(self) -> bytes:
         """NAT_MODELDEF for the configured bodies (plus marker sets and, >= 4.1, a camera)."""
-        descs = [natnet.RigidBodyDescription(name, i + 1, -1, (0.0, 0.0, 0.0),
-                                             ((0.01, 0.0, 0.0), (0.0, 0.01, 0.0), (0.0, 0.0, 0.01)))
+        markers = ((0.01, 0.0, 0.0), (0.0, 0.01, 0.0), (0.0, 0.0, 0.01))
+        descs = [natnet.RigidBodyDescription(name, i + 1, -1, (0.0, 0.0, 0.0), markers)
                  for i, name in enumerate(self.bodies)]
         marker_sets = [(name, ('m1', 'm2', 'm3')) for name in self.bodies] + [('all', ())]
         extra = []

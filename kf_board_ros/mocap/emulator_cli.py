@@ -32,7 +32,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument('--address', default='127.0.0.1', help='local address to serve on')
     p.add_argument('--command-port', type=int, default=1510)
     p.add_argument('--data-port', type=int, default=1511,
-                   help='multicast data port (unicast: the client data port for --unicast-target data)')
+                   help='multicast data port (unicast: the client data port of '
+                        '--unicast-target data)')
     mode = p.add_mutually_exclusive_group()
     mode.add_argument('--multicast', dest='multicast', action='store_true', default=True)
     mode.add_argument('--unicast', dest='multicast', action='store_false')
@@ -85,8 +86,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (MocapError, ValueError) as err:
         print(f'natnet_emulator: {err}', file=sys.stderr)
         return 2
+    mode = (f'multicast {args.multicast_group}:{args.data_port}' if args.multicast
+            else 'unicast')
     print(f'natnet_emulator: command port {emulator.command_port}, NatNet {args.version}, '
-          f'{"multicast " + args.multicast_group + ":" + str(args.data_port) if args.multicast else "unicast"}, '
+          f'{mode}, '
           f'{args.rate:g} Hz, bodies {bodies}', flush=True)
     emulator.start()
     try:

@@ -31,6 +31,9 @@ from kf_board_ros.mocap.errors import NatNetError, UnsupportedVersionError
 Version = tuple[int, int, int, int]
 """NatNet version as (major, minor, build, revision)."""
 
+Marker = tuple[int, Sequence[float], float, int, float]
+"""A labeled marker for the packer: (id, position [m], size [m], params, residual [m])."""
+
 MAX_PACKET_SIZE = 65503
 """Largest NatNet packet (header included) the SDK sends/accepts [bytes]."""
 
@@ -302,7 +305,8 @@ def _pack_dataset(kind: int, body: bytes, sizes: bool) -> bytes:
 
 
 def _pack_rigid_body_description(desc: RigidBodyDescription, version: Version) -> bytes:
-    out = [_pack_cstring(desc.name), _I32x2.pack(desc.id, desc.parent_id), _VEC3.pack(*desc.offset)]
+    out = [_pack_cstring(desc.name), _I32x2.pack(desc.id, desc.parent_id),
+           _VEC3.pack(*desc.offset)]
     if version >= (4, 2):
         out.append(struct.pack('<4f', 0.0, 0.0, 0.0, 1.0))
     markers = desc.marker_offsets
@@ -445,9 +449,8 @@ def pack_frame(frame: FrameOfData, version: Version, *,
                marker_sets: Sequence[tuple[str, Sequence[Sequence[float]]]] = (),
                unlabeled_markers: Sequence[Sequence[float]] = (),
                skeletons: Sequence[tuple[int, Sequence[RigidBodyData]]] = (),
-               assets: Sequence[tuple[int, Sequence[RigidBodyData],
-                                      Sequence[tuple[int, Sequence[float], float, int, float]]]] = (),
-               labeled_markers: Sequence[tuple[int, Sequence[float], float, int, float]] = (),
+               assets: Sequence[tuple[int, Sequence[RigidBodyData], Sequence[Marker]]] = (),
+               labeled_markers: Sequence[Marker] = (),
                force_plates: Sequence[tuple[int, Sequence[Sequence[float]]]] = (),
                devices: Sequence[tuple[int, Sequence[Sequence[float]]]] = (),
                end_of_data: bool = True) -> bytes:

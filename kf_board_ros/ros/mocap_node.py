@@ -194,7 +194,8 @@ class MocapNode(LifecycleNode):
         except MocapError as err:
             self.get_logger().error(str(err))
             return TransitionCallbackReturn.FAILURE
-        session = NatNetSession(up_axis=config.up_axis, multicast=config.multicast)  # type: ignore[arg-type]
+        session = NatNetSession(up_axis=config.up_axis,  # type: ignore[arg-type]
+                                multicast=config.multicast)
         self._client = NatNetClient(session, transport, self.now_seconds)
         self._config = config
         for name, topic in config.rigid_bodies.items():
