@@ -158,13 +158,17 @@ def free_udp_port():
         return s.getsockname()[1]
 
 
-def run_client(emu, multicast, data_port, duration):
+def run_client(emu, multicast, data_port, duration, first_timeout=10.0):
+    """Run a client against emu for duration [s] after its first pose (waits first_timeout)."""
     transport = UdpTransport(server_address='127.0.0.1', local_address='127.0.0.1',
                              multicast=multicast, command_port=emu.command_port,
                              data_port=data_port, clock=time.time)
     client = NatNetClient(NatNetSession(multicast=multicast), transport, time.time)
     samples = []
     try:
+        end = time.time() + first_timeout
+        while time.time() < end and not samples:
+            samples += client.poll(0.02)
         end = time.time() + duration
         while time.time() < end:
             samples += client.poll(0.02)

@@ -148,3 +148,29 @@ def test_cli_rejects_bad_options(capsys):
     assert emulator_main(['--source', 'csv', '--csv', '/nonexistent.csv']) == 2
     assert emulator_main(['--rate', '-5', '--source', 'csv', '--csv', '/nonexistent.csv']) == 2
     assert 'natnet_emulator:' in capsys.readouterr().err
+
+
+def test_cli_twin_streams_to_a_client(spawn):
+    """natnet_emulator with the real board twin, as a separate process, read by the client."""
+    pytest.importorskip('kf_board_ros.model.simulator')
+    from test_mocap_client import free_udp_port, run_client
+
+    class Remote:
+        command_port = free_udp_port()
+
+    proc = spawn('kf_board_ros.mocap.emulator_cli', '--unicast', '--command-port',
+                 Remote.command_port, '--params', 'config/paper_simulation.yaml', '--rate', '120')
+    assert 'command port' in proc.stdout.readline().decode()
+    client, samples = run_client(Remote, False, 0, 1.5, first_timeout=90.0)  # numba JIT
+    board = [s for s in samples if s.name == 'board']
+    slider = [s for s in samples if s.name == 'slider']
+    assert len(board) > 30 and len(slider) > 30
+    # REP-103 on the client side: the board stays on the floor (y = z = 0), the slider moves in
+    # the x-z plane above it, within the crank reach r + l of the board reference point
+    assert all(abs(s.position[1]) < 1e-6 and abs(s.position[2]) < 1e-6 for s in board)
+    heights = [s.position[2] for s in slider]
+    assert max(heights) - min(heights) > 1e-3
+    last_board = {s.frame: s.position[0] for s in board}
+    for s in slider:
+        if s.frame in last_board:
+            assert abs(s.position[0] - last_board[s.frame]) < 0.025 + 0.085 + 1e-6

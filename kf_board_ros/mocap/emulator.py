@@ -73,7 +73,7 @@ class TwinPoseSource:
         from kf_board_ros.model.simulator import BoardStepper
         params = load_params(params_file) if params_file else BoardParams.paper_simulation()
         if torque is None:
-            torque = float(getattr(params, 'u', getattr(params, 'torque', 0.3)))
+            torque = float(params.torque)
         return cls(BoardStepper(params), torque)
 
     def __call__(self, t: float) -> Mapping[str, BodyPose]:
