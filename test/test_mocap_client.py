@@ -195,11 +195,13 @@ def test_loopback_emulator_to_client(multicast, target, version):
     assert st.frames > 50
     assert {s.name for s in samples} == {'board', 'slider'}
     errors = []
+    first = samples[0].frame
     for s in samples:
         capture, poses = emu.captures[s.frame]
         assert s.position == pytest.approx(poses[s.name].position, abs=1e-6)
-        errors.append(abs(s.stamp - capture))
-    assert max(errors) < 1e-3
+        if s.frame > first + 20:  # after the clock offset filter has seen a few frames
+            errors.append(abs(s.stamp - capture))
+    assert errors and max(errors) < 1e-3
     assert st.malformed >= 1 and st.lost >= st.malformed
     assert st.malformed <= emu.stats.corrupted
     assert st.lost <= emu.stats.lost + emu.stats.corrupted

@@ -99,12 +99,12 @@ def test_emulator_to_node_to_topics(ros_context, spawn, multicast, version):
     # stamps = capture time (matched by the board x, which encodes the capture time)
     by_x = {round(poses['board'].position[0], 4): c for c, poses in captures.values()}
     errors = []
-    for msg in board:
+    for msg in board[30:]:  # after the clock offset filter has seen a few frames
         capture = by_x.get(round(msg.pose.position.x, 4))
         if capture is not None:
             errors.append(abs(stamp_seconds(msg) - capture))
-    assert len(errors) > 100
-    assert sorted(errors)[len(errors) // 2] < 1e-3 and max(errors) < 2e-3
+    assert len(errors) > 80
+    assert max(errors) < 1e-3
     # axis conversion: Motive (0.1, 0.05, -0.02), yaw about +y -> ROS (0.1, 0.02, 0.05), yaw z
     m = slider[-1]
     assert m.header.frame_id == 'world'
