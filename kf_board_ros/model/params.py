@@ -32,7 +32,8 @@ NODE_PARAMETER_NAMES = frozenset({
     'backend', 'transport', 'host', 'port', 'serial_device', 'baudrate', 'motor_port',
     'gear_ratio', 'command_timeout', 'max_torque', 'autostart', 'stall_torque',
     'no_load_speed', 'torque_speed_curve', 'velocity_filter', 'connect_timeout',
-    'reply_timeout', 'serial_number', 'wifi_handshake',
+    'reply_timeout', 'serial_number', 'wifi_handshake', 'wifi_discovery', 'beacon_bind',
+    'beacon_port', 'reconnect_max_delay', 'compensate_back_emf', 'diagnostics_period',
     # mocap_node
     'server_address', 'local_address', 'multicast', 'multicast_group', 'command_port',
     'data_port', 'rigid_bodies', 'up_axis', 'keepalive_period',
