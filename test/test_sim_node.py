@@ -260,19 +260,23 @@ def test_applied_torque_input_changes_crank_speed(ros_context, executor):
     executor.add_node(probe.node)
     pub = probe.publisher(Float64, 'motor/applied_torque')
     node = start(ros_context, executor, SIM_5X)
-    assert spin_until(executor, lambda: pub.get_subscription_count() > 0
-                      and node._twin.t > 2.0 and probe.msgs['joint_states'], STARTUP_TIMEOUT)
+    joint = probe.msgs['joint_states']
+
+    def settled_second():  # 1 s of received data after the start transient (t > 1 s)
+        return joint and stamp_s(joint[-1]) - max(stamp_s(joint[0]), 1.0) > 1.0
+    assert spin_until(executor, lambda: pub.get_subscription_count() > 0 and settled_second(),
+                      STARTUP_TIMEOUT)
+    t_before = stamp_s(joint[-1])
     pub.publish(Float64(data=math.nan))
     assert spin_until(executor, lambda: node._twin.dropped_inputs == 1, 10.0)
     pub.publish(Float64(data=0.15))
     assert spin_until(executor, lambda: node._twin.torque_source == 'topic', 10.0)
     t_switch = node._twin.t
-    joint = probe.msgs['joint_states']
-    assert spin_until(executor, lambda: stamp_s(joint[-1]) > t_switch + 3.5, STARTUP_TIMEOUT)
-    before = mean_speed(joint, max(stamp_s(joint[0]), t_switch - 1.0), t_switch - 0.02)
-    after = mean_speed(joint, t_switch + 2.0, t_switch + 3.5)
+    assert spin_until(executor, lambda: stamp_s(joint[-1]) > t_switch + 5.0, STARTUP_TIMEOUT)
+    before = mean_speed(joint, t_before - 1.0, t_before)
+    after = mean_speed(joint, t_switch + 2.0, t_switch + 5.0)   # ~7 crank turns
     assert before == pytest.approx(29.0, rel=0.06)
-    assert after == pytest.approx(14.95, rel=0.03)
+    assert after == pytest.approx(14.8, rel=0.05)   # 14.7 (switched from 0.3), 14.95 (from rest)
     assert joint[-1].effort[0] == pytest.approx(0.15)
     assert node._twin.dropped_inputs == 1
 
@@ -296,7 +300,7 @@ def test_reset_service_puts_the_board_back(ros_context, executor):
     assert len(jumps) == 1, 'the board jumps back exactly once'
     k = jumps[0]
     assert xs[k - 1] > 0.26 and xs[k] == pytest.approx(0.25, abs=0.003)
-    assert stamp_s(poses[k]) <= t_reset + 1e-9
+    assert stamp_s(poses[k]) <= t_reset + 0.01 + 1e-9   # first sample: one 1/rate step on
     stamps = [stamp_s(m) for m in poses]
     assert all(b > a for a, b in zip(stamps, stamps[1:])), 'time goes on through a reset'
 

@@ -244,3 +244,13 @@ def test_pacer_gives_up_a_backlog_instead_of_bursting():
     assert pacer.overruns == 1
     assert pacer.due(10.0 + 0.05, limit=10_000) == 5
     assert np.isfinite(pacer.due(1e9, limit=10))
+
+
+def test_twin_module_is_free_of_rclpy():
+    import ast
+    from pathlib import Path
+    import kf_board_ros.ros._twin as twin_module
+    tree = ast.parse(Path(twin_module.__file__).read_text())
+    names = {a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
+    names |= {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module}
+    assert not {m for m in names if m.split('.')[0] in ('rclpy', 'rosgraph_msgs', 'std_msgs')}
