@@ -90,6 +90,24 @@ DESCRIPTIONS: dict[str, str] = {
 }
 
 
+class _Messages:
+    """The outgoing messages, allocated once."""
+
+    def __init__(self) -> None:
+        self.board = PoseStamped()
+        self.slider = PoseStamped()
+        self.joint = JointState(name=[JOINT_NAME], position=[0.0], velocity=[0.0], effort=[0.0])
+        self.odom = Odometry(child_frame_id=BOARD_CHILD_FRAME)
+        self.contact = WrenchStamped()
+        self.clock = ClockMsg()
+
+
+def _set_header(header: Any, ns: int, frame_id: str) -> None:
+    ns = max(0, int(ns))
+    header.stamp.sec, header.stamp.nanosec = ns // NS_PER_S, ns % NS_PER_S
+    header.frame_id = frame_id
+
+
 def _stamp(ns: int) -> TimeMsg:
     """builtin_interfaces/Time of a time in nanoseconds (clamped at 0: Time is unsigned)."""
     ns = max(0, int(ns))
@@ -124,6 +142,7 @@ class SimNode(Node):
         self._sim_base = 0.0
         self._sim_steps = 0
         self._diag_seen = (0, 0)
+        self._msgs = _Messages()
 
         self._board_pub = self.create_publisher(PoseStamped, 'board/pose', 10)
         self._slider_pub = self.create_publisher(PoseStamped, 'slider/pose', 10)
@@ -275,7 +294,8 @@ class SimNode(Node):
             self._sim_steps += 1
             self._report_loss(self._twin.advance_to(self._sim_base + self._sim_steps * step))
             sample = self._twin.sample()
-            self._clock_pub.publish(ClockMsg(clock=_stamp(round(sample.t * NS_PER_S))))
+            self._msgs.clock.clock = _stamp(round(sample.t * NS_PER_S))
+            self._clock_pub.publish(self._msgs.clock)
             self._publish(sample, lambda t: round(t * NS_PER_S))
             if self._wall() - wall0 > _SIM_BUDGET:
                 steps = done + 1
@@ -293,32 +313,24 @@ class SimNode(Node):
                 f"'{self._twin.params.contact_loss}'", throttle_duration_sec=1.0)
 
     def _publish(self, s: TwinSample, stamp_ns: Any) -> None:
-        stamp = _stamp(stamp_ns(s.t))
-        pose_stamp = _stamp(stamp_ns(s.pose_t))
-        frame = self._frame_id
-        board = PoseStamped()
-        board.header.stamp, board.header.frame_id = pose_stamp, frame
-        board.pose.position.x = s.x1
-        self._board_pub.publish(board)
-        slider = PoseStamped()
-        slider.header.stamp, slider.header.frame_id = pose_stamp, frame
-        slider.pose.position.x, slider.pose.position.z = s.x2, s.z2
-        self._slider_pub.publish(slider)
-        joint = JointState()
-        joint.header.stamp, joint.header.frame_id = stamp, frame
-        joint.name = [JOINT_NAME]
-        joint.position, joint.velocity, joint.effort = [s.theta], [s.omega], [s.applied_torque]
-        self._joint_pub.publish(joint)
-        odom = Odometry()
-        odom.header.stamp, odom.header.frame_id = stamp, frame
-        odom.child_frame_id = BOARD_CHILD_FRAME
-        odom.pose.pose.position.x = s.x1
-        odom.twist.twist.linear.x = s.v
-        self._odom_pub.publish(odom)
-        contact = WrenchStamped()
-        contact.header.stamp, contact.header.frame_id = stamp, frame
-        contact.wrench.force.x, contact.wrench.force.z = s.friction, s.normal
-        self._contact_pub.publish(contact)
+        # the messages are allocated once and refilled (publish serializes them at once)
+        m = self._msgs
+        ns, pose_ns = stamp_ns(s.t), stamp_ns(s.pose_t)
+        for msg in (m.board, m.slider):
+            _set_header(msg.header, pose_ns, self._frame_id)
+        for msg in (m.joint, m.odom, m.contact):
+            _set_header(msg.header, ns, self._frame_id)
+        m.board.pose.position.x = s.x1
+        m.slider.pose.position.x, m.slider.pose.position.z = s.x2, s.z2
+        m.joint.position[0], m.joint.velocity[0], m.joint.effort[0] = \
+            s.theta, s.omega, s.applied_torque
+        m.odom.pose.pose.position.x, m.odom.twist.twist.linear.x = s.x1, s.v
+        m.contact.wrench.force.x, m.contact.wrench.force.z = s.friction, s.normal
+        self._board_pub.publish(m.board)
+        self._slider_pub.publish(m.slider)
+        self._joint_pub.publish(m.joint)
+        self._odom_pub.publish(m.odom)
+        self._contact_pub.publish(m.contact)
 
     # ----------------------------------------------------------------- inputs, services
     def applied_torque_callback(self, msg: Float64) -> None:
