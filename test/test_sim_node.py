@@ -213,7 +213,29 @@ def test_subprocess_refuses_negative_mass_with_nonzero_exit(spawn):
     out, _ = proc.communicate(timeout=STARTUP_TIMEOUT)
     text = out.decode(errors='replace')
     assert proc.returncode == 1, text
-    assert 'refusing to start: invalid parameter M' in text and 'Traceback' not in text
+    assert 'refusing to start: invalid parameter M: -0.2 is outside' in text, text
+    assert 'Traceback' not in text
+
+
+def test_subprocess_refuses_bad_params_files(spawn, tmp_path):
+    files = {'neg.yaml': '/**:\n  ros__parameters:\n    M: -3.0\n',
+             'typo.yaml': '/**:\n  ros__parameters:\n    mu_k: 0.3\n',
+             'garbage.yaml': '/**:\n  ros__parameters:\n    M: [1, 2\n\x00',
+             'missing.yaml': None}
+    procs = {}
+    for name, text in files.items():
+        if text is not None:
+            (tmp_path / name).write_text(text)
+        procs[name] = spawn('kf_board_ros.ros.sim_node', '--ros-args', '--params-file',
+                            tmp_path / name)
+    expect = {'neg.yaml': 'invalid parameter M: -3.0 is outside', 'typo.yaml': 'mu_k',
+              'garbage.yaml': 'garbage.yaml', 'missing.yaml': 'missing.yaml'}
+    for name, proc in procs.items():
+        out, _ = proc.communicate(timeout=STARTUP_TIMEOUT)
+        text = out.decode(errors='replace')
+        assert proc.returncode == 1, (name, text)
+        assert 'refusing to start' in text and expect[name] in text, (name, text)
+        assert 'Traceback' not in text, text
 
 
 def test_refuses_bad_parameters_at_runtime(ros_context, executor):

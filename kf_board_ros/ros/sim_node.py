@@ -25,6 +25,7 @@ from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor, SetParam
 from rclpy.clock import Clock, ClockType
 from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
 from rclpy.executors import ExternalShutdownException
+from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rosgraph_msgs.msg import Clock as ClockMsg
@@ -123,16 +124,11 @@ class SimNode(Node):
     def __init__(self, **kwargs: Any) -> None:
         super().__init__(NODE_NAME, **kwargs)
         self._kinds = model_field_kinds()
-        self._declare_parameters()
-        self._check_overrides()
         try:
-            params = model_params_from_values(self._model_values())
-        except ParameterError as err:
-            raise ParameterError(f'invalid parameter {err}') from err
-        for name in NODE_PARAMETERS:
-            problem = node_parameter_error(name, self.get_parameter(name).value)
-            if problem is not None:
-                raise ParameterError(f'invalid parameter {problem}')
+            params = self._configure_parameters()
+        except ParameterError:
+            self.destroy_node()
+            raise
         self._twin = Twin(params)
         self._frame_id: str = self.get_parameter('frame_id').value
         self._sim_time: bool = self.get_parameter('sim_time').value
@@ -214,14 +210,39 @@ class SimNode(Node):
                 desc.read_only = True
             self.declare_parameter(name, default, desc)
 
+    def _configure_parameters(self) -> BoardParams:
+        """Check the given values, declare every parameter, return the model parameters."""
+        self._check_overrides()
+        self._declare_parameters()
+        for name in NODE_PARAMETERS:
+            problem = node_parameter_error(name, self.get_parameter(name).value)
+            if problem is not None:
+                raise ParameterError(f'invalid parameter {problem}')
+        try:
+            return model_params_from_values(self._model_values())
+        except ParameterError as err:
+            raise ParameterError(f'invalid parameter {err}') from err
+
     def _check_overrides(self) -> None:
-        # rclpy keeps the command-line/params-file overrides here; keys that no parameter
-        # takes would be ignored silently (a typo), so refuse them like the model loader does.
-        overrides = getattr(self, '_parameter_overrides', {})
+        # rclpy keeps the command-line/params-file overrides here (name -> Parameter). Checked
+        # before declaring, so that a bad value gets BoardParams' message (rclpy's range check
+        # would otherwise answer first) and a key no parameter takes (a typo that would be
+        # ignored silently) is refused, as the model loader refuses it.
+        overrides = {name: getattr(p, 'value', p) for name, p in
+                     getattr(self, '_parameter_overrides', {}).items()}
         unknown = check_unknown_parameters(overrides, allowed=NODE_PARAMETER_NAMES)
         if unknown is not None:
             raise ParameterError(f'invalid parameter {unknown}: unknown parameter (not a model '
                                  'parameter nor a parameter of a kf_board_ros node)')
+        for name in NODE_PARAMETERS:
+            if name in overrides:
+                problem = node_parameter_error(name, overrides[name])
+                if problem is not None:
+                    raise ParameterError(f'invalid parameter {problem}')
+        try:
+            model_params_from_values({k: v for k, v in overrides.items() if k in self._kinds})
+        except ParameterError as err:
+            raise ParameterError(f'invalid parameter {err}') from err
 
     def _model_values(self, changes: dict[str, Any] | None = None) -> dict[str, Any]:
         values = {name: self.get_parameter(name).value for name in field_names()}
@@ -384,8 +405,12 @@ class SimNode(Node):
 
 
 def main(args: list[str] | None = None) -> int:
-    """Run the twin until Ctrl-C; exit status 1 when the parameters are invalid."""
-    rclpy.init(args=args)
+    """Run the twin until Ctrl-C; exit status 1 when the arguments or parameters are invalid."""
+    try:
+        rclpy.init(args=args)
+    except _rclpy.RCLError as err:   # e.g. a params file that is missing or not YAML
+        print(f'{NODE_NAME}: refusing to start: {err}', file=sys.stderr)
+        return 1
     try:
         node = SimNode()
     except ParameterError as err:
