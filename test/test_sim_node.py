@@ -265,6 +265,11 @@ def test_accepted_runtime_change_rebuilds_keeping_state(ros_context, executor):
     assert twin.params.mu == 0.1 and twin.params.torque == 0.0 and twin.rebuilds == 1
     assert twin.t >= t and twin.sample().x1 == pytest.approx(x1, abs=0.02)
     assert node.set_parameters([Parameter('frame_id', value='map')])[0].successful
+    assert node.set_parameters([Parameter('rate', value=50)])[0].successful
+    assert node._tick_timer.timer_period_ns == 20_000_000
+    for garbage in ([1.0, 2.0], [b'x'], True, -7, 'heavy'):
+        assert not node.set_parameters([Parameter('M', value=garbage)])[0].successful
+    assert node.get_parameter('M').value == 0.2
     probe = Probe(ros_context, {'board/pose': PoseStamped})
     executor.add_node(probe.node)
     assert spin_until(executor, lambda: probe.msgs['board/pose'], 10.0)
