@@ -1,4 +1,4 @@
-"""sim_node as a ROS node: topics, params files, parameter refusal, input, reset, sim time, SIGINT."""
+"""sim_node as a ROS node: topics, params files, refusal, input, reset, sim time, SIGINT."""
 import math
 import os
 import signal

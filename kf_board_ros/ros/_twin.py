@@ -118,7 +118,8 @@ def node_parameter_error(name: str, value: Any) -> str | None:
         if name == 'rate' and not 0 < value <= RATE_MAX:
             return f'rate: {value!r} Hz is outside (0, {RATE_MAX:g}]'
         if name == 'rate_factor' and not 0 <= value <= RATE_FACTOR_MAX:
-            return f'rate_factor: {value!r} is outside [0, {RATE_FACTOR_MAX:g}] (0 = as fast as possible)'
+            return (f'rate_factor: {value!r} is outside [0, {RATE_FACTOR_MAX:g}] '
+                    '(0 = as fast as possible)')
         return None
     if name == 'sim_time':
         return None if isinstance(value, bool) else f'sim_time: expected a bool, got {value!r}'

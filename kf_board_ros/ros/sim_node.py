@@ -12,7 +12,6 @@ the same name; see docs/sim_node.md.
 """
 from __future__ import annotations
 
-import math
 import sys
 from typing import Any
 
