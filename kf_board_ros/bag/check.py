@@ -8,7 +8,9 @@ kind              severity   meaning
 missing           error      a required topic is not in the bag
 empty             error      a required topic is in the bag with 0 usable messages
 undecodable       error      messages that could not be decoded / have the wrong type
-nan_stamp         error      NaN/inf time stamps
+nan_stamp         error      NaN/inf stamps, or zero ones (an unset header.stamp: header
+                             stamps are integers in a bag, so this is how a missing
+                             measurement time shows up there)
 nan_value         error      NaN/inf values (a field absent in *every* message is not one)
 non_monotonic     error      a stamp smaller than its predecessor (unsorted stream)
 duplicate         warning    a stamp equal to its predecessor
@@ -118,10 +120,10 @@ def _jumps(x: np.ndarray, dt: float, threshold: float, max_accel: float) -> tupl
 
 def _check_stamps(topic: str, stamp: np.ndarray, gap_factor: float) -> list[Issue]:
     issues: list[Issue] = []
-    finite = np.isfinite(stamp)
+    finite = np.isfinite(stamp) & (stamp != 0.0)
     if not finite.all():
         issues.append(Issue(topic, 'nan_stamp', int(np.count_nonzero(~finite)),
-                            'header stamps that are NaN or infinite'))
+                            'stamps that are NaN, infinite or zero (unset header.stamp)'))
     s = stamp[finite]
     if s.shape[0] < 2:
         return issues
@@ -163,7 +165,7 @@ def _check_values(topic: str, series, threshold: float, max_accel: float) -> lis
         issues.append(Issue(topic, 'nan_value', bad_total, 'values that are NaN or infinite'))
     if isinstance(series, ScalarSeries):
         return issues  # a torque command may step: jumps are legitimate
-    stamp = series.stamp[np.isfinite(series.stamp)]
+    stamp = series.stamp[np.isfinite(series.stamp) & (series.stamp != 0.0)]
     steps = np.diff(stamp)
     steps = steps[steps > 0]
     if not steps.shape[0]:

@@ -16,7 +16,8 @@ motor/applied_torque   std_msgs/msg/Float64            ``Experiment.applied_torq
 Every series is always present; a topic that is absent from the bag gives a series of length 0
 (``Experiment.topic_counts`` says what the bag held). Times are float64 seconds: ``stamp`` is
 ``header.stamp`` (measurement time), ``recv`` is the bag receive time (rosbag2 timestamp). Float64
-messages have no header, so their ``stamp`` is the receive time.
+messages have no header, so their ``stamp`` is the receive time. Absolute epoch seconds in
+float64 resolve 2.4e-7 s (one ulp at 1.7e9 s): subtract a reference time before differencing.
 """
 from __future__ import annotations
 

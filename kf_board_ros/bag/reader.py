@@ -355,7 +355,7 @@ def experiment_from_raw(bag: RawBag, namespace: str = '/kf_board', typestore=Non
         except ValueError as err:
             col.drop(rel, str(err))
             continue
-        col.add(rel, msg, m.timestamp * 1e-9)
+        col.add(rel, msg, m.timestamp // 10**9 + (m.timestamp % 10**9) * 1e-9)
     counts: dict[str, int] = {t: 0 for t in bag.topics}
     for m in bag.messages:
         counts[m.topic] = counts.get(m.topic, 0) + 1

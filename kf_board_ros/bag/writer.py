@@ -304,12 +304,14 @@ def write_experiment(path: str | os.PathLike, experiment: Experiment, storage: s
         the bag directory.
     Raises:
         BagWriteError: path exists / unwritable / disk full.
-        ValueError: a receive time is negative or not finite.
+        ValueError: a stamp or receive time is negative or not finite.
     """
     for rel in TOPIC_FIELDS:
-        recv = experiment.series(rel).recv
-        if len(recv) and not (np.all(np.isfinite(recv)) and np.all(recv >= 0)):
-            raise ValueError(f'{rel}: receive times must be finite and >= 0 to become bag timestamps')
+        series = experiment.series(rel)
+        for name, times in (('receive times', series.recv), ('stamps', series.stamp)):
+            if len(times) and not (np.all(np.isfinite(times)) and np.all(times >= 0)):
+                raise ValueError(f'{rel}: {name} must be finite and >= 0 to be written to a bag '
+                                 f'(an unknown stamp is written as 0)')
     ts = jazzy_typestore()
     messages = experiment_messages(experiment, ts)
     with BagSink(path, storage, min_free_bytes=min_free_bytes, typestore=ts) as sink:
