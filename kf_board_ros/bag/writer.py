@@ -209,7 +209,9 @@ class BagSink:
     def _io_error(self, err: BaseException) -> BagWriteError:
         code = getattr(err, 'errno', None) or errno.EIO
         hint = ''
-        if code in (errno.ENOSPC, errno.EFBIG, errno.EDQUOT):
+        sqlite_io = isinstance(err, sqlite3.Error) and any(
+            w in str(err) for w in ('disk I/O error', 'full'))  # sqlite hides the errno
+        if code in (errno.ENOSPC, errno.EFBIG, errno.EDQUOT) or sqlite_io:
             hint = ' (disk full or file size limit reached)'
         return BagWriteError(code, f'writing bag {self.path} failed{hint}: {err}')
 

@@ -1,0 +1,198 @@
+"""recorder: write the plant topics (and others asked for) to a rosbag2 bag with rosbags.
+
+Parameters (all read once at start):
+  output (string)        bag directory to create; '' = ./kf_board_<UTC date_time>. Must not exist.
+  storage (string)       'mcap' (default, as Jazzy) or 'sqlite3'.
+  plant_namespace (str)  namespace of the plant topics, default '/kf_board'.
+  topics (string[])      extra absolute topics; their type is discovered from the graph.
+  flush_period (double)  [s] how often the bag is made durable (0.05..60, default 0.5).
+  min_free_bytes (int)   refuse to start with less free disk space (default 16 MiB).
+  fsync (bool)           also fsync on every flush (survives power loss; default false).
+  depth (int)            subscription queue depth (default 1000).
+
+Durability: messages are written as they arrive; every ``flush_period`` the pending MCAP chunk
+is closed and flushed to the OS (sqlite3: the transaction is committed). SIGINT/SIGTERM close
+the bag (index, footer, metadata.yaml). After SIGKILL (or a crash) at most the messages of the
+last ``flush_period`` are lost; the bag has no metadata.yaml/footer and is read with
+``read_experiment(path, recover=True)``. Write errors (disk full, EFBIG) stop the recorder with
+a clear error and exit code 1.
+"""
+from __future__ import annotations
+
+import datetime
+import importlib
+import signal
+import sys
+
+import rclpy
+from rcl_interfaces.msg import (
+    FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult)
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.qos import (
+    DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy)
+
+from kf_board_ros.bag.errors import BagWriteError
+from kf_board_ros.bag.experiment import SENSOR_DATA_TOPICS, TOPIC_TYPES, full_topic
+from kf_board_ros.bag.writer import STORAGES, BagSink, make_qos, sensor_data_qos
+
+READ_ONLY = ('output', 'storage', 'plant_namespace', 'topics', 'min_free_bytes', 'fsync', 'depth')
+
+
+def message_class(msgtype: str):
+    """'pkg/msg/Type' -> the rclpy message class (ImportError/AttributeError/ValueError if unknown)."""
+    parts = msgtype.split('/')
+    if len(parts) != 3:
+        raise ValueError(f'message type {msgtype!r} is not of the form pkg/msg/Type')
+    return getattr(importlib.import_module(f'{parts[0]}.{parts[1]}'), parts[2])
+
+
+def _bag_qos_of(profile) -> object:
+    """An rclpy QoS profile (publisher's) as a rosbags Qos for the metadata."""
+    return make_qos(reliable=profile.reliability == ReliabilityPolicy.RELIABLE,
+                    depth=max(1, int(profile.depth)),
+                    transient_local=profile.durability == DurabilityPolicy.TRANSIENT_LOCAL)
+
+
+class RecorderNode(Node):
+    """Records topics to a bag; see the module docstring for parameters and durability."""
+
+    def __init__(self, **kwargs) -> None:
+        super().__init__('recorder', **kwargs)
+        self.declare_parameter('output', '', ParameterDescriptor(
+            description='bag directory to create (must not exist); empty: ./kf_board_<UTC time>',
+            read_only=True))
+        self.declare_parameter('storage', 'mcap', ParameterDescriptor(
+            description="storage plugin: 'mcap' (default) or 'sqlite3'", read_only=True))
+        self.declare_parameter('plant_namespace', '/kf_board', ParameterDescriptor(
+            description='namespace of the plant topics', read_only=True))
+        self.declare_parameter('topics', [''], ParameterDescriptor(
+            description='extra absolute topics to record (type discovered from the graph)',
+            read_only=True))
+        self.declare_parameter('flush_period', 0.5, ParameterDescriptor(
+            description='[s] period of making the bag durable; a hard kill loses at most this much',
+            floating_point_range=[FloatingPointRange(from_value=0.05, to_value=60.0)]))
+        self.declare_parameter('min_free_bytes', 16 * 1024 * 1024, ParameterDescriptor(
+            description='[bytes] refuse to start with less free disk space', read_only=True,
+            integer_range=[IntegerRange(from_value=0, to_value=2**62, step=1)]))
+        self.declare_parameter('fsync', False, ParameterDescriptor(
+            description='fsync on every flush (survives power loss)', read_only=True))
+        self.declare_parameter('depth', 1000, ParameterDescriptor(
+            description='subscription queue depth', read_only=True,
+            integer_range=[IntegerRange(from_value=1, to_value=100000, step=1)]))
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+
+        gp = self.get_parameter
+        storage = gp('storage').value
+        if storage not in STORAGES:
+            raise BagWriteError(22, f"parameter storage={storage!r}: expected one of {STORAGES}")
+        output = gp('output').value or datetime.datetime.now(datetime.timezone.utc).strftime(
+            'kf_board_%Y%m%d_%H%M%S')
+        self._depth = int(gp('depth').value)
+        self.sink = BagSink(output, storage, min_free_bytes=int(gp('min_free_bytes').value),
+                            fsync=bool(gp('fsync').value))
+        self.get_logger().info(f'recording to {self.sink.path} ({storage})')
+        self._subs = []
+        namespace = gp('plant_namespace').value
+        for rel, msgtype in TOPIC_TYPES.items():
+            sensor = rel in SENSOR_DATA_TOPICS
+            self._subscribe(full_topic(namespace, rel), msgtype, best_effort=sensor,
+                            offered=[sensor_data_qos() if sensor else make_qos(True, 10)])
+        self._pending = [t for t in gp('topics').value if t and not self.sink.has_topic(t)]
+        self._discovery_timer = self.create_timer(0.25, self.discovery_callback)
+        self._flush_timer = self.create_timer(gp('flush_period').value, self.flush_callback)
+
+    def _on_set_parameters(self, params) -> SetParametersResult:
+        for p in params:
+            if p.name in READ_ONLY:
+                return SetParametersResult(successful=False, reason=f'{p.name} is read-only')
+            if p.name == 'flush_period':
+                if not 0.05 <= float(p.value) <= 60.0:
+                    return SetParametersResult(successful=False,
+                                               reason='flush_period must be in [0.05, 60] s')
+                self._flush_timer.timer_period_ns = int(float(p.value) * 1e9)
+        return SetParametersResult(successful=True)
+
+    def _subscribe(self, topic: str, msgtype: str, best_effort: bool, offered) -> None:
+        qos = QoSProfile(
+            history=HistoryPolicy.KEEP_LAST, depth=self._depth,
+            reliability=ReliabilityPolicy.BEST_EFFORT if best_effort else ReliabilityPolicy.RELIABLE,
+            durability=DurabilityPolicy.VOLATILE)
+        self.sink.add_topic(topic, msgtype, offered)
+        self._subs.append(self.create_subscription(
+            message_class(msgtype), topic, self._make_callback(topic), qos, raw=True))
+
+    def _make_callback(self, topic: str):
+        def message_callback(raw: bytes) -> None:
+            self.sink.write(topic, self.get_clock().now().nanoseconds, raw)
+        return message_callback
+
+    def discovery_callback(self) -> None:
+        """Subscribe to extra topics once a publisher has shown their type and QoS."""
+        if not self._pending:
+            self._discovery_timer.cancel()
+            return
+        types = dict(self.get_topic_names_and_types())
+        for topic in list(self._pending):
+            if topic not in types:
+                continue
+            msgtype = types[topic][0]
+            infos = self.get_publishers_info_by_topic(topic)
+            offered = [_bag_qos_of(i.qos_profile) for i in infos]
+            best_effort = any(i.qos_profile.reliability == ReliabilityPolicy.BEST_EFFORT
+                              for i in infos)
+            try:
+                self._subscribe(topic, msgtype, best_effort, offered or [make_qos()])
+            except (ImportError, AttributeError, ValueError) as err:
+                self.get_logger().error(f'cannot record {topic} ({msgtype}): {err}')
+            self._pending.remove(topic)
+            self.get_logger().info(f'recording {topic} ({msgtype})')
+
+    def flush_callback(self) -> None:
+        self.sink.flush()
+
+    def close(self) -> None:
+        """Finish the bag (idempotent); log what was written."""
+        if self.sink.is_open:
+            self.sink.close()
+            counts = ', '.join(f'{t}: {n}' for t, n in self.sink.counts.items())
+            self.get_logger().info(f'closed bag {self.sink.path} ({counts})')
+
+    def destroy_node(self) -> None:
+        try:
+            self.close()
+        finally:
+            super().destroy_node()
+
+
+def main(args=None) -> None:
+    # a file size limit (RLIMIT_FSIZE) must give EFBIG errors, not kill the process
+    signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+    rclpy.init(args=args)
+    logger = rclpy.logging.get_logger('recorder')
+    node = None
+    code = 0
+    try:
+        node = RecorderNode()
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except BagWriteError as err:
+        logger.error(f'recorder stopped: {err}')
+        code = 1
+    finally:
+        if node is not None:
+            try:
+                node.destroy_node()
+            except BagWriteError as err:
+                logger.error(f'could not finish the bag: {err}; what was flushed before stays '
+                             f'readable with recover=True')
+                node.sink.abort()
+                code = 1
+        rclpy.try_shutdown()
+    if code:
+        sys.exit(code)
+
+
+if __name__ == '__main__':
+    main()
