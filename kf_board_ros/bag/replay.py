@@ -21,6 +21,8 @@ import numpy as np
 
 from .reader import RawMessage, decode
 
+_EPS = 1e-6  # [s] timing tolerance (float rounding of the wall clock)
+
 
 @dataclass(frozen=True)
 class ReplayPlan:
@@ -107,15 +109,15 @@ class Player:
             for i in range(n):
                 due = self.plan.due(i, self.rate, p)
                 while True:
-                    elapsed = self._now() - t0
+                    elapsed = self._now() - t0 + _EPS   # due within 1 us counts as due
                     if period is not None and tick is not None and next_tick <= min(due, elapsed):
                         tick(self.plan.bag_time(next_tick, self.rate))
                         next_tick += period
                         continue
-                    target = due if period is None else min(due, next_tick)
                     if elapsed >= due:
                         break
-                    if self._wait(target - elapsed):
+                    target = due if period is None else min(due, next_tick)
+                    if self._wait(max(target - elapsed, _EPS)):
                         return True
                 self.max_lateness = max(self.max_lateness, self._now() - t0 - due)
                 publish(self.plan.messages[i], p)

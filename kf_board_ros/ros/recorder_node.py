@@ -10,6 +10,9 @@ Parameters (all read once at start):
   fsync (bool)           also fsync on every flush (survives power loss; default false).
   depth (int)            subscription queue depth (default 1000).
 
+Bag timestamps are the middleware's receive times (``received_timestamp`` of the message info,
+system time), or the ROS clock under ``use_sim_time``.
+
 Durability: messages are written as they arrive; every ``flush_period`` the pending MCAP chunk
 is closed and flushed to the OS (sqlite3: the transaction is committed). SIGINT/SIGTERM close
 the bag (index, footer, metadata.yaml). After SIGKILL (or a crash) at most the messages of the
@@ -92,7 +95,7 @@ class RecorderNode(Node):
         self.sink = BagSink(output, storage, min_free_bytes=int(gp('min_free_bytes').value),
                             fsync=bool(gp('fsync').value))
         self.get_logger().info(f'recording to {self.sink.path} ({storage})')
-        self._subs = []
+        self._topic_subs = []
         namespace = gp('plant_namespace').value
         for rel, msgtype in TOPIC_TYPES.items():
             sensor = rel in SENSOR_DATA_TOPICS
@@ -119,12 +122,19 @@ class RecorderNode(Node):
             reliability=ReliabilityPolicy.BEST_EFFORT if best_effort else ReliabilityPolicy.RELIABLE,
             durability=DurabilityPolicy.VOLATILE)
         self.sink.add_topic(topic, msgtype, offered)
-        self._subs.append(self.create_subscription(
+        self._topic_subs.append(self.create_subscription(
             message_class(msgtype), topic, self._make_callback(topic), qos, raw=True))
 
     def _make_callback(self, topic: str):
-        def message_callback(raw: bytes) -> None:
-            self.sink.write(topic, self.get_clock().now().nanoseconds, raw)
+        clock = self.get_clock()
+
+        def message_callback(raw: bytes, info: dict) -> None:
+            # the middleware's receive time, as rosbag2 records: a busy executor (a flush, a
+            # slow disk) must not shift the bag timestamps. Under sim time: the ROS clock.
+            stamp = info.get('received_timestamp') or 0
+            if stamp <= 0 or clock.ros_time_is_active:
+                stamp = clock.now().nanoseconds
+            self.sink.write(topic, stamp, raw)
         return message_callback
 
     def discovery_callback(self) -> None:

@@ -11,6 +11,8 @@ Parameters:
   topics (string[])     only these topics (default: all).
   delay (double)        [s] wait before the first message, so subscribers are discovered
                         (default 0.5).
+  wait_for_subscribers (int)  start as soon as every topic has this many subscribers (at most
+                        ``delay`` s); 0 (default) = wait ``delay``.
   recover (bool)        replay an unfinished bag (recorder killed) as far as it was flushed.
 
 Each topic is published with the first QoS profile the bag recorded for it (the pose topics:
@@ -30,7 +32,8 @@ import threading
 import time
 
 import rclpy
-from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor, SetParametersResult
+from rcl_interfaces.msg import (
+    FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult)
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -78,8 +81,12 @@ class ReplayerNode(Node):
         self.declare_parameter('topics', [''], ParameterDescriptor(
             description='only these topics (default all)', **ro))
         self.declare_parameter('delay', 0.5, ParameterDescriptor(
-            description='[s] wait before publishing (discovery)', floating_point_range=[
-                FloatingPointRange(from_value=0.0, to_value=60.0)], **ro))
+            description='[s] wait before publishing (discovery); with wait_for_subscribers: '
+                        'the longest wait', floating_point_range=[
+                FloatingPointRange(from_value=0.0, to_value=600.0)], **ro))
+        self.declare_parameter('wait_for_subscribers', 0, ParameterDescriptor(
+            description='start once every topic has this many subscribers (0: just wait delay)',
+            integer_range=[IntegerRange(from_value=0, to_value=1000, step=1)], **ro))
         self.declare_parameter('recover', False, ParameterDescriptor(
             description='replay an unfinished bag as far as it was flushed', **ro))
         self.add_on_set_parameters_callback(
@@ -95,10 +102,10 @@ class ReplayerNode(Node):
         self._restamp = bool(gp('restamp').value)
         self._rate = float(gp('rate').value)
         self._typestore = jazzy_typestore()
-        self._publishers = {}
+        self._topic_pubs = {}
         for topic in sorted({m.topic for m in self.plan.messages}):
             msgtype = bag.topics[topic]
-            self._publishers[topic] = self.create_publisher(
+            self._topic_pubs[topic] = self.create_publisher(
                 message_class(msgtype), topic, _rclpy_qos(bag.qos.get(topic, [])))
         clock_hz = float(gp('clock').value)
         self._clock_pub = self.create_publisher(Clock, '/clock', 10) if clock_hz > 0 else None
@@ -108,14 +115,31 @@ class ReplayerNode(Node):
         self.player = Player(self.plan, self._rate, bool(gp('loop').value), clock_hz,
                              now=time.monotonic, wait=self._stop.wait)
         self.get_logger().info(
-            f'replaying {len(self.plan.messages)} messages on {len(self._publishers)} topics of '
+            f'replaying {len(self.plan.messages)} messages on {len(self._topic_pubs)} topics of '
             f'{path} at rate {self._rate}')
         self._delay = float(gp('delay').value)
+        self._wait_subs = int(gp('wait_for_subscribers').value)
         self._thread = threading.Thread(target=self._run, name='replay', daemon=True)
         self._thread.start()
 
+    def _wait_for_start(self) -> bool:
+        """Wait ``delay``, or until every topic has ``wait_for_subscribers``; True if stopped."""
+        if not self._wait_subs:
+            return self._stop.wait(self._delay)
+        end = time.monotonic() + self._delay
+        while time.monotonic() < end:
+            if all(p.get_subscription_count() >= self._wait_subs
+                   for p in self._topic_pubs.values()):
+                return self._stop.wait(0.3)   # let the subscribers' side match too
+            if self._stop.wait(0.05):
+                return True
+        self.get_logger().warning(f'not every topic has {self._wait_subs} subscriber(s) after '
+                                  f'{self._delay} s: starting anyway')
+        return False
+
     def _run(self) -> None:
-        if self._stop.wait(self._delay):
+        if self._wait_for_start():
+            self.done.set()
             return
         self._ros_start_ns = self.get_clock().now().nanoseconds
         try:
@@ -139,7 +163,7 @@ class ReplayerNode(Node):
             except ValueError as err:
                 self.get_logger().warning(f'{message.topic}: not restamped: {err}',
                                           throttle_duration_sec=5.0)
-        self._publishers[message.topic].publish(data)
+        self._topic_pubs[message.topic].publish(data)
 
     def _tick(self, bag_ns: int) -> None:
         msg = Clock()
