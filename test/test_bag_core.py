@@ -388,13 +388,14 @@ def test_flush_bounds_the_loss_of_a_hard_kill(tmp_path, storage):
         sink.write('/kf_board/motor/torque_command', 10**9 + i * 10**7, raw[i])
     shutil.copytree(path, tmp_path / 'killed')
     sink.close()
+    before = sorted(p.name for p in (tmp_path / 'killed').iterdir())
     with pytest.raises(BagReadError, match='recover=True'):
         read_experiment(tmp_path / 'killed')
     back = read_experiment(tmp_path / 'killed', recover=True)
     assert back.recovered
     n = len(back.torque_command)
-    assert 200 <= n <= 300
+    assert n == 200       # exactly what was flushed (sqlite3: the journal is rolled back)
     np.testing.assert_array_equal(back.torque_command.value, np.arange(n, dtype=float))
-    if storage == 'mcap':
-        assert n == 200
+    assert not list((tmp_path / 'killed').glob('*.tmp')), 'recovery must not write into the bag'
+    assert sorted(p.name for p in (tmp_path / 'killed').iterdir()) == before
     assert len(read_experiment(path).torque_command) == 300

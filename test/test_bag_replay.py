@@ -157,6 +157,8 @@ def test_replayer_rate_offset_clock_restamp_loop(ros_context, spawn, tmp_path):
     got = {'torque': [], 'clock': [], 'pose': []}
     node.create_subscription(Float64, '/kf_board/motor/torque_command',
                              lambda m: got['torque'].append((time.monotonic(), m.data)), 100)
+    from sensor_msgs.msg import JointState
+    node.create_subscription(JointState, '/kf_board/joint_states', lambda m: None, 100)
     node.create_subscription(Clock, '/clock', lambda m: got['clock'].append(
         m.clock.sec + m.clock.nanosec * 1e-9), 100)
     node.create_subscription(PoseStamped, '/kf_board/board/pose', lambda m: got['pose'].append(
