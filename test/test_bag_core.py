@@ -399,3 +399,45 @@ def test_flush_bounds_the_loss_of_a_hard_kill(tmp_path, storage):
     assert not list((tmp_path / 'killed').glob('*.tmp')), 'recovery must not write into the bag'
     assert sorted(p.name for p in (tmp_path / 'killed').iterdir()) == before
     assert len(read_experiment(path).torque_command) == 300
+
+
+def _digest(folder):
+    import hashlib
+    return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(folder.iterdir())}
+
+
+@pytest.mark.parametrize('storage', STORAGES)
+def test_reading_never_modifies_the_bag(tmp_path, storage):
+    write_experiment(tmp_path / 'b', synthetic(0.5), storage)
+    before = _digest(tmp_path / 'b')
+    read_experiment(tmp_path / 'b')
+    check_bag(tmp_path / 'b')
+    read_experiment(tmp_path / 'b', recover=True)
+    assert _digest(tmp_path / 'b') == before
+
+
+def test_scanner_agrees_with_rosbags_on_a_closed_file(small_mcap):
+    from kf_board_ros.bag.mcap_scan import scan_mcap
+    path, _ = small_mcap
+    scan = scan_mcap(path / 'b.mcap')
+    assert scan.complete and not scan.problem
+    raw = read_raw(path)
+    assert len(scan.messages) == len(raw.messages)
+    assert sorted((t, d) for t, _, d in scan.messages) == sorted((m.timestamp, m.data) for m in raw.messages)
+    assert {c[0] for c in scan.channels.values()} == set(raw.topics)
+
+
+@pytest.mark.parametrize('fraction', [0.0, 0.1, 0.3, 0.5, 0.77, 0.95, 0.999])
+def test_truncated_sqlite_never_crashes(tmp_path, fraction):
+    write_experiment(tmp_path / 'b', synthetic(1.0), 'sqlite3')
+    f = tmp_path / 'b' / 'b.db3'
+    data = f.read_bytes()
+    f.write_bytes(data[:int(len(data) * fraction)])
+    for recover in (False, True):
+        try:
+            exp = read_experiment(tmp_path / 'b', recover=recover)
+        except BagReadError as err:
+            assert 'b.db3' in str(err) or 'truncated' in str(err)
+            continue
+        assert recover, 'a truncated sqlite bag was read as complete'
+        check_experiment(exp)

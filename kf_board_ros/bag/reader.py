@@ -174,6 +174,21 @@ def _sqlite_hot(file: Path) -> bool:
     return False
 
 
+def _sqlite_truncation(file: Path) -> str:
+    """'' if the db3 file is as long as its header says, else what is wrong."""
+    with file.open('rb') as f:
+        head = f.read(100)
+    size = file.stat().st_size
+    if len(head) < 100:
+        return f'{size} bytes, shorter than an sqlite header'
+    (page,) = struct.unpack('>H', head[16:18])
+    page = 65536 if page == 1 else page
+    (pages,) = struct.unpack('>I', head[28:32])
+    if page < 512 or size % page or (pages and size < pages * page):
+        return f'{size} bytes, the header announces {pages} pages of {page} bytes'
+    return ''
+
+
 def _sqlite_recover(file: Path, bag: RawBag, recover: bool) -> None:
     """A db3 with a hot journal: roll it back on a private copy, then read the copy."""
     if not recover:
@@ -238,6 +253,14 @@ def read_raw(path: str | Path, *, recover: bool = False) -> RawBag:
                 _sqlite_recover(f, bag, recover)
             else:
                 _rosbags_read(f, bag, f)
+    if storage == 'sqlite3':
+        for f in files:
+            problem = _sqlite_truncation(f)
+            if problem and not recover:
+                raise BagReadError(f'bag file {f} is truncated ({problem})')
+            if problem:
+                bag.recovered = True
+                bag.notes.append(f'{f}: truncated ({problem}), read as far as sqlite could')
     expected = _expected_count(info)
     if expected is not None and len(bag.messages) != expected:
         if not recover:
