@@ -250,5 +250,5 @@ def format_issues(issues: Iterable[Issue]) -> str:
     return '\n'.join(str(i) for i in issues)
 
 
-__all__ = ['CheckReport', 'Issue', 'check_bag', 'check_experiment', 'read_checked',
-           'PoseSeries']
+__all__ = ['CheckReport', 'Issue', 'check_bag', 'check_experiment', 'format_issues',
+           'read_checked']

@@ -192,8 +192,11 @@ class ScalarSeries:
 
     @classmethod
     def from_arrays(cls, stamp: object, value: object) -> 'ScalarSeries':
+        """stamp: (n,) receive times [s]; value: (n,) values."""
         stamp = _vector(stamp, 'stamp')
-        value = _optional_vector(value, 'value', stamp.shape[0], stamp)
+        value = _vector(value, 'value')
+        if value.shape != stamp.shape:
+            raise ValueError(f'value must have shape {stamp.shape}, got {value.shape}')
         return cls(stamp, stamp.copy(), value)
 
     @classmethod

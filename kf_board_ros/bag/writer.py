@@ -30,7 +30,7 @@ import numpy as np
 
 from .errors import BagWriteError
 from .experiment import (
-    BOARD_POSE, JOINT_STATES, SENSOR_DATA_TOPICS, TOPIC_FIELDS, TOPIC_TYPES, Experiment,
+    SENSOR_DATA_TOPICS, TOPIC_FIELDS, TOPIC_TYPES, Experiment,
     JointSeries, PoseSeries, ScalarSeries, full_topic)
 
 STORAGES = ('mcap', 'sqlite3')
@@ -336,4 +336,4 @@ def write_calibration_take(path: str | os.PathLike, board: PoseSeries, storage: 
 
 __all__ = ['BagSink', 'STORAGES', 'check_target', 'experiment_messages', 'jazzy_typestore',
            'make_qos', 'sensor_data_qos', 'topic_qos', 'write_calibration_take',
-           'write_experiment', 'BOARD_POSE', 'JOINT_STATES']
+           'write_experiment']
