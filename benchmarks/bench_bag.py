@@ -4,6 +4,7 @@ Usage: python benchmarks/bench_bag.py [seconds_of_experiment]   (default 60 s)
 The experiment is mocap 2 x 120 Hz poses + 100 Hz joint states + 100 Hz torque commands.
 Prints numbers only; asserts nothing about time.
 """
+import argparse
 import sys
 import tempfile
 import time
@@ -31,7 +32,11 @@ def experiment(duration: float) -> Experiment:
 
 
 def main() -> None:
-    duration = float(sys.argv[1]) if len(sys.argv) > 1 else 60.0
+    ap = argparse.ArgumentParser(description='bag write/read throughput (prints, never asserts)')
+    ap.add_argument('duration', nargs='?', type=float, default=60.0, help='experiment length [s]')
+    ap.add_argument('--quick', action='store_true', help='a 20 s experiment (CI budget)')
+    args = ap.parse_args()
+    duration = 20.0 if args.quick else args.duration
     exp = experiment(duration)
     t = time.perf_counter()
     msgs = experiment_messages(exp)
