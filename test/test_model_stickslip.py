@@ -115,6 +115,13 @@ def test_stepper_in_small_pieces_matches_one_run():
     x2, z2 = st.slider_position()
     assert x2 == pytest.approx(traj.x2[-1], abs=1e-8)
     assert st.event_counts['velocity_zero'] >= 10
+    located = []
+    st2 = BoardStepper(p, rtol=1e-10)
+    for _ in range(20):
+        st2.advance(0.1)
+        located += [t for t, kind in st2.last_events if kind == 'velocity_zero']
+    ref = traj.events.t[traj.events.kind == 0]
+    np.testing.assert_allclose(located, ref, atol=1e-9)    # event times, not tick times
 
 
 def test_stepper_rejects_garbage_and_reports_contact_loss():

@@ -225,6 +225,20 @@ def _locate(which, mode, t0, y0, f0, g0, t1, y1, f1, g1, u, pv, ytmp):
 
 
 @njit(nogil=True)
+def _record(n_ev, t, kind, old, new, y, ev_t, ev_kind, ev_from, ev_to, ev_y):
+    """Append one switching event if there is room; return the new event count."""
+    if n_ev >= ev_t.shape[0]:
+        return n_ev
+    ev_t[n_ev] = t
+    ev_kind[n_ev] = kind
+    ev_from[n_ev] = old
+    ev_to[n_ev] = new
+    for i in range(NY):
+        ev_y[n_ev, i] = y[i]
+    return n_ev + 1
+
+
+@njit(nogil=True)
 def _integrate(y0, mode0, t0, t_end, pv, tu, uu, interp, t_out, rtol, h_init, out_y,
                out_mode, out_n, out_f, ev_t, ev_kind, ev_from, ev_to, ev_y, max_steps):
     """Integrate the hybrid model from t0 to t_end.
@@ -372,14 +386,8 @@ def _integrate(y0, mode0, t0, t_end, pv, tu, uu, interp, t_out, rtol, h_init, ou
                 mode = SLIP_NEG if freq > 0.0 else SLIP_POS
             elif kind == EV_CONTACT_LOST:
                 if pv[P_CONTACT] == CONTACT_STOP:
-                    if n_ev < cap:
-                        ev_t[n_ev] = t
-                        ev_kind[n_ev] = kind
-                        ev_from[n_ev] = old
-                        ev_to[n_ev] = old
-                        for i in range(NY):
-                            ev_y[n_ev, i] = y[i]
-                        n_ev += 1
+                    n_ev = _record(n_ev, t, kind, old, old, y, ev_t, ev_kind, ev_from, ev_to,
+                                   ev_y)
                     return ST_CONTACT_STOP, t, y, mode, n_out, n_ev, h, n_steps, n_rej
                 if pv[P_CONTACT] != CONTACT_LITERAL:
                     mode = FLIGHT
@@ -387,14 +395,7 @@ def _integrate(y0, mode0, t0, t_end, pv, tu, uu, interp, t_out, rtol, h_init, ou
                 mode = _contact_mode(y, u, pv)
             if mode == STICK:
                 y[2] = 0.0
-            if n_ev < cap:
-                ev_t[n_ev] = t
-                ev_kind[n_ev] = kind
-                ev_from[n_ev] = old
-                ev_to[n_ev] = mode
-                for i in range(NY):
-                    ev_y[n_ev, i] = y[i]
-                n_ev += 1
+            n_ev = _record(n_ev, t, kind, old, mode, y, ev_t, ev_kind, ev_from, ev_to, ev_y)
             zeno += 1
             if zeno > 50:
                 return ST_ZENO, t, y, mode, n_out, n_ev, h, n_steps, n_rej
@@ -430,15 +431,10 @@ def _integrate(y0, mode0, t0, t_end, pv, tu, uu, interp, t_out, rtol, h_init, ou
                         elif gb <= 0.0 and pv[P_CONTACT] != CONTACT_LITERAL:
                             mode = FLIGHT
                         if mode != old:
-                            if n_ev < cap:
-                                ev_t[n_ev] = t
-                                ev_kind[n_ev] = EV_BREAKAWAY if old == STICK else (
-                                    EV_CONTACT_LOST if mode == FLIGHT else EV_TOUCHDOWN)
-                                ev_from[n_ev] = old
-                                ev_to[n_ev] = mode
-                                for i in range(NY):
-                                    ev_y[n_ev, i] = y[i]
-                                n_ev += 1
+                            kind = EV_BREAKAWAY if old == STICK else (
+                                EV_CONTACT_LOST if mode == FLIGHT else EV_TOUCHDOWN)
+                            n_ev = _record(n_ev, t, kind, old, mode, y, ev_t, ev_kind, ev_from,
+                                           ev_to, ev_y)
                             rhs(mode, y, u, pv, k1)
                             ga, gb = _guards(mode, y, u, pv)
                     arm_a = ga > 0.0
@@ -674,6 +670,8 @@ class BoardStepper:
         self._tu = np.zeros(1)
         self._uu = np.zeros(1)
         self.event_counts = dict.fromkeys(EVENT_NAMES, 0)
+        # switching events (time [s], kind) located during the last advance() call
+        self.last_events: list[tuple[float, str]] = []
         self._torque = float(params.torque)
         self._refresh_outputs()
 
@@ -692,6 +690,7 @@ class BoardStepper:
             self._torque = float(torque)
         if dt == 0:
             return
+        self.last_events = []
         self._tu[0] = self._t
         self._uu[0] = self._torque
         t_end = self._t + dt
@@ -702,8 +701,9 @@ class BoardStepper:
                 self._empty, self._ev_t, self._ev_kind, self._ev_from, self._ev_to, self._ev_y,
                 10_000_000)
             self._t, self._y, self._mode, self._h = float(t), y, int(mode), float(h)
-            for k in self._ev_kind[:n_e]:
+            for k, te in zip(self._ev_kind[:n_e], self._ev_t[:n_e]):
                 self.event_counts[EVENT_NAMES[k]] += 1
+                self.last_events.append((float(te), EVENT_NAMES[k]))
             if status == ST_EVENTS_FULL:
                 continue
             if status == ST_CONTACT_STOP:
