@@ -1,0 +1,258 @@
+"""Pulley calibration takes (paper Sec. 3.2, Eq. 20-21): the board's inertial mass and friction.
+
+A take: the crank is locked, a mass W hangs from a string over a pulley and pulls the board
+along +x. With M_c the inertial mass the string accelerates (what a pulley measures: M + m plus
+the wheels' equivalent mass ``wheel_inertia``), F the friction force on the board:
+
+    (M_c + W) a = W g - F                                            (Eq. 20)
+
+so two takes with different W give M_c and F (Eq. 21); with more, a least-squares fit of
+W_i (g - a_i) = M_c a_i + F. The acceleration of each take is the least-squares fit of the
+board position to a parabola starting at rest at the release instant
+x(t) = x0 + a/2 max(0, t - t_r)^2 (a general parabola if the release precedes the take).
+
+:func:`pulley_take` generates a take from the model (the friction mu (M + m) g cos(slope) plus
+the slope's weight component, viscous friction c v, static friction mu_s to break away), sampled
+like the motion capture of :mod:`kf_board_ros.ident.synthetic`.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Sequence
+
+import numpy as np
+from scipy.optimize import least_squares
+
+from kf_board_ros.ident._experiment import Experiment, PoseSeries
+from kf_board_ros.ident.errors import CalibrationError
+from kf_board_ros.ident.synthetic import SensorModel
+from kf_board_ros.model.params import BoardParams
+
+
+@dataclasses.dataclass(frozen=True)
+class TakeFit:
+    """One take: hanging_mass W [kg], acceleration a [m/s^2] and its standard error,
+    t_release [s] (relative to the first stamp), rms residual [m], n samples used, source."""
+
+    hanging_mass: float
+    acceleration: float
+    acceleration_se: float
+    t_release: float
+    rms: float
+    n: int
+    source: str = ''
+
+
+@dataclasses.dataclass(frozen=True)
+class CalibrationResult:
+    """Eq. 21 estimate from two or more takes.
+
+    inertial_mass M_c [kg] and friction_force F [N], each with its standard error; cov is
+    their 2x2 covariance [(kg^2, kg N), (kg N, N^2)]; g [m/s^2] used; takes: per-take fits;
+    chi2: weighted residual sum of squares of Eq. 21 (0 for two takes).
+    """
+
+    inertial_mass: float
+    inertial_mass_se: float
+    friction_force: float
+    friction_force_se: float
+    cov: np.ndarray
+    g: float
+    takes: tuple[TakeFit, ...]
+    chi2: float = 0.0
+
+    def friction_coefficient(self, gravitational_mass: float) -> float:
+        """Equivalent mu = F / (m_grav g) for a weighed (gravitational) mass [kg]."""
+        return self.friction_force / (gravitational_mass * self.g)
+
+    def to_dict(self) -> dict:
+        """JSON-ready summary."""
+        return {'inertial_mass': self.inertial_mass, 'inertial_mass_se': self.inertial_mass_se,
+                'friction_force': self.friction_force,
+                'friction_force_se': self.friction_force_se, 'g': self.g, 'chi2': self.chi2,
+                'takes': [dataclasses.asdict(t) for t in self.takes]}
+
+
+# --------------------------------------------------------------------------- generation
+def pulley_motion(params: BoardParams, hanging_mass: float, t: np.ndarray) -> np.ndarray:
+    """Board displacement [m] at times t [s] after release from rest (t < 0: at rest).
+
+    (M + m + wheel_inertia + W) xdd = W g - (M + m) g (mu cos(slope) + sin(slope)) - c xd.
+    Raises CalibrationError if W cannot break the static friction.
+    """
+    if not (math.isfinite(hanging_mass) and hanging_mass > 0):
+        raise CalibrationError(f'hanging mass must be > 0 kg, got {hanging_mass!r}')
+    mg = params.M + params.m
+    g = params.g
+    c = params.viscous_friction
+    slope = params.floor_slope
+    load = mg * g * math.sin(slope)
+    need = params.mu_static * mg * g * math.cos(slope) + load
+    if hanging_mass * g <= need:
+        raise CalibrationError(f'hanging mass {hanging_mass} kg does not overcome the static '
+                               f'friction ({need / g:.4g} kg needed)')
+    m_tot = mg + params.wheel_inertia + hanging_mass
+    f0 = hanging_mass * g - params.mu * mg * g * math.cos(slope) - load
+    tt = np.maximum(np.asarray(t, dtype=float), 0.0)
+    if c == 0.0:
+        return 0.5 * f0 / m_tot * tt * tt
+    tau = m_tot / c
+    v_inf = f0 / c
+    return v_inf * (tt - tau * (1.0 - np.exp(-tt / tau)))
+
+
+def pulley_take(params: BoardParams, hanging_mass: float, rng: np.random.Generator, *,
+                duration: float = 0.8, release: float = 0.2,
+                sensors: SensorModel | None = None, t0: float = 100.0,
+                namespace: str = '/kf_board') -> Experiment:
+    """A synthetic calibration take: board/pose only, at rest for ``release`` [s], then pulled.
+
+    Sampled at the mocap rate with its noise, jitter, drops and board marker offset.
+    """
+    sensors = SensorModel() if sensors is None else sensors
+    if not (math.isfinite(duration) and duration > release >= 0):
+        raise CalibrationError(f'duration must exceed release >= 0, got {duration!r}, '
+                               f'{release!r}')
+    phase = rng.uniform(0.0, 1.0 / sensors.mocap_rate)
+    t = phase + np.arange(int((duration - phase) * sensors.mocap_rate) + 1) / sensors.mocap_rate
+    keep = np.ones(t.size, dtype=bool)
+    n_drop = int(round(sensors.mocap_drop_fraction * t.size))
+    if n_drop:
+        keep[rng.choice(np.arange(1, t.size - 1), size=n_drop, replace=False)] = False
+    t = t[keep]
+    x = params.x1_0 + pulley_motion(params, hanging_mass, t - release)
+    pos = np.column_stack([x, np.zeros(t.size), np.zeros(t.size)])
+    pos += np.asarray(sensors.board_marker_offset, dtype=float)
+    pos += sensors.mocap_noise * rng.standard_normal(pos.shape)
+    stamp = t0 + t + sensors.mocap_jitter * rng.standard_normal(t.size)
+    board = PoseSeries.from_arrays(stamp, pos, recv=stamp + sensors.transport_delay)
+    return Experiment.calibration(board, namespace)
+
+
+# --------------------------------------------------------------------------- estimation
+def _take_arrays(take: Experiment | tuple[np.ndarray, np.ndarray], label: str
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    if isinstance(take, tuple):
+        t, x = (np.asarray(a, dtype=float) for a in take)
+    else:
+        board = take.board
+        if len(board) == 0:
+            raise CalibrationError(f'calibration take {label}: board/pose is empty')
+        t, x = board.stamp, board.position[:, 0]
+    if t.ndim != 1 or t.shape != x.shape:
+        raise CalibrationError(f'calibration take {label}: times and positions must be 1-D of '
+                               'equal length')
+    good = np.isfinite(t) & np.isfinite(x)
+    t, x = t[good], x[good]
+    if t.size < 10:
+        raise CalibrationError(f'calibration take {label}: {t.size} usable samples (need >= 10)')
+    if np.any(np.diff(t) <= 0):
+        raise CalibrationError(f'calibration take {label}: stamps are not strictly increasing')
+    return t - t[0], x
+
+
+def fit_take(take: Experiment | tuple[np.ndarray, np.ndarray], hanging_mass: float, *,
+             end: float | None = None, label: str = '') -> TakeFit:
+    """Acceleration of one take by least squares of x(t) = x0 + a/2 max(0, t - t_r)^2.
+
+    Args:
+        take: an Experiment (board/pose x used) or (stamps [s], x [m]).
+        hanging_mass: W [kg].
+        end: use samples up to this time [s] after the first one (before the mass lands).
+        label: name of the take in error messages.
+    """
+    label = label or (getattr(take, 'source', '') or 'take')
+    if not (math.isfinite(hanging_mass) and hanging_mass > 0):
+        raise CalibrationError(f'calibration take {label}: hanging mass must be > 0 kg, got '
+                               f'{hanging_mass!r}')
+    t, x = _take_arrays(take, label)
+    if end is not None:
+        sel = t <= end
+        t, x = t[sel], x[sel]
+    disp = np.abs(x - x[0])
+    span = float(disp.max())
+    if span < 5e-3:
+        raise CalibrationError(f'calibration take {label}: the board moves {span * 1e3:.2f} mm '
+                               '(no pull recorded)')
+    # release guess: where the displacement first exceeds 5 % of its final value
+    tr0 = float(t[np.argmax(disp > 0.05 * span)])
+    # a guess from the second half: x ~ a/2 (t - tr)^2
+    late = t > tr0
+    a0 = 2.0 * span / max((t[-1] - tr0) ** 2, 1e-6)
+    sign = 1.0 if x[-1] >= x[0] else -1.0
+
+    def resid(z: np.ndarray) -> np.ndarray:
+        x0, a, tr = z
+        return x0 + 0.5 * a * np.maximum(0.0, t - tr) ** 2 - x
+
+    z0 = np.array([float(np.median(x[~late])) if np.any(~late) else x[0], sign * a0, tr0])
+    sol = least_squares(resid, z0, method='lm', x_scale=np.array([1e-3, abs(a0), 0.05]))
+    if not sol.success:
+        raise CalibrationError(f'calibration take {label}: parabola fit failed: {sol.message}')
+    n = t.size
+    r = sol.fun
+    s2 = float(r @ r) / max(n - 3, 1)
+    try:
+        cov = s2 * np.linalg.inv(sol.jac.T @ sol.jac)
+    except np.linalg.LinAlgError as err:
+        raise CalibrationError(f'calibration take {label}: singular parabola fit: {err}') from err
+    a = float(sol.x[1])
+    if a * sign <= 0:
+        raise CalibrationError(f'calibration take {label}: no acceleration found')
+    return TakeFit(hanging_mass=float(hanging_mass), acceleration=abs(a),
+                   acceleration_se=float(math.sqrt(max(cov[1, 1], 0.0))),
+                   t_release=float(sol.x[2]), rms=float(math.sqrt(s2)), n=n, source=label)
+
+
+def estimate(takes: Sequence[TakeFit], g: float = 9.81) -> CalibrationResult:
+    """Eq. 21 from two or more take fits: M_c [kg] and F [N] with standard errors.
+
+    Weighted least squares of W_i (g - a_i) = M_c a_i + F with the residual's standard error
+    (W_i + M_c) se(a_i); for more than two takes the covariance is scaled by max(1, chi2/dof).
+    """
+    if len(takes) < 2:
+        raise CalibrationError(f'{len(takes)} calibration take(s): Eq. 21 needs at least two '
+                               'takes with different hanging masses')
+    w = np.array([t.hanging_mass for t in takes])
+    a = np.array([t.acceleration for t in takes])
+    sa = np.array([max(t.acceleration_se, 1e-12) for t in takes])
+    if np.ptp(w) <= 1e-6 * w.max():
+        raise CalibrationError('calibration takes: the hanging masses must differ (Eq. 21)')
+    if not (math.isfinite(g) and g > 0):
+        raise CalibrationError(f'g must be > 0, got {g!r}')
+    y = w * (g - a)
+    A = np.column_stack([a, np.ones_like(a)])
+    m_c = float(np.linalg.lstsq(A, y, rcond=None)[0][0])
+    for _ in range(3):  # weights depend on M_c
+        sig = (w + max(m_c, 0.0)) * sa
+        Aw = A / sig[:, None]
+        yw = y / sig
+        coef = np.linalg.lstsq(Aw, yw, rcond=None)[0]
+        m_c = float(coef[0])
+    info = Aw.T @ Aw
+    try:
+        cov = np.linalg.inv(info)
+    except np.linalg.LinAlgError as err:
+        raise CalibrationError(f'calibration takes: Eq. 21 is singular ({err}); the '
+                               'accelerations must differ') from err
+    res = yw - Aw @ coef
+    chi2 = float(res @ res)
+    dof = len(takes) - 2
+    if dof > 0:
+        cov = cov * max(1.0, chi2 / dof)
+    if m_c <= 0:
+        raise CalibrationError(f'calibration takes give a non-positive mass M_c = {m_c:.4g} kg: '
+                               'check the hanging masses and the takes')
+    return CalibrationResult(inertial_mass=m_c, inertial_mass_se=float(math.sqrt(cov[0, 0])),
+                             friction_force=float(coef[1]),
+                             friction_force_se=float(math.sqrt(cov[1, 1])), cov=cov, g=g,
+                             takes=tuple(takes), chi2=chi2)
+
+
+def calibrate(takes: Sequence[tuple[Experiment | tuple[np.ndarray, np.ndarray], float]],
+              g: float = 9.81, *, end: float | None = None) -> CalibrationResult:
+    """Fit every (take, hanging mass [kg]) pair and combine them with Eq. 21."""
+    fits = [fit_take(take, mass, end=end, label=getattr(take, 'source', '') or f'#{i + 1}')
+            for i, (take, mass) in enumerate(takes)]
+    return estimate(fits, g)
