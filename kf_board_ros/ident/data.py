@@ -1,0 +1,149 @@
+"""Experiment -> aligned fit data: the measured channels on relative time.
+
+Channels (all SI):
+    x1       board marker x [m] at the mocap stamps (board/pose)
+    slider_x slider marker x minus board marker x [m] (frames where both bodies were seen)
+    slider_z slider marker z minus board marker z [m]
+    theta    encoder crank angle [rad] at the encoder stamps (joint_states, joint crank)
+and the torque command as a zero-order-hold table. Times are seconds relative to ``t_ref``
+(the first stamp of any stream), so epoch stamps keep their precision.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from kf_board_ros.ident.errors import DataError
+
+CHANNELS = ('x1', 'slider_x', 'slider_z', 'theta')
+CHANNEL_UNITS = {'x1': 'm', 'slider_x': 'm', 'slider_z': 'm', 'theta': 'rad'}
+
+
+@dataclasses.dataclass(frozen=True)
+class FitData:
+    """Measured channels of one experiment on relative time [s].
+
+    tb, x1: board stamps and board marker x (n_b,); ts, sx, sz: paired mocap frames and the
+    slider-minus-board marker x, z (n_s,); te, theta: encoder stamps and crank angle (n_e,);
+    tu, uu: torque command table (change points, ZOH) [s], [N m] (empty if no command log);
+    t_ref: absolute stamp of relative 0 [s]; source: where the data came from.
+    """
+
+    tb: np.ndarray
+    x1: np.ndarray
+    ts: np.ndarray
+    sx: np.ndarray
+    sz: np.ndarray
+    te: np.ndarray
+    theta: np.ndarray
+    tu: np.ndarray
+    uu: np.ndarray
+    t_ref: float = 0.0
+    source: str = ''
+
+    @property
+    def t_start(self) -> float:
+        """First mocap/encoder time [s] (relative)."""
+        return float(min(self.tb[0], self.te[0]))
+
+    @property
+    def t_end(self) -> float:
+        """Last mocap/encoder time [s] (relative)."""
+        return float(max(self.tb[-1], self.te[-1]))
+
+    @property
+    def constant_torque(self) -> bool:
+        """True when the command log holds a single value (or is absent)."""
+        return self.uu.size == 0 or bool(np.ptp(self.uu) <= 1e-12 * max(1.0, abs(self.uu[0])))
+
+    def segment(self, t_lo: float, t_hi: float) -> FitData:
+        """The samples with t_lo <= t < t_hi (the command table is kept whole)."""
+        b = (self.tb >= t_lo) & (self.tb < t_hi)
+        s = (self.ts >= t_lo) & (self.ts < t_hi)
+        e = (self.te >= t_lo) & (self.te < t_hi)
+        if b.sum() < 10 or e.sum() < 10:
+            raise DataError(f'{self.source}: segment [{t_lo:.3f}, {t_hi:.3f}) s holds too few '
+                            'samples (need >= 10 board and encoder samples)')
+        return dataclasses.replace(self, tb=self.tb[b], x1=self.x1[b], ts=self.ts[s],
+                                   sx=self.sx[s], sz=self.sz[s], te=self.te[e],
+                                   theta=self.theta[e])
+
+    def channel(self, name: str) -> tuple[np.ndarray, np.ndarray]:
+        """(times, values) of one channel (CHANNELS)."""
+        return {'x1': (self.tb, self.x1), 'slider_x': (self.ts, self.sx),
+                'slider_z': (self.ts, self.sz), 'theta': (self.te, self.theta)}[name]
+
+
+def _clean(name: str, source: str, stamp: np.ndarray, *values: np.ndarray) -> None:
+    if stamp.size == 0:
+        raise DataError(f'{source}: {name} is empty (required topic)')
+    if not np.all(np.isfinite(stamp)):
+        raise DataError(f'{source}: {name} has {int(np.sum(~np.isfinite(stamp)))} non-finite '
+                        'stamps')
+    for v in values:
+        bad = int(np.sum(~np.isfinite(v)))
+        if bad:
+            raise DataError(f'{source}: {name} has {bad} NaN/inf values')
+    d = np.diff(stamp)
+    if np.any(d < 0):
+        raise DataError(f'{source}: {name} stamps are not sorted ({int(np.sum(d < 0))} steps '
+                        'back in time)')
+    if np.any(d == 0):
+        raise DataError(f'{source}: {name} has {int(np.sum(d == 0))} duplicate stamps')
+
+
+def prepare(experiment, *, pair_tolerance: float = 2.0e-3, min_samples: int = 50) -> FitData:
+    """Align an Experiment's plant streams for fitting.
+
+    Board and slider poses are paired frame by frame (stamps within ``pair_tolerance`` [s]);
+    the command log is reduced to its change points. Raises DataError naming the stream for
+    empty streams, NaN stamps/values, unsorted or duplicate stamps, too few samples.
+    """
+    source = getattr(experiment, 'source', '') or 'experiment'
+    board, slider, crank = experiment.board, experiment.slider, experiment.crank
+    command = experiment.torque_command
+    _clean('board/pose', source, board.stamp, board.position[:, 0], board.position[:, 2])
+    _clean('slider/pose', source, slider.stamp, slider.position[:, 0], slider.position[:, 2])
+    _clean('joint_states', source, crank.stamp, crank.position)
+    if len(command):
+        _clean('motor/torque_command', source, command.stamp, command.value)
+    t_ref = float(min(board.stamp[0], slider.stamp[0], crank.stamp[0]))
+    tb = board.stamp - t_ref
+    tsl = slider.stamp - t_ref
+    # pair slider frames with board frames
+    j = np.clip(np.searchsorted(tb, tsl), 1, tb.size - 1) if tb.size > 1 else np.zeros(
+        tsl.size, dtype=int)
+    if tb.size > 1:
+        left = np.abs(tsl - tb[j - 1]) <= np.abs(tsl - tb[j])
+        j = np.where(left, j - 1, j)
+    ok = np.abs(tsl - tb[j]) <= pair_tolerance
+    if ok.sum() < min_samples:
+        raise DataError(f'{source}: only {int(ok.sum())} slider/pose frames have a board/pose '
+                        f'frame within {pair_tolerance * 1e3:.1f} ms (need >= {min_samples})')
+    ts = tsl[ok]
+    sx = slider.position[ok, 0] - board.position[j[ok], 0]
+    sz = slider.position[ok, 2] - board.position[j[ok], 2]
+    te = crank.stamp - t_ref
+    for name, arr in (('board/pose', tb), ('joint_states', te)):
+        if arr.size < min_samples:
+            raise DataError(f'{source}: {name} has {arr.size} samples (need >= {min_samples})')
+    if len(command):
+        tc = command.stamp - t_ref
+        uc = command.value
+        change = np.concatenate([[True], np.diff(uc) != 0])
+        tu, uu = tc[change], uc[change]
+    else:
+        tu = uu = np.zeros(0)
+    return FitData(tb=tb, x1=board.position[:, 0].copy(), ts=ts, sx=sx, sz=sz, te=te,
+                   theta=crank.position.copy(), tu=tu, uu=uu.astype(float), t_ref=t_ref,
+                   source=source)
+
+
+def noise_estimate(t: np.ndarray, y: np.ndarray, floor: float) -> float:
+    """Robust white-noise std of a sampled signal from its third differences [units of y]."""
+    if y.size < 8:
+        return floor
+    d3 = np.diff(y, 3)
+    sigma = 1.4826 * float(np.median(np.abs(d3 - np.median(d3)))) / np.sqrt(20.0)
+    return max(sigma, floor)
