@@ -1,0 +1,212 @@
+"""Identification outputs: identified.yaml, report.json, report.md and plots.
+
+``identified.yaml`` is a ROS 2 parameters file (:func:`kf_board_ros.model.params.to_ros_yaml`)
+that :func:`load_params` and the simulator read as is. ``report.json`` holds at least
+``{"params": {"M", "m", "u", "mu", ...}, "intervals": {...}}`` (interfaces.md) plus the data
+checks, fit % per channel (fitted and held-out segments), covariance, correlations and the
+poorly determined directions. Infinite values (undetermined) are written as null.
+"""
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+from kf_board_ros.ident.data import CHANNEL_UNITS, CHANNELS
+from kf_board_ros.ident.errors import IdentError
+from kf_board_ros.ident.pipeline import Identification
+from kf_board_ros.model.params import to_ros_yaml
+
+CHANNEL_TITLES = {'x1': 'board x1', 'slider_x': 'slider x2 - x1', 'slider_z': 'slider z2',
+                  'theta': 'crank angle'}
+
+
+def _num(value: float) -> float | None:
+    value = float(value)
+    return value if math.isfinite(value) else None
+
+
+def report_dict(ident: Identification) -> dict:
+    """The JSON report as a dict (JSON-safe: inf/NaN become None)."""
+    res = ident.fit
+    params = {'M': res.params.M, 'm': res.params.m, 'u': res.u, 'mu': res.params.mu}
+    for name, value in res.values.items():
+        params.setdefault(name, value)
+    intervals = {n: [_num(lo), _num(hi)] for n, (lo, hi) in res.intervals.items()}
+    std = {n: _num(v) for n, v in res.std.items()}
+    # u's interval: from torque (constant command) or torque_gain (command log)
+    for src in ('torque', 'torque_gain'):
+        if src in res.values and res.values[src] > 0:
+            k = res.u / res.values[src]
+            intervals['u'] = [_num(k * res.intervals[src][0]), _num(k * res.intervals[src][1])]
+            std['u'] = _num(k * res.std[src])
+            break
+    heldout_fp = ident.heldout_fit_percent()
+    heldout_rmse = ident.heldout_rmse()
+    return {
+        'params': {k: _num(v) for k, v in params.items()},
+        'intervals': intervals,
+        'std': std,
+        'confidence': 0.95,
+        'free': list(res.names),
+        'measurement': {k: _num(v) for k, v in res.measurement.items()},
+        'fit_percent': {'train': {c: _num(v) for c, v in res.fit_percent().items()},
+                        'heldout': {c: _num(v) for c, v in heldout_fp.items()}},
+        'rmse': {'train': {c: _num(tr.rmse()) for c, tr in res.train.items()},
+                 'heldout': {c: _num(v) for c, v in heldout_rmse.items()}},
+        'heldout_rmse_m': _num(heldout_rmse.get('x1', float('nan'))),
+        'split_time': ident.split,
+        'covariance': {'names': list(res.names),
+                       'matrix': [[_num(v) for v in row] for row in res.covariance]},
+        'correlations': {'names': list(res.names),
+                         'matrix': [[_num(v) for v in row] for row in res.correlations]},
+        'unidentifiable': [{'components': d.components, 'sd': _num(d.sd), 'kind': d.kind,
+                            'combination': d.text} for d in res.directions],
+        'scale': {k: (_num(v) if isinstance(v, float) else v) for k, v in res.scale.items()},
+        'sigma': res.sigma,
+        'priors': list(res.priors),
+        'calibration': None if ident.calibration is None else ident.calibration.to_dict(),
+        'total_mass': ident.total_mass,
+        'data_checks': ident.checks,
+        'data': {'source': ident.data.source, 't_ref': ident.data.t_ref,
+                 'span_s': [ident.data.t_start, ident.data.t_end],
+                 'samples': {'board': int(ident.data.tb.size),
+                             'slider_pairs': int(ident.data.ts.size),
+                             'encoder': int(ident.data.te.size),
+                             'command_changes': int(ident.data.tu.size)}},
+        'solver': {'cost': res.cost, 'nfev': res.nfev, 'success': res.success,
+                   'message': res.message, 'wall_time_s': res.wall_time,
+                   'n_residuals': res.n_residuals, 'windows': len(res.shooting),
+                   'simulation_failures': res.simulation_failures, 'rtol': res.rtol},
+    }
+
+
+def markdown(ident: Identification, report: dict, plots: list[str]) -> str:
+    """A human-readable report (markdown)."""
+    res = ident.fit
+    lines = [f'# Identification of {ident.data.source or "experiment"}', '']
+    lines += ['## Parameters (95 % confidence intervals)', '',
+              '| parameter | value | std | interval |', '| --- | --- | --- | --- |']
+    for name, value in report['params'].items():
+        sd = report['std'].get(name)
+        iv = report['intervals'].get(name)
+        ivs = '-' if iv is None else ('not determined' if None in iv else
+                                      f'[{iv[0]:.6g}, {iv[1]:.6g}]')
+        sds = '-' if name not in report['std'] else ('inf' if sd is None else f'{sd:.3g}')
+        lines.append(f'| {name} | {value:.6g} | {sds} | {ivs} |' if value is not None
+                     else f'| {name} | - | {sds} | {ivs} |')
+    lines += ['', '## Identifiability', '']
+    sc = res.scale
+    if sc.get('members'):
+        if sc.get('identifiable'):
+            lines.append(f'The common scale of {", ".join(sc["members"])} is fixed '
+                         f'(sd {sc["sd_log"]:.2g} in log units) by: '
+                         f'{"; ".join(sc["anchored_by"]) or "nothing"}.')
+        else:
+            lines.append(f'**The common scale of {", ".join(sc["members"])} is NOT determined '
+                         '(the equations are invariant under it).** Give a calibration take '
+                         '(--calibration TAKE:KG) or the weighed total mass (--total-mass KG).')
+    if res.directions:
+        lines += ['', 'Directions the data cannot fix (sd > threshold):', '']
+        for d in res.directions:
+            sd = 'inf' if not math.isfinite(d.sd) else f'{d.sd:.3g}'
+            lines.append(f'- [{d.kind}] {d.text} (sd {sd})')
+    else:
+        lines.append('')
+        lines.append('Every free parameter is determined by the data (no weak direction).')
+    lines += ['', '## Fit (NRMSE fit %)', '', '| channel | fitted segment | held-out |',
+              '| --- | --- | --- |']
+    for c in CHANNELS:
+        tr = report['fit_percent']['train'].get(c)
+        ho = report['fit_percent']['heldout'].get(c)
+        lines.append(f'| {c} | {"-" if tr is None else f"{tr:.2f}"} | '
+                     f'{"-" if ho is None else f"{ho:.2f}"} |')
+    lines += ['', f'Held-out segment from t = {ident.split:.2f} s (free-run simulation from the '
+              'state at the end of the fitted segment).', '', '## Data checks', '']
+    issues = ident.checks.get('issues', [])
+    lines += ([f'- {i["severity"]} {i["topic"]} {i["kind"]} x{i["count"]} {i["detail"]}'
+               for i in issues] or ['No issue found.'])
+    lines += ['', '## Solver', '',
+              f'{report["solver"]["nfev"]} evaluations, {report["solver"]["windows"]} '
+              f'shooting windows, {report["solver"]["wall_time_s"]:.1f} s, '
+              f'{report["solver"]["message"]}', '']
+    for p in plots:
+        lines.append(f'![{p}]({p})')
+    return '\n'.join(lines) + '\n'
+
+
+def plot(ident: Identification, out: Path) -> list[str]:
+    """Measured vs simulated (like the paper's Fig. 15) and residuals per channel (PNGs)."""
+    import matplotlib  # noqa: PLC0415
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt  # noqa: PLC0415
+    res = ident.fit
+    files = []
+    fig, axes = plt.subplots(len(CHANNELS), 1, figsize=(10, 9), sharex=True)
+    for ax, c in zip(axes, CHANNELS):
+        tr = res.train[c]
+        ax.plot(tr.t, tr.y, '.', ms=2, color='0.4', label='measured')
+        ax.plot(tr.t, tr.yhat, '-', lw=1, color='C0', label='model (fitted)')
+        if c in ident.heldout:
+            ho = ident.heldout[c]
+            ax.plot(ho.t, ho.y, '.', ms=2, color='0.6')
+            ax.plot(ho.t, ho.yhat, '-', lw=1, color='C3', label='model (held-out free run)')
+        ax.axvline(ident.split, color='k', lw=0.5, ls='--')
+        ax.set_ylabel(f'{CHANNEL_TITLES[c]} [{CHANNEL_UNITS[c]}]')
+    axes[0].legend(loc='best', fontsize=8)
+    axes[-1].set_xlabel('time [s]')
+    fig.suptitle('measured vs simulated')
+    fig.tight_layout()
+    fig.savefig(out / 'fit.png', dpi=110)
+    plt.close(fig)
+    files.append('fit.png')
+    fig, axes = plt.subplots(len(CHANNELS), 1, figsize=(10, 9), sharex=True)
+    for ax, c in zip(axes, CHANNELS):
+        tr = res.train[c]
+        scale = 1e3 if CHANNEL_UNITS[c] == 'm' else 1.0
+        ax.plot(tr.t, scale * (tr.y - tr.yhat), '.', ms=2, color='C0')
+        if c in ident.heldout:
+            ho = ident.heldout[c]
+            ax.plot(ho.t, scale * (ho.y - ho.yhat), '.', ms=2, color='C3')
+        ax.axhline(0, color='k', lw=0.5)
+        ax.set_ylabel(f'{c} [{"mm" if scale == 1e3 else CHANNEL_UNITS[c]}]')
+    axes[-1].set_xlabel('time [s]')
+    fig.suptitle('residuals (measured - model)')
+    fig.tight_layout()
+    fig.savefig(out / 'residuals.png', dpi=110)
+    plt.close(fig)
+    files.append('residuals.png')
+    return files
+
+
+def write(ident: Identification, out_dir: str | Path, *, plots: bool = True) -> dict:
+    """Write identified.yaml, report.json, report.md (+ fit.png, residuals.png) to out_dir.
+
+    Returns the report dict. Raises IdentError when out_dir cannot be written.
+    """
+    out = Path(out_dir)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise IdentError(f'cannot create output directory {out}: {err}') from err
+    report = report_dict(ident)
+    res = ident.fit
+    header = (f'identified by kf_board_ros identify from {ident.data.source}\n'
+              f'M = {res.params.M:.6g} kg, m = {res.params.m:.6g} kg, u = {res.u:.6g} N m, '
+              f'mu = {res.params.mu:.6g}')
+    extra = None
+    if ident.data.tu.size and not ident.data.constant_torque:
+        extra = {'torque_profile_times': [float(t - ident.data.tu[0]) for t in ident.data.tu],
+                 'torque_profile_values': [float(v) for v in ident.data.uu]}
+    files = []
+    try:
+        (out / 'identified.yaml').write_text(to_ros_yaml(res.params, extra=extra,
+                                                         header=header))
+        (out / 'report.json').write_text(json.dumps(report, indent=2, allow_nan=False))
+        if plots:
+            files = plot(ident, out)
+        (out / 'report.md').write_text(markdown(ident, report, files))
+    except OSError as err:
+        raise IdentError(f'cannot write the report to {out}: {err}') from err
+    return report
+
