@@ -75,6 +75,8 @@ _STATE_SCALE = np.array([1e-3, 1e-2, 1e-2, 0.1])  # nuisance units: x1, theta, v
 # nearly unobservable and would otherwise be a null direction of the problem
 _STATE_PRIOR_Z = np.array([5.0, 20.0, 10.0, 30.0])
 _FD_STEP = 1e-5
+_CENTRAL_STEP = 1e-4
+STATS_RTOL = 1e-11  # integrator tolerance of the Jacobian used for the statistics
 _FAIL_RESIDUAL = 1e3
 
 
@@ -425,18 +427,28 @@ class _Problem:
         self._cache_r = r
         return r
 
-    def jacobian(self, x: np.ndarray) -> np.ndarray:
+    def jacobian(self, x: np.ndarray, central: bool = False) -> np.ndarray:
+        """Grouped finite-difference Jacobian (forward; central for the statistics)."""
         r0 = self.residual(x)
         lo, hi = self.zbounds_full()
         J = np.zeros((self.n_res, x.size))
+        step = _CENTRAL_STEP if central else _FD_STEP
         for j in range(self.ng):
-            h = _FD_STEP * max(1.0, abs(x[j]))
-            if x[j] + h > hi[j]:
-                h = -h
+            h = step * (1.0 if central else max(1.0, abs(x[j])))
             xp = x.copy()
+            xm = x.copy()
+            two_sided = central and x[j] - h >= lo[j] and x[j] + h <= hi[j]
+            if not two_sided and x[j] + h > hi[j]:
+                h = -h
             xp[j] += h
             self._cache_x = None
-            J[:, j] = (self.residual(xp) - r0) / h
+            rp = self.residual(xp)
+            if two_sided:
+                xm[j] -= h
+                self._cache_x = None
+                J[:, j] = (rp - self.residual(xm)) / (2 * h)
+            else:
+                J[:, j] = (rp - r0) / h
         zg, zs = self.split(x)
         params, meas = self.build(self.values(zg))
         n0 = self.n_data + len(self.priors)
@@ -444,13 +456,20 @@ class _Problem:
             for i in range(4):
                 J[n0 + 4 * k + i, self.ng + 4 * k + i] = 1.0 / _STATE_PRIOR_Z[i]
         for i in range(4):
-            h = _FD_STEP * max(1.0, float(np.max(np.abs(zs[:, i]))))
+            h = step * (1.0 if central else max(1.0, float(np.max(np.abs(zs[:, i])))))
             zp = zs.copy()
             zp[:, i] += h
             blocks = self._blocks(params, meas, zp)
+            if central:
+                zm = zs.copy()
+                zm[:, i] -= h
+                minus = self._blocks(params, meas, zm)
             for k, blk in enumerate(blocks):
                 a, b = self.offsets[k], self.offsets[k + 1]
-                J[a:b, self.ng + 4 * k + i] = (blk - r0[a:b]) / h
+                if central:
+                    J[a:b, self.ng + 4 * k + i] = (blk - minus[k]) / (2 * h)
+                else:
+                    J[a:b, self.ng + 4 * k + i] = (blk - r0[a:b]) / h
         self._cache_x = x.copy()
         self._cache_r = r0
         return J
@@ -510,6 +529,22 @@ def _priors(calibration: CalibrationResult | None, fixed_total_mass, use_frictio
 
 
 # --------------------------------------------------------------------------- statistics
+def scale_anchors(names: Sequence[str], params0: BoardParams, priors: Sequence[str],
+                  constant_torque: bool = True) -> list[str]:
+    """What fixes the common scale of the masses, torque, I, d_c...: priors and fixed
+    non-zero members of the scale group. Empty: the scale is exactly free (a null direction).
+    """
+    anchors = list(priors)
+    for n in ('M', 'm', 'I', 'd_c', 'wheel_inertia', 'viscous_friction', 'motor_torque_speed'):
+        if n not in names and getattr(params0, n) > 0:
+            anchors.append(f'assumed {n} = {getattr(params0, n):g}')
+    torque_free = 'torque_gain' in names or ('torque' in names and constant_torque)
+    applied = params0.torque_gain * params0.torque
+    if not torque_free and (applied != 0 or not constant_torque):
+        anchors.append('assumed applied torque (torque, torque_gain)')
+    return anchors
+
+
 def _statistics(prob: _Problem, x: np.ndarray, J: np.ndarray, r: np.ndarray,
                 unidentifiable_sd: float) -> tuple:
     ng = prob.ng
@@ -528,6 +563,20 @@ def _statistics(prob: _Problem, x: np.ndarray, J: np.ndarray, r: np.ndarray,
             igg -= ign @ np.linalg.pinv(inn) @ ign.T
         # cross-window terms are zero except through the priors (which do not depend on states)
     igg = 0.5 * (igg + igg.T)
+    names = prob.space.names
+    members = [n for n in names if n in SCALE_GROUP and prob.space.log[names.index(n)]]
+    anchors = scale_anchors(names, prob.params0, [p[0] for p in prob.priors],
+                            prob.constant)
+    u_scale = None
+    if members:
+        u_scale = np.array([1.0 if n in members else 0.0 for n in names]) / math.sqrt(
+            len(members))
+        proj_scale = float(u_scale @ igg @ u_scale)
+    if members and not anchors:
+        # the equations are exactly invariant under the common scaling: remove what finite
+        # differences leave of its curvature, so that it shows as a null direction
+        proj = np.eye(ng) - np.outer(u_scale, u_scale)
+        igg = proj @ igg @ proj
     lam, vec = np.linalg.eigh(igg)
     lam_max = max(float(lam.max()), 1e-300)
     null = lam <= 1e-10 * lam_max
@@ -546,7 +595,6 @@ def _statistics(prob: _Problem, x: np.ndarray, J: np.ndarray, r: np.ndarray,
     with np.errstate(invalid='ignore', divide='ignore'):
         corr = cov_p / np.outer(np.sqrt(np.diag(cov_p)), np.sqrt(np.diag(cov_p)))
     corr = np.where(np.isfinite(corr), corr, 0.0)
-    names = prob.space.names
     directions = []
     for i in np.argsort(-sd_dir):
         if not (sd_dir[i] > unidentifiable_sd):
@@ -560,12 +608,11 @@ def _statistics(prob: _Problem, x: np.ndarray, J: np.ndarray, r: np.ndarray,
                         for n, c in comps.items())
         directions.append(Direction(comps, float(sd_dir[i]), kind, text))
     # the exact scale direction: common log-scaling of the free scale-group members
-    members = [n for n in names if n in SCALE_GROUP and prob.space.log[names.index(n)]]
-    scale = {'members': members, 'sd_log': None, 'identifiable': None}
+    scale = {'members': members, 'sd_log': None, 'identifiable': None,
+             'anchored_by': anchors}
     if members:
-        u = np.array([1.0 if n in members else 0.0 for n in names]) / math.sqrt(len(members))
-        proj = float(u @ igg @ u)
-        scale['sd_log'] = (math.sqrt(s2 / proj) if proj > 1e-10 * lam_max else float('inf'))
+        exact = not anchors or proj_scale <= 1e-10 * lam_max
+        scale['sd_log'] = float('inf') if exact else math.sqrt(s2 / proj_scale)
         scale['identifiable'] = bool(scale['sd_log'] <= unidentifiable_sd)
     return s2, cov_p, sd, corr, tuple(directions), scale
 
@@ -645,21 +692,21 @@ def fit(data: FitData | object, params0: BoardParams,
             x0 = np.clip(prob.x0(z, states), lo, hi)
             sol = least_squares(prob.residual, x0, jac=prob.jacobian, bounds=(lo, hi),
                                 method='trf', x_scale='jac', max_nfev=max_nfev,
-                                xtol=1e-10, ftol=1e-10, gtol=1e-10)
+                                xtol=1e-8, ftol=1e-8, gtol=1e-8)
             nfev += sol.nfev
             z = sol.x[:prob.ng]
-        J = prob.jacobian(sol.x)
+        # statistics from a central-difference Jacobian at a finer integrator tolerance
+        prob.rtol = min(rtol, STATS_RTOL)
+        prob._cache_x = None
+        J = prob.jacobian(sol.x, central=True)
         r = prob.residual(sol.x)
+        prob.rtol = rtol
+        prob._cache_x = None
         s2, cov, sd, corr, directions, scale = _statistics(prob, sol.x, J, r,
                                                            unidentifiable_sd)
         values = prob.values(z)
         params, meas = prob.build(values)
         traces = {c: ChannelTrace(*v) for c, v in prob.traces(sol.x).items()}
-        anchors = [p[0] for p in priors]
-        for n in ('I', 'd_c', 'wheel_inertia', 'viscous_friction', 'motor_torque_speed'):
-            if n not in space.names and getattr(params0, n) > 0:
-                anchors.append(f'assumed {n} = {getattr(params0, n):g}')
-        scale['anchored_by'] = anchors
         std = dict(zip(space.names, (float(v) for v in sd)))
         intervals = {n: (values[n] - 1.96 * std[n], values[n] + 1.96 * std[n])
                      for n in space.names}
