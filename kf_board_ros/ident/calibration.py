@@ -172,6 +172,9 @@ def fit_take(take: Experiment | tuple[np.ndarray, np.ndarray], hanging_mass: flo
         t, x = t[sel], x[sel]
     disp = np.abs(x - x[0])
     span = float(disp.max())
+    if not span < 100.0:
+        raise CalibrationError(f'calibration take {label}: implausible board displacement '
+                               f'{span:.3g} m (a take is under a few metres)')
     if span < 5e-3:
         raise CalibrationError(f'calibration take {label}: the board moves {span * 1e3:.2f} mm '
                                '(no pull recorded)')
@@ -187,8 +190,11 @@ def fit_take(take: Experiment | tuple[np.ndarray, np.ndarray], hanging_mass: flo
         return x0 + 0.5 * a * np.maximum(0.0, t - tr) ** 2 - x
 
     z0 = np.array([float(np.median(x[~late])) if np.any(~late) else x[0], sign * a0, tr0])
-    sol = least_squares(resid, z0, method='lm', x_scale=np.array([1e-3, abs(a0), 0.05]))
-    if not sol.success:
+    try:
+        sol = least_squares(resid, z0, method='lm', x_scale=np.array([1e-3, abs(a0), 0.05]))
+    except ValueError as err:
+        raise CalibrationError(f'calibration take {label}: parabola fit failed: {err}') from err
+    if not sol.success or not np.all(np.isfinite(sol.x)):
         raise CalibrationError(f'calibration take {label}: parabola fit failed: {sol.message}')
     n = t.size
     r = sol.fun
