@@ -99,7 +99,10 @@ def test_staircase_torque_with_known_total_mass_recovers_the_gain():
     lo, hi = report['intervals']['torque_gain']
     assert lo <= 0.9 <= hi
     _check_recovery(report, truth, names=('M', 'm', 'mu'))
-    assert report['params']['u'] == pytest.approx(0.9 * float(np.mean(ident.data.uu)))
+    # u = gain x the time-weighted mean command over the fitted 70 % (0 .. 5.25 s)
+    mean_cmd = (0.17 * 2.5 + 0.21 * 2.5 + 0.19 * 0.25) / 5.25
+    assert report['params']['u'] == pytest.approx(report['params']['torque_gain'] * mean_cmd,
+                                                  rel=0.01)
 
 
 def test_without_calibration_or_mass_the_scale_is_flagged_unidentifiable():

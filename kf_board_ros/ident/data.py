@@ -57,6 +57,16 @@ class FitData:
         """True when the command log holds a single value (or is absent)."""
         return self.uu.size == 0 or bool(np.ptp(self.uu) <= 1e-12 * max(1.0, abs(self.uu[0])))
 
+    def mean_command(self) -> float:
+        """Time-weighted mean of the torque command over the data span [N m] (nan: none)."""
+        if self.uu.size == 0:
+            return float('nan')
+        edges = np.clip(np.concatenate([self.tu, [self.t_end]]), self.t_start, self.t_end)
+        w = np.diff(edges)
+        if w.sum() <= 0:
+            return float(self.uu[-1])
+        return float(np.sum(w * self.uu) / w.sum())
+
     def segment(self, t_lo: float, t_hi: float) -> FitData:
         """The samples with t_lo <= t < t_hi (the command table is kept whole)."""
         b = (self.tb >= t_lo) & (self.tb < t_hi)
