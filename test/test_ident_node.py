@@ -1,0 +1,147 @@
+"""identification_node: live plant topics in, identified parameters out (loopback ROS)."""
+import json
+import time
+
+import numpy as np
+import pytest
+
+from kf_board_ros.ident.errors import DataError, IdentError
+from kf_board_ros.ident.live import LiveBuffer
+from kf_board_ros.ident.synthetic import synthesize
+from kf_board_ros.model.params import BoardParams, load_params
+
+START = BoardParams.paper_experiment()
+TRUTH = START.replace(M=0.1, m=0.066, torque=0.2, mu=0.07)
+
+
+def test_live_buffer_is_bounded_and_refuses_bad_samples():
+    buf = LiveBuffer(window=1.0, max_samples=50)
+    for i in range(200):
+        buf.add_board(10.0 + i * 0.01, 0.0, 0.0, 0.0)
+    assert buf.counts()['board/pose'] == 50
+    buf2 = LiveBuffer(window=0.5)
+    for i in range(100):
+        buf2.add_board(10.0 + i * 0.01, 0.0, 0.0, 0.0)
+    assert buf2.counts()['board/pose'] == 51          # 0.5 s at 100 Hz, both ends
+    assert not buf2.add_board(float('nan'), 0, 0, 0)
+    assert not buf2.add_board(5.0, 0, 0, 0)             # back in time
+    assert not buf2.add_joint(20.0, float('inf'))
+    assert not buf2.add_command(0.0, 0.1)               # unset stamp
+    assert buf2.rejected == {'board/pose': 2, 'slider/pose': 0, 'joint_states': 1,
+                             'motor/torque_command': 1}
+    with pytest.raises(DataError, match='slider/pose'):
+        buf2.experiment()
+    with pytest.raises(IdentError, match='window'):
+        LiveBuffer(window=0.0)
+
+
+def _publish_experiment(node, exp, executor, deadline):
+    from geometry_msgs.msg import PoseStamped
+    from rclpy.qos import qos_profile_sensor_data
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import Float64
+    best_effort = qos_profile_sensor_data
+    pubs = {'board': node.create_publisher(PoseStamped, 'board/pose', best_effort),
+            'slider': node.create_publisher(PoseStamped, 'slider/pose', best_effort),
+            'joint': node.create_publisher(JointState, 'joint_states', 100),
+            'cmd': node.create_publisher(Float64, 'motor/torque_command', 10)}
+
+    def pose(t, p):
+        msg = PoseStamped()
+        sec = int(t)
+        msg.header.stamp.sec, msg.header.stamp.nanosec = sec, int(round((t - sec) * 1e9))
+        msg.header.frame_id = 'world'
+        msg.pose.position.x, msg.pose.position.y, msg.pose.position.z = (float(v) for v in p)
+        msg.pose.orientation.w = 1.0
+        return msg
+    events = []
+    for t, p in zip(exp.board.stamp, exp.board.position):
+        events.append((t, 'board', pose(t, p)))
+    for t, p in zip(exp.slider.stamp, exp.slider.position):
+        events.append((t, 'slider', pose(t, p)))
+    for t, th in zip(exp.crank.stamp, exp.crank.position):
+        msg = JointState()
+        sec = int(t)
+        msg.header.stamp.sec, msg.header.stamp.nanosec = sec, int(round((t - sec) * 1e9))
+        msg.name = ['crank']
+        msg.position = [float(th)]
+        events.append((t, 'joint', msg))
+    events.sort(key=lambda e: e[0])
+    pubs['cmd'].publish(Float64(data=float(exp.torque_command.value[0])))
+    for i, (_, kind, msg) in enumerate(events):
+        pubs[kind].publish(msg)
+        if i % 20 == 0:
+            executor.spin_once(timeout_sec=0.002)
+        assert time.monotonic() < deadline, 'publishing took too long'
+
+
+@pytest.mark.ros
+def test_node_identifies_on_trigger_and_writes_params(ros_context, tmp_path):
+    from rclpy.executors import MultiThreadedExecutor
+    from rclpy.node import Node
+    from rclpy.parameter import Parameter
+    from std_msgs.msg import String
+    from std_srvs.srv import Trigger
+
+    from kf_board_ros.ros.identification_node import IdentificationNode
+
+    out = tmp_path / 'live.yaml'
+    node = IdentificationNode(context=ros_context, namespace='/kf_board', parameter_overrides=[
+        Parameter('total_mass', value=TRUTH.M + TRUTH.m), Parameter('window', value=30.0),
+        Parameter('params_out', value=str(out))])
+    peer = Node('ident_test_peer', context=ros_context, namespace='/kf_board')
+    executor = MultiThreadedExecutor(num_threads=3, context=ros_context)
+    executor.add_node(node)
+    executor.add_node(peer)
+    results = []
+    peer.create_subscription(String, 'identification/result',
+                             lambda m: results.append(json.loads(m.data)), 10)
+    client = peer.create_client(Trigger, 'identification_node/identify')
+    try:
+        assert client.wait_for_service(timeout_sec=10.0)
+        # before any data: a clear failure, not a crash
+        fut = client.call_async(Trigger.Request())
+        executor.spin_until_future_complete(fut, timeout_sec=30.0)
+        assert fut.result() is not None and fut.result().success is False
+        assert 'no board/pose' in fut.result().message
+        # rejected parameter values
+        bad = node.set_parameters([Parameter('M', value=-1.0)])
+        assert not bad[0].successful
+        run = synthesize(TRUTH, 5.0, np.random.default_rng(12), t0=1000.0)
+        deadline = time.monotonic() + 60.0
+        time.sleep(0.5)  # discovery of the publishers
+        _publish_experiment(peer, run.experiment, executor, deadline)
+        end = time.monotonic() + 2.0
+        while time.monotonic() < end:
+            executor.spin_once(timeout_sec=0.05)
+        counts = node._buffer.counts()
+        assert counts['board/pose'] > 0.9 * len(run.experiment.board)
+        fut = client.call_async(Trigger.Request())
+        executor.spin_until_future_complete(fut, timeout_sec=120.0)
+        res = fut.result()
+        assert res is not None and res.success, res and res.message
+        end = time.monotonic() + 5.0
+        while not results and time.monotonic() < end:
+            executor.spin_once(timeout_sec=0.05)
+        assert results, 'no result published'
+        params = results[-1]['params']
+        for name, true in (('M', TRUTH.M), ('m', TRUTH.m), ('u', TRUTH.torque),
+                           ('mu', TRUTH.mu)):
+            assert params[name] == pytest.approx(true, rel=0.02), name
+        written = load_params(out)
+        assert written.M == pytest.approx(params['M'])
+    finally:
+        executor.shutdown()
+        peer.destroy_node()
+        node.destroy_node()
+
+
+@pytest.mark.ros
+def test_node_runs_as_a_module_and_stops_on_sigint(spawn):
+    import signal
+    proc = spawn('kf_board_ros.ros.identification_node', '--ros-args', '-p', 'fit_period:=0.0',
+                 '-p', 'window:=10.0')
+    time.sleep(4.0)
+    assert proc.poll() is None, proc.stdout.read().decode()
+    proc.send_signal(signal.SIGINT)
+    assert proc.wait(timeout=15) in (0, -signal.SIGINT)
