@@ -41,7 +41,7 @@ from scipy.optimize import least_squares
 
 from kf_board_ros.ident.calibration import CalibrationResult
 from kf_board_ros.ident.data import CHANNELS, FitData, noise_estimate, prepare
-from kf_board_ros.ident.errors import FitError
+from kf_board_ros.ident.errors import DataError, FitError
 from kf_board_ros.model.errors import ModelError
 from kf_board_ros.model.params import BoardParams, field_names
 from kf_board_ros.model.simulator import simulate
@@ -623,7 +623,8 @@ def fit(data: FitData | object, params0: BoardParams,
         fixed_total_mass: float | tuple[float, float] | None = None,
         calibration: CalibrationResult | None = None,
         offsets: Sequence[str] = DEFAULT_OFFSETS, start: Mapping[str, float] | None = None,
-        window: float = 1.5, warmup_window: float | None = 0.3, rtol: float = 1e-9,
+        window: float = 1.5, warmup_window: float | None = 0.3, warmup_span: float = 4.0,
+        rtol: float = 1e-9,
         workers: int = 2, max_nfev: int = 60, use_calibration_friction: bool = True,
         unidentifiable_sd: float = 0.1, sigma: Mapping[str, float] | None = None) -> FitResult:
     """Fit the model to one experiment (multiple shooting, least squares).
@@ -639,7 +640,7 @@ def fit(data: FitData | object, params0: BoardParams,
         offsets: measurement parameters added to ``free`` with default bounds.
         start: starting values overriding params0 (physical units).
         window: shooting window length [s]; warmup_window: a first pass with shorter windows
-            (robust against a far start), None to skip.
+            over the first ``warmup_span`` [s] (robust against a far start), None to skip.
         rtol: integrator tolerance of the fit. workers: threads for the window simulations.
         max_nfev: iteration limit per pass.
         unidentifiable_sd: a direction with a larger sd (log units: relative) is reported.
@@ -674,19 +675,30 @@ def fit(data: FitData | object, params0: BoardParams,
     try:
         z = space.z0.copy()
         nfev = 0
-        passes = ([warmup_window] if warmup_window and warmup_window < window else []) + [window]
+        # passes: (window, data): a warm-up with short windows on the first few seconds
+        # (robust against a far start, and cheap), the full fit, a refit with the noise
+        # levels re-estimated from its residuals
+        passes: list[tuple[float, FitData]] = []
+        if warmup_window and warmup_window < window:
+            t_w = min(data.t_end, data.t_start + warmup_span)
+            try:
+                passes.append((warmup_window, data.segment(data.t_start, t_w + 1e-9)))
+            except DataError:
+                pass
+        passes.append((window, data))
         if refine:
-            passes.append(window)
+            passes.append((window, data))
         prob = None
         sol = None
-        for i, win in enumerate(passes):
-            if refine and i == len(passes) - 1 and prob is not None and sol is not None:
+        for i, (win, dat) in enumerate(passes):
+            same = prob is not None and sol is not None and win == prob_window and \
+                dat is prob.data
+            if refine and i == len(passes) - 1 and same:
                 tr = prob.traces(sol.x)
                 sig = {c: max(float(np.sqrt(np.mean((tr[c][1] - tr[c][2]) ** 2))),
                               2e-5 if c != 'theta' else 1e-4) for c in CHANNELS}
-            states = sol.x[prob.ng:].reshape(prob.nw, 4) if (
-                prob is not None and sol is not None and win == prob_window) else None
-            prob = _Problem(data, params0, space, win, sig, priors, rtol, executor, pad)
+            states = sol.x[prob.ng:].reshape(prob.nw, 4) if same else None
+            prob = _Problem(dat, params0, space, win, sig, priors, rtol, executor, pad)
             prob_window = win
             lo, hi = prob.zbounds_full()
             x0 = np.clip(prob.x0(z, states), lo, hi)
