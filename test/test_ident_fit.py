@@ -57,9 +57,11 @@ def test_calibrated_fit_recovers_m_m_u_mu_within_2_percent_and_intervals_cover(c
 def test_calibrated_fit_measures_offsets_and_scores_held_out(calibrated):
     truth, ident, report = calibrated
     meas = report['measurement']
-    # slider marker - board marker offsets of the default SensorModel: (0.006-0.04, 0.012-0.06)
+    # default SensorModel: slider marker x relative to the board marker 0.006 - 0.04 m,
+    # slider marker 0.012 m above the slider centre (the crank axis is at z = 0)
     assert meas['slider_offset_x'] == pytest.approx(0.006 - 0.04, abs=2e-4)
-    assert meas['slider_offset_z'] == pytest.approx(0.012 - 0.06, abs=2e-4)
+    assert meas['slider_offset_z'] == pytest.approx(0.012, abs=2e-4)
+    assert report['sigma']['slider_x'] == pytest.approx(2e-4, rel=0.25)
     for channel in ('x1', 'slider_x', 'theta'):
         assert report['fit_percent']['heldout'][channel] > 90.0
         assert report['fit_percent']['train'][channel] > 90.0

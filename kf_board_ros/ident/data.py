@@ -2,8 +2,11 @@
 
 Channels (all SI):
     x1       board marker x [m] at the mocap stamps (board/pose)
-    slider_x slider marker x minus board marker x [m] (frames where both bodies were seen)
-    slider_z slider marker z minus board marker z [m]
+    slider_x slider marker x [m] (slider/pose); the model predicts it as the board marker x
+             plus the slider's position relative to the crank axis plus a constant offset, so
+             the noise of the two bodies stays independent (a difference of two noisy markers
+             would correlate the channels); reports show it relative to the model board
+    slider_z slider marker z [m]
     theta    encoder crank angle [rad] at the encoder stamps (joint_states, joint crank)
 and the torque command as a zero-order-hold table. Times are seconds relative to ``t_ref``
 (the first stamp of any stream), so epoch stamps keep their precision.
@@ -24,8 +27,8 @@ CHANNEL_UNITS = {'x1': 'm', 'slider_x': 'm', 'slider_z': 'm', 'theta': 'rad'}
 class FitData:
     """Measured channels of one experiment on relative time [s].
 
-    tb, x1: board stamps and board marker x (n_b,); ts, sx, sz: paired mocap frames and the
-    slider-minus-board marker x, z (n_s,); te, theta: encoder stamps and crank angle (n_e,);
+    tb, x1: board stamps and board marker x (n_b,); ts, sx, sz: slider stamps and slider
+    marker x, z (n_s,); te, theta: encoder stamps and crank angle (n_e,);
     tu, uu: torque command table (change points, ZOH) [s], [N m] (empty if no command log);
     t_ref: absolute stamp of relative 0 [s]; source: where the data came from.
     """
@@ -103,41 +106,26 @@ def _clean(name: str, source: str, stamp: np.ndarray, *values: np.ndarray) -> No
         raise DataError(f'{source}: {name} has {int(np.sum(d == 0))} duplicate stamps')
 
 
-def prepare(experiment, *, pair_tolerance: float = 2.0e-3, min_samples: int = 50) -> FitData:
-    """Align an Experiment's plant streams for fitting.
+def prepare(experiment, *, min_samples: int = 50) -> FitData:
+    """Align an Experiment's plant streams for fitting (relative time, command change points).
 
-    Board and slider poses are paired frame by frame (stamps within ``pair_tolerance`` [s]);
-    the command log is reduced to its change points. Raises DataError naming the stream for
-    empty streams, NaN stamps/values, unsorted or duplicate stamps, too few samples.
+    Raises DataError naming the stream for empty streams, NaN stamps/values, unsorted or
+    duplicate stamps, too few samples.
     """
     source = getattr(experiment, 'source', '') or 'experiment'
     board, slider, crank = experiment.board, experiment.slider, experiment.crank
     command = experiment.torque_command
-    _clean('board/pose', source, board.stamp, board.position[:, 0], board.position[:, 2])
+    _clean('board/pose', source, board.stamp, board.position[:, 0])
     _clean('slider/pose', source, slider.stamp, slider.position[:, 0], slider.position[:, 2])
     _clean('joint_states', source, crank.stamp, crank.position)
     if len(command):
         _clean('motor/torque_command', source, command.stamp, command.value)
+    for name, series in (('board/pose', board), ('slider/pose', slider),
+                         ('joint_states', crank)):
+        if len(series) < min_samples:
+            raise DataError(f'{source}: {name} has {len(series)} samples (need >= '
+                            f'{min_samples})')
     t_ref = float(min(board.stamp[0], slider.stamp[0], crank.stamp[0]))
-    tb = board.stamp - t_ref
-    tsl = slider.stamp - t_ref
-    # pair slider frames with board frames
-    j = np.clip(np.searchsorted(tb, tsl), 1, tb.size - 1) if tb.size > 1 else np.zeros(
-        tsl.size, dtype=int)
-    if tb.size > 1:
-        left = np.abs(tsl - tb[j - 1]) <= np.abs(tsl - tb[j])
-        j = np.where(left, j - 1, j)
-    ok = np.abs(tsl - tb[j]) <= pair_tolerance
-    if ok.sum() < min_samples:
-        raise DataError(f'{source}: only {int(ok.sum())} slider/pose frames have a board/pose '
-                        f'frame within {pair_tolerance * 1e3:.1f} ms (need >= {min_samples})')
-    ts = tsl[ok]
-    sx = slider.position[ok, 0] - board.position[j[ok], 0]
-    sz = slider.position[ok, 2] - board.position[j[ok], 2]
-    te = crank.stamp - t_ref
-    for name, arr in (('board/pose', tb), ('joint_states', te)):
-        if arr.size < min_samples:
-            raise DataError(f'{source}: {name} has {arr.size} samples (need >= {min_samples})')
     if len(command):
         tc = command.stamp - t_ref
         uc = command.value
@@ -145,7 +133,9 @@ def prepare(experiment, *, pair_tolerance: float = 2.0e-3, min_samples: int = 50
         tu, uu = tc[change], uc[change]
     else:
         tu = uu = np.zeros(0)
-    return FitData(tb=tb, x1=board.position[:, 0].copy(), ts=ts, sx=sx, sz=sz, te=te,
+    return FitData(tb=board.stamp - t_ref, x1=board.position[:, 0].copy(),
+                   ts=slider.stamp - t_ref, sx=slider.position[:, 0].copy(),
+                   sz=slider.position[:, 2].copy(), te=crank.stamp - t_ref,
                    theta=crank.position.copy(), tu=tu, uu=uu.astype(float), t_ref=t_ref,
                    source=source)
 

@@ -5,7 +5,7 @@ Measured channels (see :mod:`kf_board_ros.ident.data`): board marker x, slider-m
 y_w = (x1, theta, v, omega) is the core simulator (events located) with
 
     x1      = x1(t - tau)                             (board marker; its offset is in x1_w)
-    slider  = (x2 - x1, z2)(t - tau) + (slider_offset_x, slider_offset_z)
+    slider  = (x2, z2)(t - tau) + (slider_offset_x, slider_offset_z)     (slider marker)
     theta   = theta(t) + encoder_offset
 
 with tau = ``sensor_latency`` (mocap stamps lag the encoder by tau). Every window has its own
@@ -99,15 +99,27 @@ class Direction:
 
 @dataclasses.dataclass(frozen=True)
 class ChannelTrace:
-    """One measured channel and the model's prediction: t [s], y, yhat (same units)."""
+    """One measured channel and the model's prediction: t [s], y, yhat (same units).
+
+    ref: a reference subtracted from both for display and the fit % (the model board x for
+    the slider x channel, so that it shows the slider relative to the board), or None.
+    """
 
     t: np.ndarray
     y: np.ndarray
     yhat: np.ndarray
+    ref: np.ndarray | None = None
+
+    def shown(self) -> tuple[np.ndarray, np.ndarray]:
+        """(y, yhat) minus the reference."""
+        if self.ref is None:
+            return self.y, self.yhat
+        return self.y - self.ref, self.yhat - self.ref
 
     def nrmse_fit(self) -> float:
         """NRMSE fit percentage 100 (1 - |y - yhat| / |y - mean(y)|) (MATLAB's compare)."""
-        den = float(np.linalg.norm(self.y - self.y.mean()))
+        y, _ = self.shown()
+        den = float(np.linalg.norm(y - y.mean()))
         if den == 0.0 or self.y.size == 0:
             return float('nan')
         return 100.0 * (1.0 - float(np.linalg.norm(self.y - self.yhat)) / den)
@@ -356,7 +368,8 @@ class _Problem:
 
     def simulate_window(self, w: _Window, params: BoardParams, meas: Mapping[str, float],
                         zs: np.ndarray, t_extra: np.ndarray | None = None):
-        """Simulate one window; return (x1, sx, sz, theta predictions, trajectory)."""
+        """Simulate one window; return the predictions of x1, slider x, slider z, theta and
+        the model board x at the slider samples."""
         d = self.data
         tau = meas['sensor_latency']
         tb = d.tb[w.ib] - tau - w.ws
@@ -378,10 +391,10 @@ class _Problem:
         th = tr.theta[inv]
         nb, ns = tb.size, ts.size
         pb = x1[:nb]
-        psx = (x2 - x1)[nb:nb + ns] + meas['slider_offset_x']
+        psx = x2[nb:nb + ns] + meas['slider_offset_x']
         psz = z2[nb:nb + ns] + meas['slider_offset_z']
         pth = th[nb + ns:nb + ns + te.size] + meas['encoder_offset']
-        return pb, psx, psz, pth, tr, inv
+        return pb, psx, psz, pth, x1[nb:nb + ns]
 
     def window_residual(self, k: int, params: BoardParams, meas: Mapping[str, float],
                         zs: np.ndarray) -> np.ndarray:
@@ -389,7 +402,7 @@ class _Problem:
         d = self.data
         n = int(self.offsets[k + 1] - self.offsets[k])
         try:
-            pb, psx, psz, pth, _, _ = self.simulate_window(w, params, meas, zs)
+            pb, psx, psz, pth, _ = self.simulate_window(w, params, meas, zs)
         except ModelError:
             self.failures += 1
             return np.full(n, _FAIL_RESIDUAL)
@@ -480,26 +493,28 @@ class _Problem:
         return (np.concatenate([lo, np.full(n, -np.inf)]),
                 np.concatenate([hi, np.full(n, np.inf)]))
 
-    def traces(self, x: np.ndarray) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]:
-        """Per channel (t, y, yhat) over all windows."""
+    def traces(self, x: np.ndarray) -> dict[str, tuple]:
+        """Per channel (t, y, yhat, ref or None) over all windows."""
         zg, zs = self.split(x)
         params, meas = self.build(self.values(zg))
         d = self.data
-        acc = {c: ([], [], []) for c in CHANNELS}
+        acc = {c: ([], [], [], []) for c in CHANNELS}
         for k, w in enumerate(self.windows):
             try:
-                pb, psx, psz, pth, _, _ = self.simulate_window(w, params, meas, zs[k])
+                pb, psx, psz, pth, ref = self.simulate_window(w, params, meas, zs[k])
             except ModelError:
                 continue
-            for c, t, y, p in (('x1', d.tb[w.ib], d.x1[w.ib], pb),
-                               ('slider_x', d.ts[w.is_], d.sx[w.is_], psx),
-                               ('slider_z', d.ts[w.is_], d.sz[w.is_], psz),
-                               ('theta', d.te[w.ie], d.theta[w.ie], pth)):
+            for c, t, y, p, rf in (('x1', d.tb[w.ib], d.x1[w.ib], pb, None),
+                                   ('slider_x', d.ts[w.is_], d.sx[w.is_], psx, ref),
+                                   ('slider_z', d.ts[w.is_], d.sz[w.is_], psz, None),
+                                   ('theta', d.te[w.ie], d.theta[w.ie], pth, None)):
                 acc[c][0].append(t)
                 acc[c][1].append(y)
                 acc[c][2].append(p)
-        return {c: tuple(np.concatenate(v) if v else np.zeros(0) for v in acc[c])
-                for c in CHANNELS}
+                if rf is not None:
+                    acc[c][3].append(rf)
+        return {c: tuple(np.concatenate(v) if v else (None if i == 3 else np.zeros(0))
+                         for i, v in enumerate(acc[c])) for c in CHANNELS}
 
 
 # --------------------------------------------------------------------------- priors
@@ -782,7 +797,8 @@ def predict(result: FitResult, data: FitData, t0: float, y0: np.ndarray
     nb, ns = tm['x1'].size, tm['slider_x'].size
     out = {'x1': ChannelTrace(data.tb[sel['x1']], data.x1[sel['x1']], x1[:nb]),
            'slider_x': ChannelTrace(data.ts[sel['slider_x']], data.sx[sel['slider_x']],
-                                    (x2 - x1)[nb:nb + ns] + meas['slider_offset_x']),
+                                    x2[nb:nb + ns] + meas['slider_offset_x'],
+                                    x1[nb:nb + ns]),
            'slider_z': ChannelTrace(data.ts[sel['slider_z']], data.sz[sel['slider_z']],
                                     z2[nb:nb + ns] + meas['slider_offset_z']),
            'theta': ChannelTrace(data.te[sel['theta']], data.theta[sel['theta']],

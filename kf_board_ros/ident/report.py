@@ -12,13 +12,23 @@ import json
 import math
 from pathlib import Path
 
+import numpy as np
+
 from kf_board_ros.ident.data import CHANNEL_UNITS, CHANNELS
 from kf_board_ros.ident.errors import IdentError
 from kf_board_ros.ident.pipeline import Identification
 from kf_board_ros.model.params import to_ros_yaml
 
-CHANNEL_TITLES = {'x1': 'board x1', 'slider_x': 'slider x2 - x1', 'slider_z': 'slider z2',
-                  'theta': 'crank angle'}
+CHANNEL_TITLES = {'x1': 'board x1', 'slider_x': 'slider x2 - x1 (model)',
+                  'slider_z': 'slider z2', 'theta': 'crank angle - mean rate t'}
+
+
+def _display(channel: str, trace, rate: float) -> tuple[np.ndarray, np.ndarray]:
+    """What a plot shows: the slider relative to the model board, theta detrended."""
+    y, yhat = trace.shown()
+    if channel == 'theta':
+        return y - rate * trace.t, yhat - rate * trace.t
+    return y, yhat
 
 
 def _num(value: float) -> float | None:
@@ -71,7 +81,7 @@ def report_dict(ident: Identification) -> dict:
         'data': {'source': ident.data.source, 't_ref': ident.data.t_ref,
                  'span_s': [ident.data.t_start, ident.data.t_end],
                  'samples': {'board': int(ident.data.tb.size),
-                             'slider_pairs': int(ident.data.ts.size),
+                             'slider': int(ident.data.ts.size),
                              'encoder': int(ident.data.te.size),
                              'command_changes': int(ident.data.tu.size)}},
         'solver': {'cost': res.cost, 'nfev': res.nfev, 'success': res.success,
@@ -142,17 +152,21 @@ def plot(ident: Identification, out: Path) -> list[str]:
     import matplotlib.pyplot as plt  # noqa: PLC0415
     res = ident.fit
     files = []
+    th = res.train['theta']
+    rate = float(np.polyfit(th.t, th.y, 1)[0]) if th.t.size > 1 else 0.0
     fig, axes = plt.subplots(len(CHANNELS), 1, figsize=(10, 9), sharex=True)
     for ax, c in zip(axes, CHANNELS):
         tr = res.train[c]
-        ax.plot(tr.t, tr.y, '.', ms=2, color='0.4', label='measured')
-        ax.plot(tr.t, tr.yhat, '-', lw=1, color='C0', label='model (fitted)')
+        y, yhat = _display(c, tr, rate)
+        ax.plot(tr.t, y, '.', ms=2, color='0.4', label='measured')
+        ax.plot(tr.t, yhat, '-', lw=1, color='C0', label='model (fitted)')
         if c in ident.heldout:
             ho = ident.heldout[c]
-            ax.plot(ho.t, ho.y, '.', ms=2, color='0.6')
-            ax.plot(ho.t, ho.yhat, '-', lw=1, color='C3', label='model (held-out free run)')
+            y, yhat = _display(c, ho, rate)
+            ax.plot(ho.t, y, '.', ms=2, color='0.6')
+            ax.plot(ho.t, yhat, '-', lw=1, color='C3', label='model (held-out free run)')
         ax.axvline(ident.split, color='k', lw=0.5, ls='--')
-        ax.set_ylabel(f'{CHANNEL_TITLES[c]} [{CHANNEL_UNITS[c]}]')
+        ax.set_ylabel(f'{CHANNEL_TITLES[c]} [{CHANNEL_UNITS[c]}]', fontsize=8)
     axes[0].legend(loc='best', fontsize=8)
     axes[-1].set_xlabel('time [s]')
     fig.suptitle('measured vs simulated')
