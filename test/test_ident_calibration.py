@@ -81,6 +81,10 @@ def test_bad_takes_are_named_errors():
         fit_take((t, t ** 2), -1.0)
     with pytest.raises(CalibrationError, match='hanging mass'):
         fit_take((t, t ** 2), float('nan'))
+    # a walking experiment is not a pulley take
+    walk = synthesize(TRUTH, 2.0, np.random.default_rng(0)).experiment
+    with pytest.raises(CalibrationError, match='not a uniformly accelerated pull'):
+        fit_take(walk, 0.05)
 
 
 @settings(max_examples=40, deadline=None)

@@ -153,7 +153,7 @@ def _take_arrays(take: Experiment | tuple[np.ndarray, np.ndarray], label: str
 
 
 def fit_take(take: Experiment | tuple[np.ndarray, np.ndarray], hanging_mass: float, *,
-             end: float | None = None, label: str = '') -> TakeFit:
+             end: float | None = None, label: str = '', max_rms: float = 1e-3) -> TakeFit:
     """Acceleration of one take by least squares of x(t) = x0 + a/2 max(0, t - t_r)^2.
 
     Args:
@@ -161,6 +161,8 @@ def fit_take(take: Experiment | tuple[np.ndarray, np.ndarray], hanging_mass: flo
         hanging_mass: W [kg].
         end: use samples up to this time [s] after the first one (before the mass lands).
         label: name of the take in error messages.
+        max_rms: largest rms residual of the parabola [m]; more means the recording is not a
+            uniformly accelerated pull (the mass landed, the string went slack, not a take).
     """
     label = label or (getattr(take, 'source', '') or 'take')
     if not (math.isfinite(hanging_mass) and hanging_mass > 0):
@@ -204,6 +206,10 @@ def fit_take(take: Experiment | tuple[np.ndarray, np.ndarray], hanging_mass: flo
     except np.linalg.LinAlgError as err:
         raise CalibrationError(f'calibration take {label}: singular parabola fit: {err}') from err
     a = float(sol.x[1])
+    if math.sqrt(s2) > max_rms:
+        raise CalibrationError(f'calibration take {label}: not a uniformly accelerated pull '
+                               f'(parabola residual {math.sqrt(s2) * 1e3:.2f} mm rms > '
+                               f'{max_rms * 1e3:.2f} mm; trim the take before the mass lands)')
     if a * sign <= 0:
         raise CalibrationError(f'calibration take {label}: no acceleration found')
     return TakeFit(hanging_mass=float(hanging_mass), acceleration=abs(a),

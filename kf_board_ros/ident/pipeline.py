@@ -57,7 +57,7 @@ def check(experiment) -> dict:
         return {'source': getattr(experiment, 'source', ''), 'ok': True, 'issues': []}
     report = check_experiment(experiment)
     if not report.ok:
-        raise DataError(report.summary().replace('\n', '; '))
+        raise DataError('; '.join(line.strip() for line in report.summary().splitlines()))
     return report.to_dict()
 
 
