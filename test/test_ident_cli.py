@@ -55,13 +55,17 @@ def test_identify_from_bags_with_calibration_takes(bags, tmp_path, capsys):
 def test_identify_sqlite3_bag_with_total_mass_and_params_file(bags, tmp_path, capsys):
     root, _ = bags
     params_file = tmp_path / 'start.yaml'
-    params_file.write_text(to_ros_yaml(START.replace(mu=0.1)))
+    params_file.write_text(to_ros_yaml(TRUTH.replace(mu=0.1)))
     out = tmp_path / 'out'
     rc = main([str(root / 'exp_sqlite'), '--total-mass', str(TRUTH.M + TRUTH.m), '--params',
-               str(params_file), '--out', str(out), '--no-plots', '--train-fraction', '0.8'])
+               str(params_file), '--out', str(out), '--no-plots', '--train-fraction', '0.8',
+               '--free', 'mu=0.01:0.5', '--free', 'torque'])
     assert rc == 0, capsys.readouterr().err
     report = json.loads((out / 'report.json').read_text())
     assert report['params']['mu'] == pytest.approx(TRUTH.mu, rel=0.02)
+    assert report['params']['u'] == pytest.approx(TRUTH.torque, rel=0.02)
+    assert report['free'] == ['mu', 'torque', 'slider_offset_x', 'slider_offset_z',
+                              'encoder_offset']
     assert report['total_mass'] == pytest.approx(TRUTH.M + TRUTH.m)
     assert not (out / 'fit.png').exists()
 

@@ -710,8 +710,14 @@ def fit(data: FitData | object, params0: BoardParams,
                 dat is prob.data
             if refine and i == len(passes) - 1 and same:
                 tr = prob.traces(sol.x)
-                sig = {c: max(float(np.sqrt(np.mean((tr[c][1] - tr[c][2]) ** 2))),
+                new = {c: max(float(np.sqrt(np.mean((tr[c][1] - tr[c][2]) ** 2))),
                               2e-5 if c != 'theta' else 1e-4) for c in CHANNELS}
+                close = all(0.8 < new[c] / sig[c] < 1.25 for c in CHANNELS)
+                sig = new
+                if close:   # the weights hardly change: keep the solution, rescale only
+                    prob.sigma = sig
+                    prob._cache_x = None
+                    break
             states = sol.x[prob.ng:].reshape(prob.nw, 4) if same else None
             prob = _Problem(dat, params0, space, win, sig, priors, rtol, executor, pad)
             prob_window = win
