@@ -39,6 +39,7 @@ NODE_PARAMETER_NAMES = frozenset({
     # recorder / replayer / identification
     'output', 'storage', 'topics', 'bag', 'start_offset', 'loop', 'clock', 'clock_rate',
     'restamp', 'window', 'fit_period', 'params_out', 'total_mass',
+    'calibration_mass', 'calibration_mass_se',
     # torque profile of an experiment (staircase): times [s] and commanded torques [N m]
     'torque_profile_times', 'torque_profile_values',
 })
