@@ -145,3 +145,11 @@ def test_node_runs_as_a_module_and_stops_on_sigint(spawn):
     assert proc.poll() is None, proc.stdout.read().decode()
     proc.send_signal(signal.SIGINT)
     assert proc.wait(timeout=15) in (0, -signal.SIGINT)
+
+
+@pytest.mark.ros
+def test_node_refuses_bad_start_up_parameters(spawn):
+    proc = spawn('kf_board_ros.ros.identification_node', '--ros-args', '-p', 'M:=-1.0')
+    assert proc.wait(timeout=60) == 1
+    out = proc.stdout.read().decode()
+    assert 'refusing to start' in out and 'M' in out

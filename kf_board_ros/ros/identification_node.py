@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import json
 import math
+import sys
 import threading
 from pathlib import Path
 from typing import Any
@@ -24,6 +25,7 @@ from typing import Any
 from geometry_msgs.msg import PoseStamped
 from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor, SetParametersResult
 import rclpy
+from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.node import Node
@@ -76,6 +78,13 @@ class IdentificationNode(Node):
         self.declare_parameter('params_out', '', ParameterDescriptor(
             description='write the identified parameters YAML here after each fit (empty: no)'))
         self.add_on_set_parameters_callback(self.parameters_callback)
+        # start-up overrides do not pass through the set callback: validate them here
+        self.params0()
+        for name in _RANGES:
+            value = float(self.get_parameter(name).value)
+            lo, hi = _RANGES[name]
+            if not (lo <= value <= hi):
+                raise IdentError(f'{name}: {value} is outside [{lo}, {hi}]')
 
         self._buffer = LiveBuffer(float(self.get_parameter('window').value))
         self._fit_lock = threading.Lock()
@@ -188,9 +197,19 @@ class IdentificationNode(Node):
         self.run_identification()
 
 
-def main(args: list[str] | None = None) -> None:
-    rclpy.init(args=args)
-    node = IdentificationNode()
+def main(args: list[str] | None = None) -> int:
+    """Spin the node until Ctrl-C; exit status 1 when its parameters are invalid."""
+    try:
+        rclpy.init(args=args)
+    except _rclpy.RCLError as err:   # e.g. a params file that is missing or not YAML
+        print(f'identification_node: refusing to start: {err}', file=sys.stderr)
+        return 1
+    try:
+        node = IdentificationNode()
+    except (IdentError, ModelError) as err:
+        rclpy.logging.get_logger('identification_node').fatal(f'refusing to start: {err}')
+        rclpy.try_shutdown()
+        return 1
     executor = MultiThreadedExecutor(num_threads=2)
     executor.add_node(node)
     try:
@@ -201,7 +220,8 @@ def main(args: list[str] | None = None) -> None:
         executor.shutdown()
         node.destroy_node()
         rclpy.try_shutdown()
+    return 0
 
 
 if __name__ == '__main__':
-    main()
+    sys.exit(main())
