@@ -141,10 +141,13 @@ class FitResult:
     directions: poorly determined directions (empty when all are fixed by the data).
     scale: summary of the scale direction (members, sd of the common log-scale, anchored_by).
     sigma: noise std per channel used as weights; train: ChannelTrace per channel of the
-        fitted segment (multiple-shooting predictions); u: applied torque [N m] (gain x time-weighted
-        mean command); shooting: (sim start, first sample, end, sim end) [s] per window;
-        window_states: fitted (x1 marker, theta encoder, v, omega) at each sim start; cost, nfev, success, message, wall_time [s],
-        n_residuals, simulation_failures; priors: the prior residual terms used.
+        fitted segment (multiple-shooting predictions); u: applied torque [N m] (gain x
+        time-weighted mean command); shooting: (sim start, first sample, end, sim end) [s]
+        per window; window_states: fitted (x1 marker, theta encoder, v, omega) at each sim
+        start; measurement: slider_offset_x/z [m], encoder_offset [rad], sensor_latency [s];
+        cost, nfev, success, message, wall_time [s], n_residuals, simulation_failures;
+        priors: the prior residual terms used; rtol: integrator tolerance of the fit;
+        data_span: (first, last) sample time of the fitted data [s].
     """
 
     params: BoardParams
