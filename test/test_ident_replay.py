@@ -1,0 +1,74 @@
+"""Record -> replay -> identify on loopback reproduces the offline identification."""
+import json
+import time
+
+import numpy as np
+import pytest
+
+from kf_board_ros.ident.pipeline import identify
+from kf_board_ros.ident.report import report_dict
+from kf_board_ros.ident.synthetic import synthesize
+from kf_board_ros.model.params import BoardParams
+
+writer = pytest.importorskip('kf_board_ros.bag.writer')
+reader = pytest.importorskip('kf_board_ros.bag.reader')
+pytest.importorskip('kf_board_ros.ros.replayer_node')
+
+START = BoardParams.paper_experiment()
+TRUTH = START.replace(M=0.118, m=0.052, torque=0.195, mu=0.088)
+
+
+@pytest.mark.ros
+def test_replayed_bag_identified_live_matches_offline(ros_context, spawn, tmp_path):
+    from rclpy.executors import MultiThreadedExecutor
+    from rclpy.node import Node
+    from rclpy.parameter import Parameter
+    from std_msgs.msg import String
+    from std_srvs.srv import Trigger
+
+    from kf_board_ros.ros.identification_node import IdentificationNode
+
+    total = TRUTH.M + TRUTH.m
+    run = synthesize(TRUTH, 5.0, np.random.default_rng(44), t0=1_765_000_000.0)
+    bag = writer.write_experiment(tmp_path / 'exp', run.experiment, 'mcap')
+    offline = report_dict(identify(reader.read_experiment(bag), START, total_mass=total))
+
+    node = IdentificationNode(context=ros_context, namespace='/kf_board', parameter_overrides=[
+        Parameter('total_mass', value=total), Parameter('window', value=60.0)])
+    peer = Node('ident_replay_peer', context=ros_context, namespace='/kf_board')
+    executor = MultiThreadedExecutor(num_threads=3, context=ros_context)
+    executor.add_node(node)
+    executor.add_node(peer)
+    results = []
+    peer.create_subscription(String, 'identification/result',
+                             lambda m: results.append(json.loads(m.data)), 10)
+    client = peer.create_client(Trigger, 'identification_node/identify')
+    try:
+        proc = spawn('kf_board_ros.ros.replayer_node', '--ros-args', '-p', f'bag:={bag}',
+                     '-p', 'rate:=2.0', '-p', 'delay:=2.0')
+        deadline = time.monotonic() + 90.0
+        while proc.poll() is None:
+            executor.spin_once(timeout_sec=0.05)
+            assert time.monotonic() < deadline, 'replay did not finish'
+        end = time.monotonic() + 1.0
+        while time.monotonic() < end:
+            executor.spin_once(timeout_sec=0.05)
+        counts = node._buffer.counts()
+        assert counts['board/pose'] >= 0.98 * len(run.experiment.board), counts
+        assert counts['joint_states'] >= 0.98 * len(run.experiment.crank), counts
+        assert client.wait_for_service(timeout_sec=10.0)
+        fut = client.call_async(Trigger.Request())
+        executor.spin_until_future_complete(fut, timeout_sec=120.0)
+        assert fut.result() is not None and fut.result().success, fut.result()
+        end = time.monotonic() + 5.0
+        while not results and time.monotonic() < end:
+            executor.spin_once(timeout_sec=0.05)
+        live = results[-1]
+        for name in ('M', 'm', 'u', 'mu'):
+            assert live['params'][name] == pytest.approx(offline['params'][name], rel=5e-3), name
+            sd = offline['std'][name]
+            assert abs(live['params'][name] - offline['params'][name]) < 0.5 * sd + 1e-12, name
+    finally:
+        executor.shutdown()
+        peer.destroy_node()
+        node.destroy_node()
