@@ -7,12 +7,12 @@ import sys
 import numpy as np
 import pytest
 
+from kf_board_ros.bag import writer
 from kf_board_ros.ident.calibration import pulley_take
 from kf_board_ros.ident.cli import main
 from kf_board_ros.ident.synthetic import synthesize
 from kf_board_ros.model.params import BoardParams, load_params, to_ros_yaml
 
-writer = pytest.importorskip('kf_board_ros.bag.writer')
 
 START = BoardParams.paper_experiment()
 TRUTH = START.replace(M=0.121, m=0.054, torque=0.197, mu=0.09)
@@ -121,6 +121,10 @@ def test_bad_arguments(bags, tmp_path, capsys):
     capsys.readouterr()
     assert main([exp, '--calibration', f'{root / "pull30"}:0.03']) == 1
     assert 'at least two' in _error_line(capsys)
+    (tmp_path / 'empty_take').mkdir()
+    assert main([exp, '--calibration', f'{root / "pull30"}:0.03', '--calibration',
+                 f'{tmp_path / "empty_take"}:0.06']) == 1
+    assert 'empty_take' in _error_line(capsys)
     assert main([exp, '--params', str(tmp_path / 'missing.yaml')]) == 1
     assert 'missing.yaml' in _error_line(capsys)
     assert main([exp, '--total-mass', '0.17', '--free', 'bogus']) == 1

@@ -5,14 +5,12 @@ import time
 import numpy as np
 import pytest
 
+from kf_board_ros.bag import reader, writer
 from kf_board_ros.ident.pipeline import identify
 from kf_board_ros.ident.report import report_dict
 from kf_board_ros.ident.synthetic import synthesize
 from kf_board_ros.model.params import BoardParams
 
-writer = pytest.importorskip('kf_board_ros.bag.writer')
-reader = pytest.importorskip('kf_board_ros.bag.reader')
-pytest.importorskip('kf_board_ros.ros.replayer_node')
 
 START = BoardParams.paper_experiment()
 TRUTH = START.replace(M=0.118, m=0.052, torque=0.195, mu=0.088)

@@ -24,7 +24,7 @@ from collections.abc import Sequence
 import numpy as np
 from scipy.optimize import least_squares
 
-from kf_board_ros.ident._experiment import Experiment, PoseSeries
+from kf_board_ros.bag.experiment import Experiment, PoseSeries
 from kf_board_ros.ident.errors import CalibrationError
 from kf_board_ros.ident.synthetic import SensorModel
 from kf_board_ros.model.params import BoardParams

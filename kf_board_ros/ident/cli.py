@@ -86,10 +86,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _read(path: str, namespace: str, recover: bool, calibration: bool = False):
-    try:
-        from kf_board_ros.bag.reader import read_experiment  # noqa: PLC0415
-    except ImportError as err:
-        raise IdentError(f'bag support (kf_board_ros.bag) is not available: {err}') from err
+    from kf_board_ros.bag.reader import read_experiment  # noqa: PLC0415
     if not Path(path).exists():
         raise IdentError(f'{path}: no such bag')
     try:
@@ -101,6 +98,8 @@ def _read(path: str, namespace: str, recover: bool, calibration: bool = False):
 
 def run(args: argparse.Namespace) -> dict:
     """Run the identification for parsed arguments; returns the report dict."""
+    from kf_board_ros.bag.check import check_experiment  # noqa: PLC0415
+    from kf_board_ros.bag.experiment import CALIBRATION_TOPICS  # noqa: PLC0415
     from kf_board_ros.ident.calibration import calibrate  # noqa: PLC0415
     from kf_board_ros.ident.pipeline import identify  # noqa: PLC0415
     from kf_board_ros.ident.report import write  # noqa: PLC0415
@@ -116,8 +115,14 @@ def run(args: argparse.Namespace) -> dict:
         if len(args.calibration) < 2:
             raise IdentError('--calibration: Eq. 21 needs at least two takes with different '
                              'hanging masses')
-        takes = [(_read(path, args.namespace, args.recover, True), mass)
-                 for path, mass in args.calibration]
+        takes = []
+        for path, mass in args.calibration:
+            take = _read(path, args.namespace, args.recover, True)
+            report = check_experiment(take, CALIBRATION_TOPICS)
+            if not report.ok:
+                raise IdentError('calibration take ' + '; '.join(
+                    line.strip() for line in report.summary().splitlines()))
+            takes.append((take, mass))
         calibration = calibrate(takes, params0.g)
     experiment = _read(args.bag, args.namespace, args.recover)
     free = dict(args.free) if args.free else None

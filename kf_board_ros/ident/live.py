@@ -12,7 +12,7 @@ from collections.abc import Mapping
 
 import numpy as np
 
-from kf_board_ros.ident._experiment import Experiment, JointSeries, PoseSeries, ScalarSeries
+from kf_board_ros.bag.experiment import Experiment, JointSeries, PoseSeries, ScalarSeries
 from kf_board_ros.ident.calibration import CalibrationResult
 from kf_board_ros.ident.errors import DataError, IdentError
 from kf_board_ros.ident.pipeline import identify, Identification

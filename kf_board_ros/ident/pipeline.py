@@ -9,6 +9,7 @@ import dataclasses
 import math
 from collections.abc import Mapping, Sequence
 
+from kf_board_ros.bag.check import check_experiment
 from kf_board_ros.ident.calibration import CalibrationResult
 from kf_board_ros.ident.data import FitData, prepare
 from kf_board_ros.ident.errors import DataError, FitError
@@ -47,14 +48,10 @@ class Identification:
 def check(experiment) -> dict:
     """Data checks of the plant topics (by topic name, kind and count).
 
-    Uses kf_board_ros.bag.check when available; raises DataError (listing every error) when
-    the experiment fails. Returns the check summary as a dict.
+    :func:`kf_board_ros.bag.check.check_experiment` (missing/empty topics, NaN, unsorted,
+    duplicate stamps, gaps, outliers); raises DataError (listing every error) when the
+    experiment fails. Returns the check summary as a dict (warnings included).
     """
-    try:
-        from kf_board_ros.bag.check import check_experiment  # noqa: PLC0415
-    except ImportError:
-        prepare(experiment)  # raises DataError on the basic problems
-        return {'source': getattr(experiment, 'source', ''), 'ok': True, 'issues': []}
     report = check_experiment(experiment)
     if not report.ok:
         raise DataError('; '.join(line.strip() for line in report.summary().splitlines()))

@@ -26,7 +26,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from kf_board_ros.ident._experiment import Experiment, JointSeries, PoseSeries, ScalarSeries
+from kf_board_ros.bag.experiment import Experiment, JointSeries, PoseSeries, ScalarSeries
 from kf_board_ros.ident.errors import IdentError
 from kf_board_ros.model.params import BoardParams
 from kf_board_ros.model.simulator import simulate, Trajectory
