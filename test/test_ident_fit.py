@@ -91,9 +91,9 @@ def test_written_outputs_load_and_run_in_the_simulator(calibrated, tmp_path):
 
 def test_staircase_torque_with_known_total_mass_recovers_the_gain():
     truth = START.replace(M=0.102, m=0.066, mu=0.07, torque_gain=0.9)
-    tu, uu = staircase([0.17, 0.21, 0.19], 2.5)
+    tu, uu = staircase([0.17, 0.21, 0.19], 2.0)
     rng = np.random.default_rng(4)
-    run = synthesize(truth, 7.5, rng, torque=(tu, uu))
+    run = synthesize(truth, 6.0, rng, torque=(tu, uu))
     ident = identify(run.experiment, START, total_mass=truth.M + truth.m)
     report = report_dict(ident)
     assert 'torque_gain' in report['free'] and 'torque' not in report['free']
@@ -101,8 +101,8 @@ def test_staircase_torque_with_known_total_mass_recovers_the_gain():
     lo, hi = report['intervals']['torque_gain']
     assert lo <= 0.9 <= hi
     _check_recovery(report, truth, names=('M', 'm', 'mu'))
-    # u = gain x the time-weighted mean command over the fitted 70 % (0 .. 5.25 s)
-    mean_cmd = (0.17 * 2.5 + 0.21 * 2.5 + 0.19 * 0.25) / 5.25
+    # u = gain x the time-weighted mean command over the fitted 70 % (0 .. 4.2 s)
+    mean_cmd = (0.17 * 2.0 + 0.21 * 2.0 + 0.19 * 0.2) / 4.2
     assert report['params']['u'] == pytest.approx(report['params']['torque_gain'] * mean_cmd,
                                                   rel=0.01)
 

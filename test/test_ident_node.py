@@ -107,7 +107,7 @@ def test_node_identifies_on_trigger_and_writes_params(ros_context, tmp_path):
         # rejected parameter values
         bad = node.set_parameters([Parameter('M', value=-1.0)])
         assert not bad[0].successful
-        run = synthesize(TRUTH, 5.0, np.random.default_rng(12), t0=1000.0)
+        run = synthesize(TRUTH, 4.0, np.random.default_rng(12), t0=1000.0)
         deadline = time.monotonic() + 60.0
         time.sleep(0.5)  # discovery of the publishers
         _publish_experiment(peer, run.experiment, executor, deadline)

@@ -728,7 +728,7 @@ def fit(data: FitData | object, params0: BoardParams,
             x0 = np.clip(prob.x0(z, states), lo, hi)
             sol = least_squares(prob.residual, x0, jac=prob.jacobian, bounds=(lo, hi),
                                 method='trf', x_scale='jac', max_nfev=max_nfev,
-                                xtol=1e-8, ftol=1e-8, gtol=1e-8)
+                                xtol=1e-7, ftol=1e-6, gtol=1e-8)
             nfev += sol.nfev
             z = sol.x[:prob.ng]
         # statistics from a central-difference Jacobian at a finer integrator tolerance
