@@ -175,3 +175,23 @@ def test_bad_experiments_give_errors_naming_the_stream():
     short = synthesize(START, 0.5, np.random.default_rng(2)).experiment
     with pytest.raises(DataError, match='lasts'):
         identify(short, START, total_mass=0.17)
+
+
+def test_optional_time_offset_and_crank_damping():
+    truth = START.replace(M=0.12, m=0.05, torque=0.19, mu=0.09, d_c=0.012,
+                          sensor_latency=0.006)
+    rng = np.random.default_rng(5)
+    run = synthesize(truth, 6.0, rng)
+    cal = calibrate([(pulley_take(truth, w, rng), w) for w in (0.03, 0.06)], truth.g)
+    free = {'M': None, 'm': None, 'torque': None, 'mu': None, 'd_c': None,
+            'sensor_latency': None}
+    ident = identify(run.experiment, START, calibration=cal, free=free)
+    report = report_dict(ident)
+    _check_recovery(report, truth, names=('M', 'm', 'u', 'mu', 'd_c'), tol=0.03)
+    assert report['params']['sensor_latency'] == pytest.approx(0.006, abs=1.5e-3)
+    lo, hi = report['intervals']['sensor_latency']
+    assert lo <= 0.006 <= hi
+    # at a steady crank speed a time shift looks like an encoder offset: said, not hidden
+    texts = ' '.join(d['combination'] for d in report['unidentifiable'])
+    assert 'sensor_latency' in texts and 'encoder_offset' in texts
+    assert ident.fit.bic() > ident.fit.rss

@@ -147,7 +147,9 @@ class FitResult:
         start; measurement: slider_offset_x/z [m], encoder_offset [rad], sensor_latency [s];
         cost, nfev, success, message, wall_time [s], n_residuals, simulation_failures;
         priors: the prior residual terms used; rtol: integrator tolerance of the fit;
-        data_span: (first, last) sample time of the fitted data [s].
+        data_span: (first, last) sample time of the fitted data [s]; rss: sum of squared
+        weighted data residuals (priors excluded); n_data: number of data residuals;
+        n_params: free parameters including the window states.
     """
 
     params: BoardParams
@@ -175,6 +177,14 @@ class FitResult:
     priors: tuple[str, ...]
     rtol: float
     data_span: tuple[float, float]
+    rss: float = float('nan')
+    n_data: int = 0
+    n_params: int = 0
+
+    def bic(self) -> float:
+        """Bayesian information criterion of the weighted data residuals (Gaussian, known
+        weights): rss + n_params log(n_data). Compare fits only with the same ``sigma``."""
+        return self.rss + self.n_params * math.log(max(self.n_data, 1))
 
     def fit_percent(self) -> dict[str, float]:
         """NRMSE fit % per channel on the fitted segment."""
@@ -760,7 +770,9 @@ def fit(data: FitData | object, params0: BoardParams,
             message=str(sol.message), wall_time=time.perf_counter() - t_wall,
             n_residuals=prob.n_res, simulation_failures=prob.failures,
             priors=tuple(p[0] for p in priors), rtol=rtol,
-            data_span=(data.t_start, data.t_end))
+            data_span=(data.t_start, data.t_end),
+            rss=float(r[:prob.n_data] @ r[:prob.n_data]), n_data=prob.n_data,
+            n_params=int(sol.x.size))
     finally:
         if executor is not None:
             executor.shutdown(wait=True)
