@@ -54,7 +54,7 @@ SCALE_GROUP = ('M', 'm', 'torque', 'torque_gain', 'I', 'd_c', 'wheel_inertia',
 #: default bounds (physical units)
 DEFAULT_BOUNDS: Mapping[str, tuple[float, float]] = {
     'M': (1e-3, 10.0), 'm': (1e-3, 10.0), 'torque': (1e-4, 10.0), 'torque_gain': (0.02, 50.0),
-    'mu': (1e-4, 2.0), 'mu_s': (1e-4, 3.0), 'd_c': (1e-6, 1.0), 'I': (1e-8, 1e-2),
+    'mu': (1e-4, 2.0), 'mu_s': (0.0, 1.0), 'd_c': (1e-6, 1.0), 'I': (1e-8, 1e-2),
     'r': (1e-3, 0.2), 'l': (5e-3, 0.5), 'slider_angle': (-1.5, 1.5),
     'viscous_friction': (0.0, 20.0), 'mu_backward_delta': (-0.5, 0.5),
     'floor_slope': (-0.2, 0.2), 'sensor_latency': (-0.03, 0.03), 'wheel_inertia': (0.0, 5.0),
@@ -64,7 +64,7 @@ DEFAULT_BOUNDS: Mapping[str, tuple[float, float]] = {
 }
 #: typical scale of linearly scaled parameters
 LINEAR_SCALE: Mapping[str, float] = {
-    'slider_offset_x': 0.01, 'slider_offset_z': 0.01, 'encoder_offset': 0.1,
+    'slider_offset_x': 0.01, 'slider_offset_z': 0.01, 'encoder_offset': 0.1, 'mu_s': 0.01,
     'sensor_latency': 0.005, 'floor_slope': 0.01, 'mu_backward_delta': 0.01,
     'viscous_friction': 0.1, 'wheel_inertia': 0.01, 'rod_mass_fraction': 0.1,
     'guide_friction': 0.05, 'motor_torque_speed': 0.001, 'slider_angle': 0.05,
@@ -248,6 +248,9 @@ def _space(free: Mapping[str, tuple[float, float] | None], params0: BoardParams,
             raise FitError(f'{name}: bounds must be finite with lo < hi, got ({lo}, {hi})')
         value = _start_value(name, params0, start)
         use_log = lo > 0
+        if name == 'mu_s':   # fitted as the excess mu_s - mu >= 0 (the bounds apply to it)
+            value -= float(start.get('mu', params0.mu))
+            use_log = False
         value = min(max(value, lo + 1e-6 * (hi - lo)), hi - 1e-6 * (hi - lo))
         if use_log:
             scale = 1.0
@@ -353,7 +356,10 @@ class _Problem:
         return x[:self.ng], x[self.ng:].reshape(self.nw, 4)
 
     def values(self, zg: np.ndarray) -> dict[str, float]:
-        return dict(zip(self.space.names, self.space.phys(zg)))
+        vals = dict(zip(self.space.names, (float(v) for v in self.space.phys(zg))))
+        if 'mu_s' in vals:   # the excess over mu
+            vals['mu_s'] += vals.get('mu', self.params0.mu)
+        return vals
 
     def build(self, values: Mapping[str, float]) -> tuple[BoardParams, dict[str, float]]:
         changes = {n: values[n] for n in self.model_names}
@@ -617,7 +623,10 @@ def _statistics(prob: _Problem, x: np.ndarray, J: np.ndarray, r: np.ndarray,
         ng, dtype=bool)
     zg = x[:ng]
     dp = prob.space.dphys(zg)
-    cov_p = cov_z * np.outer(dp, dp)
+    dmat = np.diag(dp)
+    if 'mu_s' in names and 'mu' in names:   # mu_s = mu + excess
+        dmat[names.index('mu_s'), names.index('mu')] = dp[names.index('mu')]
+    cov_p = dmat @ cov_z @ dmat.T
     sd = np.sqrt(np.maximum(np.diag(cov_p), 0.0))
     sd = np.where(undetermined, np.inf, sd)
     with np.errstate(invalid='ignore', divide='ignore'):
@@ -661,7 +670,8 @@ def fit(data: FitData | object, params0: BoardParams,
         data: FitData (see :func:`kf_board_ros.ident.data.prepare`) or an Experiment.
         params0: known constants and starting values.
         free: parameter name -> (lo, hi) bounds or None (DEFAULT_BOUNDS); names are BoardParams
-            fields or MEASUREMENT_PARAMS. None: :func:`default_free` (M, m, torque or
+            fields or MEASUREMENT_PARAMS. ``mu_s`` is fitted as its excess over mu (bounds on
+            mu_s - mu, default (0, 1)), so it never falls below mu. None: :func:`default_free` (M, m, torque or
             torque_gain, mu).
         fixed_total_mass: weighed M + m [kg] (or (value, se)); a prior residual.
         calibration: pulley result (prior residuals on M + m + wheel_inertia and the friction).
