@@ -142,3 +142,21 @@ def test_staircase_command_and_bad_sensor_models():
         synthesize(BoardParams(), -1.0, np.random.default_rng(0))
     with pytest.raises(IdentError, match='torque profile'):
         synthesize(BoardParams(), 1.0, np.random.default_rng(0), torque=([0.5, 0.1], [1, 2]))
+
+
+def test_take_end_found_when_the_mass_lands():
+    # accelerate for 0.6 s after release at 0.1 s, then the mass lands: friction stops the board
+    t = np.arange(0.0, 1.4, 1 / 120)
+    a = 0.8
+    t_land = 0.7
+    v_land = a * (t_land - 0.1)
+    decel = TRUTH.mu * TRUTH.g * 1.5
+    x = np.where(t < t_land, 0.5 * a * np.maximum(t - 0.1, 0) ** 2, 0.0)
+    after = t >= t_land
+    tau = np.minimum(t[after] - t_land, v_land / decel)
+    x[after] = 0.5 * a * (t_land - 0.1) ** 2 + v_land * tau - 0.5 * decel * tau ** 2
+    x += 2e-4 * np.random.default_rng(0).standard_normal(t.size)
+    fit = fit_take((t + 10.0, x), 0.05)
+    assert fit.acceleration == pytest.approx(a, rel=0.02)
+    with pytest.raises(CalibrationError, match='not a uniformly accelerated pull|parabola'):
+        fit_take((t + 10.0, x), 0.05, end=1.4)

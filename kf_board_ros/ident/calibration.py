@@ -152,6 +152,25 @@ def _take_arrays(take: Experiment | tuple[np.ndarray, np.ndarray], label: str
     return t - t[0], x
 
 
+def _acceleration_end(t: np.ndarray, x: np.ndarray) -> float:
+    """Time of the peak of the smoothed speed [s] (the end of the take if it never falls)."""
+    if t.size < 20:
+        return float(t[-1])
+    dt = float(np.median(np.diff(t)))
+    k = max(3, int(round(0.05 / max(dt, 1e-6))))
+    kernel = np.ones(k) / k
+    xs = np.convolve(x, kernel, mode='valid')
+    ts = np.convolve(t, kernel, mode='valid')
+    if xs.size < 5:
+        return float(t[-1])
+    v = np.abs(np.gradient(xs, ts))
+    i = int(np.argmax(v))
+    # keep the whole take unless the speed clearly falls after its peak
+    if i >= v.size - 3 or v[-1] > 0.9 * v[i]:
+        return float(t[-1])
+    return float(ts[i])
+
+
 def fit_take(take: Experiment | tuple[np.ndarray, np.ndarray], hanging_mass: float, *,
              end: float | None = None, label: str = '', max_rms: float = 1e-3) -> TakeFit:
     """Acceleration of one take by least squares of x(t) = x0 + a/2 max(0, t - t_r)^2.
@@ -159,7 +178,9 @@ def fit_take(take: Experiment | tuple[np.ndarray, np.ndarray], hanging_mass: flo
     Args:
         take: an Experiment (board/pose x used) or (stamps [s], x [m]).
         hanging_mass: W [kg].
-        end: use samples up to this time [s] after the first one (before the mass lands).
+        end: use samples up to this time [s] after the first one (before the mass lands);
+            None: up to where the speed (smoothed over ~50 ms) peaks, i.e. the end of the
+            accelerated part (the mass landed or the string went slack after it).
         label: name of the take in error messages.
         max_rms: largest rms residual of the parabola [m]; more means the recording is not a
             uniformly accelerated pull (the mass landed, the string went slack, not a take).
@@ -169,9 +190,17 @@ def fit_take(take: Experiment | tuple[np.ndarray, np.ndarray], hanging_mass: flo
         raise CalibrationError(f'calibration take {label}: hanging mass must be > 0 kg, got '
                                f'{hanging_mass!r}')
     t, x = _take_arrays(take, label)
-    if end is not None:
-        sel = t <= end
-        t, x = t[sel], x[sel]
+    moved = float(np.max(np.abs(x - x[0])))
+    if moved < 5e-3:
+        raise CalibrationError(f'calibration take {label}: the board moves {moved * 1e3:.2f} mm '
+                               '(no pull recorded)')
+    if end is None:
+        end = _acceleration_end(t, x)
+    sel = t <= end
+    t, x = t[sel], x[sel]
+    if t.size < 10:
+        raise CalibrationError(f'calibration take {label}: {t.size} samples before the end of '
+                               'the pull (need >= 10)')
     disp = np.abs(x - x[0])
     span = float(disp.max())
     if not span < 100.0:
