@@ -35,6 +35,28 @@ def test_live_buffer_is_bounded_and_refuses_bad_samples():
         LiveBuffer(window=0.0)
 
 
+def test_live_identification_with_a_calibration_mass_gives_json():
+    from kf_board_ros.ident.live import calibration_prior, identify_buffer
+    from kf_board_ros.ident.report import report_dict
+    run = synthesize(TRUTH, 4.0, np.random.default_rng(2))
+    buf = LiveBuffer(window=30.0)
+    exp = run.experiment
+    for t, p in zip(exp.board.stamp, exp.board.position):
+        buf.add_board(t, *p)
+    for t, p in zip(exp.slider.stamp, exp.slider.position):
+        buf.add_slider(t, *p)
+    for t, th in zip(exp.crank.stamp, exp.crank.position):
+        buf.add_joint(t, th)
+    buf.add_command(exp.torque_command.stamp[0], exp.torque_command.value[0])
+    ident = identify_buffer(buf, START, calibration=calibration_prior(TRUTH.M + TRUTH.m, 2e-4))
+    report = report_dict(ident)
+    text = json.dumps(report, allow_nan=False)
+    assert report['params']['M'] == pytest.approx(TRUTH.M, rel=0.02)
+    assert 'calibration inertial mass' in text and report['scale']['identifiable']
+    with pytest.raises(IdentError, match='calibration mass'):
+        calibration_prior(-1.0, 1e-3)
+
+
 def _publish_experiment(node, exp, executor, deadline):
     from geometry_msgs.msg import PoseStamped
     from rclpy.qos import qos_profile_sensor_data

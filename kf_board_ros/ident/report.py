@@ -36,6 +36,23 @@ def _num(value: float) -> float | None:
     return value if math.isfinite(value) else None
 
 
+def json_safe(obj):
+    """Recursively replace non-finite floats by None and numpy scalars/arrays by Python ones."""
+    if isinstance(obj, dict):
+        return {str(k): json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [json_safe(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return json_safe(obj.tolist())
+    if isinstance(obj, (bool, np.bool_)):
+        return bool(obj)
+    if isinstance(obj, (int, np.integer)):
+        return int(obj)
+    if isinstance(obj, (float, np.floating)):
+        return _num(obj)
+    return obj
+
+
 def report_dict(ident: Identification) -> dict:
     """The JSON report as a dict (JSON-safe: inf/NaN become None)."""
     res = ident.fit
@@ -53,7 +70,7 @@ def report_dict(ident: Identification) -> dict:
             break
     heldout_fp = ident.heldout_fit_percent()
     heldout_rmse = ident.heldout_rmse()
-    return {
+    return json_safe({
         'params': {k: _num(v) for k, v in params.items()},
         'intervals': intervals,
         'std': std,
@@ -89,7 +106,7 @@ def report_dict(ident: Identification) -> dict:
                    'message': res.message, 'wall_time_s': res.wall_time,
                    'n_residuals': res.n_residuals, 'windows': len(res.shooting),
                    'simulation_failures': res.simulation_failures, 'rtol': res.rtol},
-    }
+    })
 
 
 def markdown(ident: Identification, report: dict, plots: list[str]) -> str:

@@ -175,7 +175,9 @@ class IdentificationNode(Node):
             if out:
                 Path(out).write_text(to_ros_yaml(ident.fit.params,
                                                  header='identified live by identification_node'))
-        except (IdentError, ModelError, OSError) as err:
+        except (ValueError, ArithmeticError, OSError) as err:
+            # IdentError, ModelError, BagError are ValueErrors; numpy's LinAlgError as well:
+            # a failed fit is counted and reported, the node keeps running
             self.failures += 1
             self.get_logger().warning(f'identification failed: {err}')
             return False, f'identification failed: {err}'
