@@ -123,7 +123,9 @@ def markdown(ident: Identification, report: dict, plots: list[str]) -> str:
         sds = '-' if name not in report['std'] else ('inf' if sd is None else f'{sd:.3g}')
         lines.append(f'| {name} | {value:.6g} | {sds} | {ivs} |' if value is not None
                      else f'| {name} | - | {sds} | {ivs} |')
-    lines += ['', '## Identifiability', '']
+    lines += ['', 'Intervals are conditional on the fixed parameters (r, l, I, d_c, slider angle, '
+              '...): an error in an assumed value moves the estimates by more than them.',
+              '', '## Identifiability', '']
     sc = res.scale
     if sc.get('members'):
         if sc.get('identifiable'):
