@@ -8,6 +8,7 @@ from hypothesis import given, settings, strategies as st
 from kf_board_ros.ident.calibration import (
     calibrate, estimate, fit_take, pulley_motion, pulley_take, TakeFit)
 from kf_board_ros.ident.errors import CalibrationError, IdentError
+from kf_board_ros.ident.report import encoder_resolution
 from kf_board_ros.ident.synthetic import SensorModel, staircase, synthesize
 from kf_board_ros.model.params import BoardParams
 
@@ -118,6 +119,8 @@ def test_synthetic_sensors_look_like_the_real_ones():
     assert np.median(np.diff(exp.crank.stamp)) == pytest.approx(0.01, rel=1e-6)
     deg = np.degrees(exp.crank.position)
     assert np.allclose(deg, np.round(deg), atol=1e-9)
+    assert encoder_resolution(exp.crank.position) == pytest.approx(math.radians(1.0))
+    assert encoder_resolution(exp.crank.position + 1e-4 * np.arange(len(exp.crank))) == 0.0
     # the mocap stamps lag the truth by the latency: compare with the truth at the stamp
     i = np.searchsorted(run.truth.t, exp.board.stamp - 1000.0 - 0.008)
     ok = i < run.truth.t.size

@@ -47,6 +47,7 @@ def calibrated():
 def test_calibrated_fit_recovers_m_m_u_mu_within_2_percent_and_intervals_cover(calibrated):
     truth, ident, report = calibrated
     _check_recovery(report, truth)
+    assert report['warnings'] == []
     for name in BASE:       # the start really was away from the truth
         assert abs(_truth_value(START, name) / _truth_value(truth, name) - 1) > 0.05
     assert report['scale']['identifiable'] is True
@@ -195,6 +196,7 @@ def test_optional_time_offset_and_crank_damping():
         assert report['params'][name] == pytest.approx(_truth_value(truth, name), rel=0.05)
     assert report['correlations']['matrix'][report['free'].index('torque')][
         report['free'].index('d_c')] > 0.9
+    assert any('encoder resolution' in w and 'd_c' in w for w in report['warnings'])
     assert report['params']['sensor_latency'] == pytest.approx(0.006, abs=1.5e-3)
     lo, hi = report['intervals']['sensor_latency']
     assert lo <= 0.006 <= hi

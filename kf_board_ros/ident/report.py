@@ -53,6 +53,51 @@ def json_safe(obj):
     return obj
 
 
+def encoder_resolution(theta: np.ndarray) -> float:
+    """Step of a quantised angle record [rad] (0 when the values are not on a grid)."""
+    values = np.unique(np.round(theta, 9))
+    if values.size < 3:
+        return 0.0
+    gaps = np.diff(values)
+    for n in range(1, 65):   # the grid step divides every gap
+        q = float(gaps.min()) / n
+        if q < 1e-6:
+            break
+        k = (values - values[0]) / q
+        if bool(np.all(np.abs(k - np.round(k)) < 1e-3)):
+            return q
+    return 0.0
+
+
+def warnings_for(ident: Identification) -> list[str]:
+    """Plain-language cautions about what limits this fit's intervals."""
+    res = ident.fit
+    out = []
+    q = encoder_resolution(ident.data.theta)
+    tr = res.train['theta']
+    ripple = 0.0
+    for ws, a, b, we in res.shooting:
+        sel = (tr.t >= a) & (tr.t < b)
+        if sel.sum() > 5:
+            c = np.polyfit(tr.t[sel], tr.yhat[sel], 1)
+            ripple = max(ripple, float(np.ptp(tr.yhat[sel] - np.polyval(c, tr.t[sel]))))
+    ripple_free = [n for n in ('d_c', 'I', 'motor_torque_speed') if n in res.names]
+    if q > 0 and ripple > 0 and q > 0.2 * ripple and ripple_free:
+        out.append(f'the encoder resolution ({np.degrees(q):.3g} deg) is coarse against the '
+                   f'crank speed ripple ({np.degrees(ripple):.3g} deg peak to peak) that fixes '
+                   f'{", ".join(ripple_free)} (with the torque): their intervals are optimistic '
+                   '(2-3x on synthetic data with a 1 deg encoder)')
+    if res.scale.get('identifiable') is False:
+        out.append('the common scale of ' + ', '.join(res.scale['members']) + ' is not '
+                   'determined: give --calibration takes or --total-mass')
+    if res.simulation_failures:
+        out.append(f'{res.simulation_failures} simulations failed during the fit')
+    at_bound = [n for n in res.names if n in res.values and res.std.get(n, 0) == 0]
+    if at_bound:
+        out.append(f'parameters with zero variance (at a bound?): {", ".join(at_bound)}')
+    return out
+
+
 def report_dict(ident: Identification) -> dict:
     """The JSON report as a dict (JSON-safe: inf/NaN become None)."""
     res = ident.fit
@@ -95,6 +140,7 @@ def report_dict(ident: Identification) -> dict:
         'calibration': None if ident.calibration is None else ident.calibration.to_dict(),
         'total_mass': ident.total_mass,
         'data_checks': ident.checks,
+        'warnings': warnings_for(ident),
         'data': {'source': ident.data.source, 't_ref': ident.data.t_ref,
                  'span_s': [ident.data.t_start, ident.data.t_end],
                  'samples': {'board': int(ident.data.tb.size),
@@ -123,6 +169,8 @@ def markdown(ident: Identification, report: dict, plots: list[str]) -> str:
         sds = '-' if name not in report['std'] else ('inf' if sd is None else f'{sd:.3g}')
         lines.append(f'| {name} | {value:.6g} | {sds} | {ivs} |' if value is not None
                      else f'| {name} | - | {sds} | {ivs} |')
+    if report['warnings']:
+        lines += ['', '**Warnings:**', ''] + [f'- {w}' for w in report['warnings']]
     lines += ['', 'Intervals are conditional on the fixed parameters (r, l, I, d_c, slider angle, '
               '...): an error in an assumed value moves the estimates by more than them.',
               '', '## Identifiability', '']
