@@ -182,7 +182,7 @@ def test_optional_time_offset_and_crank_damping():
     truth = START.replace(M=0.12, m=0.05, torque=0.19, mu=0.09, d_c=0.012,
                           sensor_latency=0.006)
     rng = np.random.default_rng(5)
-    run = synthesize(truth, 6.0, rng)
+    run = synthesize(truth, 5.0, rng)
     cal = calibrate([(pulley_take(truth, w, rng), w) for w in (0.03, 0.06)], truth.g)
     free = {'M': None, 'm': None, 'torque': None, 'mu': None, 'd_c': None,
             'sensor_latency': None}
