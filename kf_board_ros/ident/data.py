@@ -1,0 +1,149 @@
+"""Experiment -> aligned fit data: the measured channels on relative time.
+
+Channels (all SI):
+    x1       board marker x [m] at the mocap stamps (board/pose)
+    slider_x slider marker x [m] (slider/pose); the model predicts it as the board marker x
+             plus the slider's position relative to the crank axis plus a constant offset, so
+             the noise of the two bodies stays independent (a difference of two noisy markers
+             would correlate the channels); reports show it relative to the model board
+    slider_z slider marker z [m]
+    theta    encoder crank angle [rad] at the encoder stamps (joint_states, joint crank)
+and the torque command as a zero-order-hold table. Times are seconds relative to ``t_ref``
+(the first stamp of any stream), so epoch stamps keep their precision.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from kf_board_ros.ident.errors import DataError
+
+CHANNELS = ('x1', 'slider_x', 'slider_z', 'theta')
+CHANNEL_UNITS = {'x1': 'm', 'slider_x': 'm', 'slider_z': 'm', 'theta': 'rad'}
+
+
+@dataclasses.dataclass(frozen=True)
+class FitData:
+    """Measured channels of one experiment on relative time [s].
+
+    tb, x1: board stamps and board marker x (n_b,); ts, sx, sz: slider stamps and slider
+    marker x, z (n_s,); te, theta: encoder stamps and crank angle (n_e,);
+    tu, uu: torque command table (change points, ZOH) [s], [N m] (empty if no command log);
+    t_ref: absolute stamp of relative 0 [s]; source: where the data came from.
+    """
+
+    tb: np.ndarray
+    x1: np.ndarray
+    ts: np.ndarray
+    sx: np.ndarray
+    sz: np.ndarray
+    te: np.ndarray
+    theta: np.ndarray
+    tu: np.ndarray
+    uu: np.ndarray
+    t_ref: float = 0.0
+    source: str = ''
+
+    @property
+    def t_start(self) -> float:
+        """First mocap/encoder time [s] (relative)."""
+        return float(min(self.tb[0], self.te[0]))
+
+    @property
+    def t_end(self) -> float:
+        """Last mocap/encoder time [s] (relative)."""
+        return float(max(self.tb[-1], self.te[-1]))
+
+    @property
+    def constant_torque(self) -> bool:
+        """True when the command log holds a single value (or is absent)."""
+        return self.uu.size == 0 or bool(np.ptp(self.uu) <= 1e-12 * max(1.0, abs(self.uu[0])))
+
+    def mean_command(self) -> float:
+        """Time-weighted mean of the torque command over the data span [N m] (nan: none)."""
+        if self.uu.size == 0:
+            return float('nan')
+        edges = np.clip(np.concatenate([self.tu, [self.t_end]]), self.t_start, self.t_end)
+        w = np.diff(edges)
+        if w.sum() <= 0:
+            return float(self.uu[-1])
+        return float(np.sum(w * self.uu) / w.sum())
+
+    def segment(self, t_lo: float, t_hi: float) -> FitData:
+        """The samples with t_lo <= t < t_hi (the command table is kept whole)."""
+        b = (self.tb >= t_lo) & (self.tb < t_hi)
+        s = (self.ts >= t_lo) & (self.ts < t_hi)
+        e = (self.te >= t_lo) & (self.te < t_hi)
+        if b.sum() < 10 or e.sum() < 10:
+            raise DataError(f'{self.source}: segment [{t_lo:.3f}, {t_hi:.3f}) s holds too few '
+                            'samples (need >= 10 board and encoder samples)')
+        return dataclasses.replace(self, tb=self.tb[b], x1=self.x1[b], ts=self.ts[s],
+                                   sx=self.sx[s], sz=self.sz[s], te=self.te[e],
+                                   theta=self.theta[e])
+
+    def channel(self, name: str) -> tuple[np.ndarray, np.ndarray]:
+        """(times, values) of one channel (CHANNELS)."""
+        return {'x1': (self.tb, self.x1), 'slider_x': (self.ts, self.sx),
+                'slider_z': (self.ts, self.sz), 'theta': (self.te, self.theta)}[name]
+
+
+def _clean(name: str, source: str, stamp: np.ndarray, *values: np.ndarray) -> None:
+    if stamp.size == 0:
+        raise DataError(f'{source}: {name} is empty (required topic)')
+    if not np.all(np.isfinite(stamp)):
+        raise DataError(f'{source}: {name} has {int(np.sum(~np.isfinite(stamp)))} non-finite '
+                        'stamps')
+    for v in values:
+        bad = int(np.sum(~np.isfinite(v)))
+        if bad:
+            raise DataError(f'{source}: {name} has {bad} NaN/inf values')
+    d = np.diff(stamp)
+    if np.any(d < 0):
+        raise DataError(f'{source}: {name} stamps are not sorted ({int(np.sum(d < 0))} steps '
+                        'back in time)')
+    if np.any(d == 0):
+        raise DataError(f'{source}: {name} has {int(np.sum(d == 0))} duplicate stamps')
+
+
+def prepare(experiment, *, min_samples: int = 50) -> FitData:
+    """Align an Experiment's plant streams for fitting (relative time, command change points).
+
+    Raises DataError naming the stream for empty streams, NaN stamps/values, unsorted or
+    duplicate stamps, too few samples.
+    """
+    source = getattr(experiment, 'source', '') or 'experiment'
+    board, slider, crank = experiment.board, experiment.slider, experiment.crank
+    command = experiment.torque_command
+    _clean('board/pose', source, board.stamp, board.position[:, 0])
+    _clean('slider/pose', source, slider.stamp, slider.position[:, 0], slider.position[:, 2])
+    _clean('joint_states', source, crank.stamp, crank.position)
+    if len(command):
+        _clean('motor/torque_command', source, command.stamp, command.value)
+    for name, series in (('board/pose', board), ('slider/pose', slider),
+                         ('joint_states', crank)):
+        if len(series) < min_samples:
+            raise DataError(f'{source}: {name} has {len(series)} samples (need >= '
+                            f'{min_samples})')
+    t_ref = float(min(board.stamp[0], slider.stamp[0], crank.stamp[0]))
+    if len(command):
+        tc = command.stamp - t_ref
+        uc = command.value
+        change = np.concatenate([[True], np.diff(uc) != 0])
+        tu, uu = tc[change], uc[change]
+    else:
+        tu = uu = np.zeros(0)
+    return FitData(tb=board.stamp - t_ref, x1=board.position[:, 0].copy(),
+                   ts=slider.stamp - t_ref, sx=slider.position[:, 0].copy(),
+                   sz=slider.position[:, 2].copy(), te=crank.stamp - t_ref,
+                   theta=crank.position.copy(), tu=tu, uu=uu.astype(float), t_ref=t_ref,
+                   source=source)
+
+
+def noise_estimate(t: np.ndarray, y: np.ndarray, floor: float) -> float:
+    """Robust white-noise std of a sampled signal from its third differences [units of y]."""
+    if y.size < 8:
+        return floor
+    d3 = np.diff(y, 3)
+    sigma = 1.4826 * float(np.median(np.abs(d3 - np.median(d3)))) / np.sqrt(20.0)
+    return max(sigma, floor)
