@@ -5,14 +5,13 @@ import math
 import numpy as np
 import pytest
 
-from kf_board_ros.model.dynamics import FLIGHT, SLIP_POS, STICK
+from kf_board_ros.model.dynamics import FLIGHT, SLIP_NEG, SLIP_POS, STICK
 from kf_board_ros.model.errors import ContactLostError
 from kf_board_ros.model.params import BoardParams
 from kf_board_ros.model.simulator import BoardStepper, simulate
 
 # crank held still (prescribed zero speed): only the floor slope pushes the board
 HELD = dict(crank_drive='speed', crank_speed=0.0, mechanism='slider_crank')
-
 
 def test_board_pushed_below_mu_s_n_does_not_move_at_all():
     mu_s = 0.3
@@ -23,7 +22,6 @@ def test_board_pushed_below_mu_s_n_does_not_move_at_all():
     # the friction it needs is the push, below mu_s N
     assert np.all(np.abs(traj.friction) <= mu_s * traj.normal)
 
-
 def test_above_mu_s_n_it_slides_with_the_kinetic_acceleration():
     mu_k, mu_s = 0.2, 0.3
     beta = math.atan(mu_s) * 1.01
@@ -33,7 +31,6 @@ def test_above_mu_s_n_it_slides_with_the_kinetic_acceleration():
     np.testing.assert_allclose(traj.x1, 0.5 * a * traj.t ** 2, rtol=1e-8, atol=1e-12)
     assert np.all(traj.mode[1:] == SLIP_POS)          # slips from the first instant
 
-
 def test_static_friction_hysteresis():
     # between atan(mu_k) and atan(mu_s): at rest it stays, moving it keeps accelerating
     mu_k, mu_s = 0.2, 0.3
@@ -42,7 +39,6 @@ def test_static_friction_hysteresis():
     moving = simulate(BoardParams(mu=mu_k, mu_s=mu_s, floor_slope=-beta, v_0=0.01, **HELD), 1.0)
     assert np.all(rest.x1 == 0.0)
     assert np.all(np.diff(moving.v) > 0)
-
 
 def test_sliding_board_stops_and_sticks():
     # thrown uphill on a gentle slope it decelerates, stops at the analytic time and stays
@@ -57,7 +53,6 @@ def test_sliding_board_stops_and_sticks():
     assert traj.x1[-1] == pytest.approx(v0 ** 2 / (2 * decel), rel=1e-9)
     assert np.all(traj.v[traj.t > t_stop + 1e-6] == 0.0)
 
-
 def test_driven_board_sticks_exactly_each_cycle():
     # the paper's Sec. 3.1 case: part of each cycle at rest (NOTES), with v == 0 exactly
     traj = simulate(BoardParams(), 5.0)
@@ -71,13 +66,11 @@ def test_driven_board_sticks_exactly_each_cycle():
     slip = ~stick & steady & (traj.mode != FLIGHT)
     np.testing.assert_allclose(np.abs(traj.friction[slip]), 0.3 * traj.normal[slip], rtol=1e-9)
 
-
 def test_higher_static_friction_lengthens_the_stick_phase():
     base = simulate(BoardParams(), 6.0)
     sticky = simulate(BoardParams(mu_s=0.45), 6.0)
     sel = base.t > 3.0
     assert (sticky.mode[sel] == STICK).mean() > 1.2 * (base.mode[sel] == STICK).mean()
-
 
 def test_contact_loss_is_detected_at_u_04_not_at_u_03():
     quiet = simulate(BoardParams(torque=0.3), 6.0)
@@ -90,7 +83,6 @@ def test_contact_loss_is_detected_at_u_04_not_at_u_03():
     assert np.all(hop.normal[hop.mode == FLIGHT] <= 1e-9)
     assert quiet.events.count('contact_lost') == 0
 
-
 def test_contact_policies():
     with pytest.raises(ContactLostError, match='contact lost'):
         simulate(BoardParams(torque=0.4, contact_loss='stop'), 6.0)
@@ -101,7 +93,6 @@ def test_contact_policies():
     assert neg.any()
     # the literal model keeps "friction" mu N with N < 0: it pulls along the motion
     assert np.all(literal.friction[neg] * literal.v[neg] >= 0)
-
 
 def test_stepper_in_small_pieces_matches_one_run():
     p = BoardParams()
@@ -123,7 +114,6 @@ def test_stepper_in_small_pieces_matches_one_run():
     ref = traj.events.t[traj.events.kind == 0]
     np.testing.assert_allclose(located, ref, atol=1e-9)    # event times, not tick times
 
-
 def test_stepper_rejects_garbage_and_reports_contact_loss():
     st = BoardStepper(BoardParams(torque=0.4, contact_loss='stop'))
     with pytest.raises(Exception, match='dt'):
@@ -133,3 +123,20 @@ def test_stepper_rejects_garbage_and_reports_contact_loss():
     with pytest.raises(ContactLostError):
         for _ in range(1000):
             st.advance(0.01)
+
+@pytest.mark.parametrize('seed', range(4))
+@pytest.mark.parametrize('changes', [{'mu_backward_delta': 0.01}, {'mu_backward_delta': 0.02},
+                                     {'motor_torque_speed': 0.003}, {'rod_mass_fraction': 0.3}])
+def test_mode_always_agrees_with_the_velocity_under_a_rippled_staircase(seed, changes):
+    # regression: a slip entered at v = 0 with the wrong-sign acceleration (mu_s = mu_k, the
+    # input jumping at a breakpoint) was never caught and the board ran away at metres/s
+    p = BoardParams.paper_experiment().replace(M=0.118, m=0.063, mu=0.092, **changes)
+    t = np.arange(0, 6, 0.01)
+    base = np.where(t < 2, 0.16, np.where(t < 4, 0.2, 0.13))
+    u = base + np.random.default_rng(seed).uniform(-0.0015, 0.0015, t.size)
+    traj = simulate(p, 6.0, torque=(t, u), dt_out=1e-3)
+    assert np.all(traj.v[traj.mode == SLIP_POS] >= -1e-12)
+    assert np.all(traj.v[traj.mode == SLIP_NEG] <= 1e-12)
+    assert np.all(traj.v[traj.mode == STICK] == 0.0)
+    assert np.max(np.abs(traj.v)) < 0.4                 # no runaway (walking is ~0.1 m/s)
+

@@ -100,7 +100,13 @@ def _contact_mode(y, u, pv):
     muk, mus = friction_coefficients(s, pv)
     if abs(f_req) <= mus * n:
         return STICK
-    return SLIP_NEG if f_req > 0.0 else SLIP_POS
+    # breakaway in the direction of the net force, if that slip is consistent (it moves the
+    # board that way); otherwise (mu_k ~ mu_s at the boundary, or a Painleve-type case) hold
+    slip = SLIP_NEG if f_req > 0.0 else SLIP_POS
+    vdot_s = accelerations(slip, y, u, pv)[0]
+    if s * vdot_s > 0.0:
+        return slip
+    return STICK
 
 
 @njit(nogil=True)
@@ -192,21 +198,56 @@ def _hermite(t0, y0, f0, t1, y1, f1, t, out):
 
 
 @njit(nogil=True)
+def _guard_at(which, mode, t0, y0, f0, t1, y1, f1, t, u, pv, ytmp):
+    """Guard ``which`` (0: g_a, 1: g_b) on the step's Hermite interpolant at time t."""
+    _hermite(t0, y0, f0, t1, y1, f1, t, ytmp)
+    ga, gb = _guards(mode, ytmp, u, pv)
+    return ga if which == 0 else gb
+
+
+@njit(nogil=True)
+def _probe_positive(which, mode, t0, y0, f0, t1, y1, f1, u, pv, ytmp):
+    """An interior point of a step where guard ``which`` is > 0: (t, g), or (-1, 0) if none.
+
+    Used when a mode was entered on its guard's boundary (g = 0, not armed): a guard that
+    rises and falls back within the first step has a real root inside it.
+    """
+    for k in range(1, 16):
+        tk = t0 + (t1 - t0) * k / 16.0
+        gk = _guard_at(which, mode, t0, y0, f0, t1, y1, f1, tk, u, pv, ytmp)
+        if gk > 0.0:
+            return tk, gk
+    # a short rise right after the start (positive initial slope): look ever closer to t0
+    for k in range(5, 45):
+        tk = t0 + (t1 - t0) * 0.5 ** k
+        if tk <= t0:
+            break
+        gk = _guard_at(which, mode, t0, y0, f0, t1, y1, f1, tk, u, pv, ytmp)
+        if gk > 0.0:
+            return tk, gk
+    return -1.0, 0.0
+
+
+@njit(nogil=True)
 def _locate(which, mode, t0, y0, f0, g0, t1, y1, f1, g1, u, pv, ytmp):
-    """Illinois root of guard ``which`` (0: g_a, 1: g_b) on the Hermite interpolant."""
-    a = t0
-    b = t1
-    fa = g0
-    fb = g1
+    """Illinois root of guard ``which`` (0: g_a, 1: g_b) on the Hermite interpolant.
+
+    The bracket is [t0, t1] with g(t0) = g0 > 0 >= g1 = g(t1), unless the caller moved its
+    start (see _probe_positive) by passing g0 for a later point through ``_locate_from``.
+    """
+    return _locate_from(which, mode, t0, y0, f0, t1, y1, f1, t0, g0, t1, g1, u, pv, ytmp)
+
+
+@njit(nogil=True)
+def _locate_from(which, mode, t0, y0, f0, t1, y1, f1, a, fa, b, fb, u, pv, ytmp):
+    """Illinois root in the bracket [a, b] of guard ``which`` on the step's interpolant."""
     side = 0
     tm = b
     for _ in range(100):
         tm = (a * fb - b * fa) / (fb - fa)
         if not (tm > a and tm < b):
             tm = 0.5 * (a + b)
-        _hermite(t0, y0, f0, t1, y1, f1, tm, ytmp)
-        ga, gb = _guards(mode, ytmp, u, pv)
-        fm = ga if which == 0 else gb
+        fm = _guard_at(which, mode, t0, y0, f0, t1, y1, f1, tm, u, pv, ytmp)
         if fm > 0.0:
             a = tm
             fa = fm
@@ -322,14 +363,29 @@ def _integrate(y0, mode0, t0, t_end, pv, tu, uu, interp, t_out, rtol, h_init, ou
         ga_new, gb_new = _guards(mode, ynew, u, pv)
         cross_a = arm_a and ga_new <= 0.0
         cross_b = arm_b and gb_new <= 0.0
+        # A mode entered on its guard's boundary (g = 0, not yet armed) whose guard goes
+        # negative has left its valid set: either within the step (a root after an interior
+        # positive stretch) or at once (the switch happens at the step's start). Without this a
+        # slip started at v = 0 that decelerates the wrong way would never be caught.
+        ta = t_new
+        tb = t_new
+        if not arm_a and ga_new < 0.0 and ga_new < ga:
+            tp, gp = _probe_positive(0, mode, t, y, k1, t_new, ynew, k7, u, pv, ytmp)
+            ta = t if tp < 0.0 else _locate_from(0, mode, t, y, k1, t_new, ynew, k7, tp, gp,
+                                                 t_new, ga_new, u, pv, ytmp)
+            cross_a = True
+        elif cross_a:
+            ta = _locate(0, mode, t, y, k1, ga, t_new, ynew, k7, ga_new, u, pv, ytmp)
+        # (under 'literal' the contact guard only reports: N < 0 is integrated through)
+        if not arm_b and gb_new < 0.0 and gb_new < gb and pv[P_CONTACT] != CONTACT_LITERAL:
+            tp, gp = _probe_positive(1, mode, t, y, k1, t_new, ynew, k7, u, pv, ytmp)
+            tb = t if tp < 0.0 else _locate_from(1, mode, t, y, k1, t_new, ynew, k7, tp, gp,
+                                                 t_new, gb_new, u, pv, ytmp)
+            cross_b = True
+        elif cross_b:
+            tb = _locate(1, mode, t, y, k1, gb, t_new, ynew, k7, gb_new, u, pv, ytmp)
         kind = -1
         if cross_a or cross_b:
-            ta = t_new
-            tb = t_new
-            if cross_a:
-                ta = _locate(0, mode, t, y, k1, ga, t_new, ynew, k7, ga_new, u, pv, ytmp)
-            if cross_b:
-                tb = _locate(1, mode, t, y, k1, gb, t_new, ynew, k7, gb_new, u, pv, ytmp)
             which_a = cross_a and (not cross_b or ta <= tb)
             t_ev = ta if which_a else tb
             if mode == FLIGHT:
@@ -375,8 +431,9 @@ def _integrate(y0, mode0, t0, t_end, pv, tu, uu, interp, t_out, rtol, h_init, ou
             y[i] = ynew[i]
             k1[i] = k7[i]
         if kind >= 0:
-            # switching
+            # switching (at an input breakpoint the new input applies from here on)
             old = mode
+            u = _input(t, tu, uu, interp, pv)
             if kind == EV_VELOCITY_ZERO:
                 y[2] = 0.0
                 mode = _choose_mode(y, u, pv)
