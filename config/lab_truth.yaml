@@ -1,0 +1,32 @@
+# The virtual lab's hidden truth (`virtual_lab` / `bash run.sh` default).
+#
+# truth_board: the board that ev3_emulator and natnet_emulator stand in front of. It is NOT
+# the twin (config/paper_experiment.yaml): M, m and mu differ and one effect of
+# docs/interfaces.md is on (here static_friction: mu_s > mu). The pipeline does not read this
+# file; only the lab's truth_board process does, and the report compares the doctor's cause
+# with it at the end. `virtual_lab --effect ID --seed N` draws another truth instead.
+#
+# virtual_lab: the instruments: the DC motor at the crank (the same model in the EV3 emulator
+# and in motor_driver_node), the mocap rate, noise and where its markers sit.
+truth_board:
+  ros__parameters:
+    M: 0.118
+    m: 0.063
+    r: 0.025
+    l: 0.085
+    I: 2.0e-5
+    d_c: 0.01
+    g: 9.81
+    mu: 0.092
+    mu_s: 0.17
+    slider_angle: 0.3490658503988659   # pi/9 [rad]
+virtual_lab:
+  ros__parameters:
+    motor_stall_torque: 0.6           # [N m] at 100 % power
+    motor_no_load_rpm: 400.0          # [rpm]
+    mocap_rate: 120.0                 # [Hz]
+    mocap_noise: 2.0e-4               # [m] std per axis
+    mocap_latency: 0.004              # [s] capture -> transmit
+    board_marker_offset: [0.04, 0.0, 0.06]     # [m] from the crank axis
+    slider_marker_offset: [0.006, 0.0, 0.012]  # [m] from the slider centre
+    noise_seed: 0

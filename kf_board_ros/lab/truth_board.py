@@ -1,0 +1,270 @@
+"""The hidden truth board: one simulation behind an EV3 emulator and a NatNet emulator.
+
+``python -m kf_board_ros.lab.truth_board --truth FILE [options]`` serves, in one process:
+
+* a virtual EV3 brick (``kf_board_ros.ev3.emulator.VirtualBrick`` + ``TcpEndpoint``): the
+  crank motor of the truth board, over TCP on loopback (the WiFi protocol motor_driver_node's
+  ev3 back end speaks);
+* a fake Motive (``kf_board_ros.mocap.emulator.NatNetEmulator``): the board's and the
+  slider's marker poses of the same truth, NatNet 4.1 on loopback (multicast by default).
+
+Why one process: the two emulators must see ONE board. The crank torque reaches the plant only
+through the brick (the power the driver sets), and the poses must come from the very state
+that torque produced; two processes would each integrate their own board. So the lab hosts
+both servers around one ``BoardStepper`` (wrapped by :class:`TruthPlant`, which keeps a short
+history so the mocap can report the pose at its capture time, with the truth's
+``sensor_latency`` and marker offsets and noise), using the emulators' library classes.
+
+Output lines (for the lab supervisor): ``ev3 tcp HOST:PORT``, ``natnet command port N data
+port P group G``, then ``ready``. Runs until SIGINT/SIGTERM.
+"""
+from __future__ import annotations
+
+import argparse
+import bisect
+import collections
+import random
+import signal
+import sys
+import threading
+import time
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any
+
+from kf_board_ros.lab.errors import LabError, TruthError
+from kf_board_ros.lab.truth import LabHardware, Truth, load_truth
+
+Clock = Callable[[], float]
+
+
+class TruthPlant:
+    """The truth's BoardStepper as the EV3 emulator's plant, with a pose history.
+
+    Args:
+        stepper: ``BoardStepper`` of the truth (its motor_torque_speed includes the motor's
+            back-EMF slope, see VirtualBrick).
+        origin: clock time [s] of the stepper's t = 0.
+        history: seconds of (t, x1, x2, z2) kept for the mocap.
+    Thread safety: the brick's lock serialises advance(); ``pose_at`` takes the history lock.
+    """
+
+    def __init__(self, stepper: Any, origin: float, history: float = 5.0,
+                 substep: float = 1e-3) -> None:
+        self.stepper = stepper
+        self.origin = origin
+        self._lock = threading.Lock()
+        size = int(history / substep) + 16
+        self._t: collections.deque[float] = collections.deque(maxlen=size)
+        self._x: collections.deque[tuple[float, float, float]] = collections.deque(maxlen=size)
+        self._record()
+
+    @property
+    def theta(self) -> float:
+        """Crank angle [rad]."""
+        return float(self.stepper.theta)
+
+    @property
+    def omega(self) -> float:
+        """Crank rate [rad/s]."""
+        return float(self.stepper.omega)
+
+    def advance(self, dt: float, torque: float) -> None:
+        """Integrate ``dt`` [s] at crank torque [N m] (ValueError/RuntimeError from the core)."""
+        self.stepper.advance(dt, torque)
+        self._record()
+
+    def _record(self) -> None:
+        x2, z2 = self.stepper.slider_position()
+        with self._lock:
+            self._t.append(self.origin + float(self.stepper.t))
+            self._x.append((float(self.stepper.x1), float(x2), float(z2)))
+
+    def pose_at(self, t: float) -> tuple[float, float, float]:
+        """(x1, x2, z2) [m] at clock time ``t`` [s], linear between recorded substeps
+        (held at the ends of the history)."""
+        with self._lock:
+            times = list(self._t)
+            states = list(self._x)
+        i = bisect.bisect_right(times, t)
+        if i <= 0:
+            return states[0]
+        if i >= len(times):
+            return states[-1]
+        t0, t1 = times[i - 1], times[i]
+        w = (t - t0) / (t1 - t0) if t1 > t0 else 1.0
+        a, b = states[i - 1], states[i]
+        return (a[0] + w * (b[0] - a[0]), a[1] + w * (b[1] - a[1]), a[2] + w * (b[2] - a[2]))
+
+
+class TruthPoseSource:
+    """NatNet pose source: the truth's marker poses at a capture time.
+
+    ``advance(now)`` brings the brick (and plant) up to clock time ``now`` first, so the board
+    moves even between EV3 commands. The pose of capture time c is the truth's at
+    c - ``latency`` (the truth's sensor_latency: mocap stamps lag the true time), markers at
+    constant offsets [m] from the model points, Gaussian ``noise`` [m] per axis.
+    ``origin``: clock time of the emulator's stream start (its t = 0).
+    """
+
+    def __init__(self, plant: TruthPlant, advance: Callable[[float], None], latency: float,
+                 hardware: LabHardware, rng: random.Random, origin: float = 0.0) -> None:
+        self.plant = plant
+        self.advance = advance
+        self.latency = latency
+        self.hw = hardware
+        self.rng = rng
+        self.origin = origin
+        self.calls = 0
+
+    def __call__(self, t: float) -> Mapping[str, Any]:
+        from kf_board_ros.mocap.emulator import BodyPose
+        capture = self.origin + t
+        self.advance(capture)
+        x1, x2, z2 = self.plant.pose_at(capture - self.latency)
+        self.calls += 1
+        n = self.hw.mocap_noise
+        bo, so = self.hw.board_marker_offset, self.hw.slider_marker_offset
+
+        def noisy(p: Sequence[float]) -> tuple[float, float, float]:
+            if n <= 0:
+                return (float(p[0]), float(p[1]), float(p[2]))
+            return tuple(float(v) + self.rng.gauss(0.0, n) for v in p)  # type: ignore[return-value]
+        return {'board': BodyPose(noisy((x1 + bo[0], bo[1], bo[2]))),
+                'slider': BodyPose(noisy((x2 + so[0], so[1], z2 + so[2])))}
+
+
+class TruthBoard:
+    """Both emulators around one truth board (see module doc).
+
+    Args:
+        truth: the hidden board and the lab hardware.
+        clock: monotonic time [s], shared by the brick and the mocap.
+        host: loopback address to serve on.
+        ev3_port: TCP port of the brick (0 = pick a free one).
+        natnet_command_port: UDP command port of the fake Motive (0 = pick).
+        data_port: NatNet multicast data port; multicast / multicast_group as Motive's.
+    """
+
+    def __init__(self, truth: Truth, clock: Clock = time.monotonic, host: str = '127.0.0.1',
+                 ev3_port: int = 0, natnet_command_port: int = 0, data_port: int = 1511,
+                 multicast: bool = True, multicast_group: str = '239.255.42.99',
+                 serial_number: str = '0016533F0C1E') -> None:
+        from kf_board_ros.ev3.emulator import TcpEndpoint, VirtualBrick
+        from kf_board_ros.ev3.motor import DcMotorModel
+        from kf_board_ros.mocap import natnet
+        from kf_board_ros.mocap.emulator import EmulatorConfig, NatNetEmulator
+        from kf_board_ros.model.simulator import BoardStepper
+        hw = truth.hardware
+        self.truth = truth
+        self.clock = clock
+        self.motor = DcMotorModel(hw.motor_stall_torque, hw.motor_no_load_speed, 1.0)
+        # The plant carries the motor's back-EMF slope (VirtualBrick's contract) plus the
+        # truth's own motor_torque_speed effect (what the driver's motor model does not know).
+        plant_params = truth.params.replace(
+            motor_torque_speed=self.motor.crank_damping() + truth.params.motor_torque_speed,
+            sensor_latency=0.0)
+        BoardStepper(plant_params).advance(1e-4, 0.0)   # compile (numba) before serving
+        origin = clock()
+        self.plant = TruthPlant(BoardStepper(plant_params), origin)
+        self.brick = VirtualBrick(self.plant, self.motor, clock, 'A')
+        self.brick.time = origin
+        self.source = TruthPoseSource(self.plant, self.brick.advance_to,
+                                      truth.params.sensor_latency, hw,
+                                      random.Random(hw.noise_seed))
+        config = EmulatorConfig(
+            version=natnet.parse_version('4.1'), rate=hw.mocap_rate, address=host,
+            command_port=natnet_command_port, data_port=data_port, multicast=multicast,
+            multicast_group=multicast_group, unicast_target='command', client_data_port=data_port,
+            up_axis='y', latency=hw.mocap_latency, seed=hw.noise_seed + 1)
+        self.natnet = NatNetEmulator(self.source, ['board', 'slider'], config, clock=clock)
+        # the emulator calls the source with (capture - its start time); its start is the
+        # clock at construction (NatNetEmulator._start; ask mocap for a public name)
+        self.source.origin = getattr(self.natnet, '_start', clock())
+        try:
+            self.ev3 = TcpEndpoint(self.brick, host, ev3_port, serial_number)
+        except OSError:
+            self.natnet.close()
+            raise
+        self.data_port = data_port
+        self.multicast = multicast
+        self.multicast_group = multicast_group
+
+    def start(self) -> TruthBoard:
+        """Start serving (brick accept thread, mocap command + stream threads)."""
+        self.ev3.start()
+        self.natnet.start()
+        return self
+
+    def close(self) -> None:
+        """Stop both servers (bounded joins) and close their sockets."""
+        self.natnet.close()
+        self.ev3.stop()
+
+    def status(self) -> str:
+        """One line of what the truth board is doing."""
+        s = self.plant.stepper
+        stats = self.natnet.stats
+        return (f't {s.t:7.2f} s  x1 {s.x1 * 1e3:8.2f} mm  crank {s.omega:6.2f} rad/s  '
+                f'applied {self.brick.applied_torque:+.3f} N m  ev3 commands '
+                f'{self.brick.commands}  mocap frames {stats.frames}'
+                + (f'  PLANT ERROR: {self.brick.plant_error}' if self.brick.plant_error else ''))
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Command-line options."""
+    ap = argparse.ArgumentParser(prog='truth_board', description=__doc__.splitlines()[0])
+    ap.add_argument('--truth', required=True, help='truth file (sections truth_board, virtual_lab)')
+    ap.add_argument('--host', default='127.0.0.1', help='loopback address to serve on')
+    ap.add_argument('--ev3-port', type=int, default=0, help='EV3 TCP port (0 = any free)')
+    ap.add_argument('--natnet-command-port', type=int, default=0,
+                    help='NatNet command port (0 = any free)')
+    ap.add_argument('--data-port', type=int, default=1511, help='NatNet multicast data port')
+    ap.add_argument('--unicast', action='store_true', help='NatNet unicast instead of multicast')
+    ap.add_argument('--multicast-group', default='239.255.42.99')
+    ap.add_argument('--status-period', type=float, default=2.0,
+                    help='print a status line every S seconds (0: never)')
+    return ap
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point; returns the exit status (2: bad truth or options, 1: sockets)."""
+    args = build_parser().parse_args(argv)
+    if args.host not in ('127.0.0.1', 'localhost', '::1'):
+        print(f'truth_board: refusing to serve on {args.host}: the virtual lab is loopback only',
+              file=sys.stderr)
+        return 2
+    try:
+        truth = load_truth(args.truth)
+        board = TruthBoard(truth, host='127.0.0.1', ev3_port=args.ev3_port,
+                           natnet_command_port=args.natnet_command_port,
+                           data_port=args.data_port, multicast=not args.unicast,
+                           multicast_group=args.multicast_group)
+    except (TruthError, ValueError) as err:
+        print(f'truth_board: {err}', file=sys.stderr)
+        return 2
+    except (OSError, LabError) as err:
+        print(f'truth_board: cannot open the emulators: {err}', file=sys.stderr)
+        return 1
+    done = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: done.set())
+    board.start()
+    print(f'ev3 tcp {board.ev3.host}:{board.ev3.port}', flush=True)
+    print(f'natnet command port {board.natnet.command_port} data port {board.data_port} '
+          f'group {board.multicast_group} {"unicast" if not board.multicast else "multicast"}',
+          flush=True)
+    print('ready', flush=True)
+    try:
+        period = args.status_period if args.status_period > 0 else 3600.0
+        while not done.wait(period):
+            if args.status_period > 0:
+                print(board.status(), flush=True)
+    finally:
+        board.close()
+        print('truth_board: stopped; ' + board.status(), flush=True)
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
+
