@@ -14,15 +14,18 @@ class ChildDiedError(LabError):
     """A child exited while the lab still needed it; carries its name, exit code and last output."""
 
     def __init__(self, name: str, command: str, returncode: int | None,
-                 last_lines: list[str], context: str = '') -> None:
+                 last_lines: list[str], context: str = '', role: str = '') -> None:
         self.name = name
+        self.role = role
         self.command = command
         self.returncode = returncode
         self.last_lines = list(last_lines)
         how = describe_returncode(returncode)
         where = f' while {context}' if context else ''
         tail = '\n'.join(f'    | {line}' for line in self.last_lines) or '    | (no output)'
-        super().__init__(f"child '{name}' died unexpectedly{where} ({how}); command: {command}\n"
+        what = f' ({role})' if role else ''
+        super().__init__(f"child '{name}'{what} died unexpectedly{where} ({how}); command: "
+                         f'{command}\n'
                          f'  last output of {name}:\n{tail}')
 
 

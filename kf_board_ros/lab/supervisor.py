@@ -110,8 +110,9 @@ class Child:
 
     def __init__(self, name: str, argv: Sequence[str], env: Mapping[str, str], *,
                  ring_lines: int, log_path: Path | None, echo: Callable[[str, str], None] | None,
-                 cwd: str | None) -> None:
+                 cwd: str | None, role: str = '') -> None:
         self.name = name
+        self.role = role
         self.argv = list(argv)
         self.lines: collections.deque[str] = collections.deque(maxlen=ring_lines)
         self.line_count = 0
@@ -238,8 +239,11 @@ class Supervisor:
 
     # -- starting -------------------------------------------------------------------------------
     def start(self, name: str, module: str, args: Sequence[str] = (), *,
-              env: Mapping[str, str] | None = None) -> Child:
-        """Start ``python -m module args`` as child ``name`` (unique among running children)."""
+              env: Mapping[str, str] | None = None, role: str = '') -> Child:
+        """Start ``python -m module args`` as child ``name`` (unique among running children).
+
+        ``role``: what the child is, for messages (e.g. 'the EV3 + NatNet emulators').
+        """
         self._raise_if_interrupted()
         old = self.children.get(name)
         if old is not None and old.poll() is None:
@@ -251,7 +255,7 @@ class Supervisor:
         log_path = self.log_dir / f'{name}.log' if self.log_dir is not None else None
         argv = [self.python, '-u', '-m', module, *map(str, args)]
         child = Child(name, argv, full_env, ring_lines=self.ring_lines, log_path=log_path,
-                      echo=self.echo, cwd=self.cwd)
+                      echo=self.echo, cwd=self.cwd, role=role)
         self.children[name] = child
         return child
 
@@ -270,7 +274,7 @@ class Supervisor:
                 child.expected_exit = True          # report it once
                 child.close()
                 raise ChildDiedError(child.name, child.command, child.poll(),
-                                     child.last_lines(), context)
+                                     child.last_lines(), context, child.role)
 
     def alive(self, name: str) -> bool:
         """Whether child ``name`` is running."""
@@ -313,18 +317,23 @@ class Supervisor:
             time.sleep(min(poll, remaining))
 
     def run(self, name: str, module: str, args: Sequence[str] = (), *, timeout: float,
-            env: Mapping[str, str] | None = None, context: str = '') -> Child:
+            env: Mapping[str, str] | None = None, context: str = '', role: str = '',
+            on_wait: Callable[[Child], None] | None = None) -> Child:
         """Run a child to completion, watching the others meanwhile.
+
+        ``on_wait(child)`` is called about every 0.1 s while it runs (progress display).
 
         Raises ChildFailedError on a non-zero exit, ChildTimeoutError after ``timeout`` [s]
         (the child is stopped), ChildDiedError if another needed child dies meanwhile.
         """
-        child = self.start(name, module, args, env=env)
+        child = self.start(name, module, args, env=env, role=role)
         child.expected_exit = True
         deadline = self.clock() + timeout
         try:
             while child.poll() is None:
                 self.check(context or f'running {name}')
+                if on_wait is not None:
+                    on_wait(child)
                 if self.clock() > deadline:
                     self.stop(name)
                     raise ChildTimeoutError(f"'{name}' did not finish within {timeout:g} s; "

@@ -1,0 +1,412 @@
+"""The virtual lab's pipeline: hidden board -> hardware nodes -> experiments -> bags ->
+identify + doctor -> twins beside the replayed experiment -> report.
+
+Every process is a child of one :class:`~kf_board_ros.lab.supervisor.Supervisor` (one leased
+ROS domain, localhost discovery); a child that dies stops the run with its name and last output.
+
+Stages (each checks that it produced its output):
+  1. truth:       the hidden board (config/lab_truth.yaml, or a random effect id + seed) written
+                  to RUN/truth/truth.yaml, read only by the truth_board process;
+  2. lab:         truth_board (EV3 emulator + NatNet emulator around one simulation),
+                  motor_driver_node (backend ev3, TCP), mocap_node (NatNet multicast);
+  3. experiments: for the identification and the validation profile: recorder + torque_profile_node
+                  -> RUN/bags/<name> (the validation run is held out from identify and doctor);
+  4. identify:    identify BAG --total-mass (the board weighed) -> RUN/identify/identified.yaml;
+  5. doctor:      doctor BAG --total-mass -> RUN/doctor/report.json (cause, extended params);
+  6. replay:      replayer(validation bag) beside three sim_node twins (before = the twin's own
+                  parameters, identified, identified + extended), recorded -> RUN/bags/replay;
+  7. report:      RUN/report.md + PNGs: measured vs twins, the named cause vs the hidden one,
+                  held-out RMSE before/after and the gain.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import re
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from kf_board_ros.lab.errors import StageError
+from kf_board_ros.lab.profile import TorqueProfile
+from kf_board_ros.lab.supervisor import Child, Supervisor
+from kf_board_ros.lab.truth import Truth, draw_truth, load_truth, truth_yaml
+
+NAMESPACE = '/kf_board'
+TWINS = ('before', 'identified', 'extended')
+ROLE_TRUTH = 'the EV3 emulator + NatNet emulator serving the hidden truth board'
+
+
+@dataclasses.dataclass
+class LabOptions:
+    """What one lab run does (paths relative to the working directory)."""
+
+    run_dir: Path
+    truth_file: Path | None = Path('config/lab_truth.yaml')
+    effect: str | None = None              # draw a random truth with this effect id ('random')
+    seed: int = 0
+    experiment: Path = Path('config/lab_experiment.yaml')
+    validation: Path = Path('config/lab_validation.yaml')
+    twin_params: Path = Path('config/paper_experiment.yaml')
+    time_scale: float = 1.0               # multiplies the profiles' times (CI: shorter runs)
+    replay: bool = True                   # stage 6 (twins beside the replayed experiment)
+    identify_timeout: float = 600.0
+    doctor_timeout: float = 900.0
+    settle: float = 1.5                   # [s] board at rest before each experiment
+
+
+@dataclasses.dataclass
+class LabResult:
+    """What the run produced (paths) and its headline numbers."""
+
+    run_dir: Path
+    truth: Truth | None = None
+    hidden_effects: list[str] = dataclasses.field(default_factory=list)
+    bags: dict[str, Path] = dataclasses.field(default_factory=dict)
+    identified_yaml: Path | None = None
+    identify_report: dict[str, Any] | None = None
+    doctor_report: dict[str, Any] | None = None
+    extended_yaml: Path | None = None
+    scores: dict[str, float] = dataclasses.field(default_factory=dict)
+    live_scores: dict[str, float] = dataclasses.field(default_factory=dict)
+    report_md: Path | None = None
+    stage_times: dict[str, float] = dataclasses.field(default_factory=dict)
+
+
+class LabPipeline:
+    """Runs the stages with a supervisor; ``say`` prints progress lines."""
+
+    def __init__(self, options: LabOptions, supervisor: Supervisor,
+                 say: Callable[[str], None] = print, clock: Callable[[], float] = time.monotonic
+                 ) -> None:
+        self.o = options
+        self.sup = supervisor
+        self.say = say
+        self.clock = clock
+        self.t_start = clock()
+        self.result = LabResult(options.run_dir)
+        self.ports: dict[str, Any] = {}
+        self._stage = 0
+
+    # -- helpers --------------------------------------------------------------------------------
+    def _progress(self, text: str) -> None:
+        self.say(f'[lab {self.clock() - self.t_start:6.1f} s] {text}')
+
+    def _begin(self, title: str) -> float:
+        self._stage += 1
+        self._progress(f'stage {self._stage}: {title}')
+        return self.clock()
+
+    def _end(self, key: str, started: float) -> None:
+        self.result.stage_times[key] = self.clock() - started
+
+    def _need(self, path: Path, stage: str) -> Path:
+        if not path.exists():
+            raise StageError(f'stage {stage} did not produce {path}')
+        return path
+
+    # -- stages ---------------------------------------------------------------------------------
+    def run(self) -> LabResult:
+        """All stages in order; returns the result (raises LabError subclasses on failure)."""
+        self.o.run_dir.mkdir(parents=True, exist_ok=True)
+        self.stage_truth()
+        self.stage_lab()
+        self.stage_experiments()
+        self.stop_lab()
+        self.stage_identify()
+        self.stage_doctor()
+        self.stage_score()
+        if self.o.replay:
+            self.stage_replay()
+        from kf_board_ros.lab.report import write_report
+        t = self._begin('report')
+        self.result.report_md = write_report(self.result, self.o, self)
+        self._end('report', t)
+        return self.result
+
+    def stage_truth(self) -> Truth:
+        """Stage 1: build (or load) the hidden truth and write it for truth_board."""
+        t = self._begin('hidden truth board')
+        from kf_board_ros.model.params import BoardParams, load_params
+        if self.o.effect is not None:
+            base = load_params(self.o.twin_params) if self.o.twin_params else \
+                BoardParams.paper_experiment()
+            truth = draw_truth(self.o.effect, self.o.seed, base)
+            origin = f'drawn: effect {self.o.effect!r}, seed {self.o.seed}'
+        else:
+            assert self.o.truth_file is not None
+            truth = load_truth(self.o.truth_file)
+            origin = f'from {self.o.truth_file}'
+        path = self.o.run_dir / 'truth' / 'truth.yaml'
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(truth_yaml(truth, header=f'hidden truth of this lab run ({origin}); only '
+                                                 'truth_board reads it'))
+        self.result.truth = truth
+        self.result.hidden_effects = truth.effects
+        self._progress(f'  truth {origin}; hidden until the report ({len(truth.effects)} '
+                       f'effect(s) on)')
+        self._end('truth', t)
+        return truth
+
+    def stage_lab(self) -> None:
+        """Stage 2: truth_board, then motor_driver_node and mocap_node against it."""
+        t = self._begin('virtual lab: truth_board (EV3 + NatNet emulators), motor_driver_node, '
+                        'mocap_node')
+        from kf_board_ros.lab.netutil import free_udp_port
+        truth = self.result.truth
+        assert truth is not None
+        data_port = free_udp_port()
+        group = '239.255.42.99'
+        self.sup.start('truth_board', 'kf_board_ros.lab.truth_board', [
+            '--truth', self.o.run_dir / 'truth' / 'truth.yaml', '--ev3-port', '0',
+            '--natnet-command-port', '0', '--data-port', str(data_port),
+            '--multicast-group', group], role=ROLE_TRUTH)
+        ev3 = self.sup.wait_for_line('truth_board', r'^ev3 tcp ([0-9.]+):(\d+)', 120,
+                                     'starting the truth board')
+        nat = self.sup.wait_for_line('truth_board', r'^natnet command port (\d+)', 30,
+                                     'starting the truth board')
+        self.sup.wait_for_line('truth_board', r'^ready$', 30, 'starting the truth board')
+        self.ports = {'ev3': int(ev3.group(2)), 'natnet_command': int(nat.group(1)),
+                      'natnet_data': data_port, 'group': group}
+        self._progress(f'  EV3 brick on tcp 127.0.0.1:{self.ports["ev3"]}, Motive on udp '
+                       f'127.0.0.1:{self.ports["natnet_command"]} (multicast {group}:{data_port})')
+        hw = truth.hardware
+        self.sup.start('motor_driver_node', 'kf_board_ros.ros.motor_driver_node', [
+            '--ros-args', '-r', f'__ns:={NAMESPACE}', '-p', 'backend:=ev3', '-p', 'transport:=tcp',
+            '-p', 'host:=127.0.0.1', '-p', f'port:={self.ports["ev3"]}',
+            '-p', f'stall_torque:={hw.motor_stall_torque!r}',
+            '-p', f'no_load_speed:={hw.motor_no_load_rpm!r}', '-p', 'max_torque:=0.4',
+            '-p', 'rate:=100.0'], role='the EV3 bridge, ev3 back end over TCP')
+        self.sup.start('mocap_node', 'kf_board_ros.ros.mocap_node', [
+            '--ros-args', '-r', f'__ns:={NAMESPACE}', '-p', 'server_address:=127.0.0.1',
+            '-p', 'local_address:=127.0.0.1', '-p', f'command_port:={self.ports["natnet_command"]}',
+            '-p', f'data_port:={data_port}', '-p', 'multicast:=true',
+            '-p', f'multicast_group:={group}', '-p', "up_axis:='y'"],
+            role='the OptiTrack/NatNet ingest')
+        self.sup.wait_for_line('motor_driver_node', r'connected to', 60,
+                               'connecting motor_driver_node to the EV3 emulator')
+        self.sup.wait_for_line('mocap_node', r'NatNet client to', 60,
+                               'connecting mocap_node to the NatNet emulator')
+        self._progress('  motor_driver_node connected to the brick, mocap_node to Motive')
+        self._end('lab', t)
+
+    def _profile_file(self, name: str, source: Path) -> tuple[Path, TorqueProfile]:
+        profile = TorqueProfile.from_file(source).scaled(self.o.time_scale)
+        import yaml
+        path = self.o.run_dir / 'experiments' / f'{name}.yaml'
+        path.parent.mkdir(parents=True, exist_ok=True)
+        times, values = profile.as_lists()
+        path.write_text(f'# {name} run: {source} with times x {self.o.time_scale:g}\n' +
+                        yaml.safe_dump({'/**': {'ros__parameters': {
+                            'torque_profile_times': times, 'torque_profile_values': values,
+                            'duration': profile.duration}}}, sort_keys=False))
+        return path, profile
+
+    def run_experiment(self, name: str, source: Path) -> Path:
+        """Record one experiment: recorder, then the profile; returns the closed bag."""
+        params_file, profile = self._profile_file(name, source)
+        bag = self.o.run_dir / 'bags' / name
+        bag.parent.mkdir(parents=True, exist_ok=True)
+        recorder = f'recorder_{name}'
+        self.sup.start(recorder, 'kf_board_ros.ros.recorder_node', [
+            '--ros-args', '-r', '__node:=' + recorder, '-p', f'output:={bag}',
+            '-p', f'plant_namespace:={NAMESPACE}'], role=f'the recorder of the {name} run')
+        self.sup.wait_for_line(recorder, r'recording to', 60, f'starting the {name} recorder')
+        self.sup.watch(self.o.settle, f'settling before the {name} run')
+        started: dict[str, float] = {}
+        last = [0.0]
+
+        def show(child: Child) -> None:
+            now = self.clock()
+            if 'start' not in started and child.find(re.compile('profile started')):
+                started['start'] = now
+            if 'start' in started and now - last[0] > 2.0:
+                last[0] = now
+                self._progress(f'  {name} run {min(now - started["start"], profile.duration):5.1f}'
+                               f' / {profile.duration:.1f} s')
+
+        self.sup.run(f'experiment_{name}', 'kf_board_ros.ros.torque_profile_node', [
+            '--ros-args', '-r', f'__ns:={NAMESPACE}', '-r', f'__node:=experiment_{name}',
+            '--params-file', params_file, '-p', 'wait_for_subscribers:=2',
+            '-p', 'start_delay:=1.0'], timeout=profile.duration + 90.0,
+            context=f'running the {name} experiment', on_wait=show,
+            role=f'the torque profile of the {name} run')
+        self.sup.watch(0.5, f'recording the end of the {name} run')
+        code = self.sup.stop(recorder)
+        if code not in (0, None):
+            raise StageError(f'the {name} recorder exited with {code}; last output:\n' +
+                             '\n'.join(self.sup.children[recorder].last_lines()))
+        self._need(bag / 'metadata.yaml', f'experiment {name}')
+        from kf_board_ros.bag.reader import read_experiment
+        from kf_board_ros.lab.compare import run_data
+        exp = read_experiment(bag, NAMESPACE)
+        counts = {k: len(exp.series(k)) for k in ('board/pose', 'slider/pose', 'joint_states',
+                                                    'motor/torque_command')}
+        empty = [k for k, n in counts.items() if n == 0]
+        if empty:
+            raise StageError(f'the {name} recording {bag} has no messages on '
+                             f'{", ".join(NAMESPACE + "/" + k for k in empty)}')
+        data = run_data(exp, f'{name} recording')
+        self._progress(f'  {name} bag {bag}: ' + ', '.join(f'{k} {n}' for k, n in counts.items())
+                       + f'; board moved {data.x_board[-1] * 1e3:.1f} mm')
+        self.result.bags[name] = bag
+        return bag
+
+    def stage_experiments(self) -> None:
+        """Stage 3: the identification run, then the held-out validation run."""
+        t = self._begin('experiments (recorded): identification run, held-out validation run')
+        self.run_experiment('identification', self.o.experiment)
+        self.run_experiment('validation', self.o.validation)
+        self._end('experiments', t)
+
+    def stop_lab(self) -> None:
+        """The hardware is no longer needed: stop the nodes, then the truth board."""
+        self.sup.check('finishing the experiments')
+        for name in ('mocap_node', 'motor_driver_node', 'truth_board'):
+            if name in self.sup.children:
+                self.sup.stop(name)
+        self._progress('  lab hardware stopped')
+
+    def _weighed_mass(self) -> float:
+        truth = self.result.truth
+        assert truth is not None
+        return round(truth.params.M + truth.params.m, 4)      # a kitchen scale: 0.1 g
+
+    def stage_identify(self) -> None:
+        """Stage 4: identify on the identification bag."""
+        t = self._begin('identify (M, m, u, mu) on the identification run')
+        out = self.o.run_dir / 'identify'
+        bag = self.result.bags['identification']
+        self._run_tool('identify', 'kf_board_ros.ident.cli', [
+            bag, '--total-mass', repr(self._weighed_mass()), '--params', self.o.twin_params,
+            '--out', out], self.o.identify_timeout)
+        self.result.identified_yaml = self._need(out / 'identified.yaml', 'identify')
+        report = self._need(out / 'report.json', 'identify')
+        self.result.identify_report = json.loads(report.read_text())
+        p = self.result.identify_report.get('params', {})
+        self._progress('  identified ' + ', '.join(f'{k} = {p[k]:.4g}' for k in
+                                                   ('M', 'm', 'u', 'mu') if k in p))
+        self._end('identify', t)
+
+    def stage_doctor(self) -> None:
+        """Stage 5: the doctor on the identification bag; the extended twin's params file."""
+        t = self._begin('doctor (what does the twin get wrong?) on the identification run')
+        out = self.o.run_dir / 'doctor'
+        bag = self.result.bags['identification']
+        self._run_tool('doctor', 'kf_board_ros.doctor.cli', [
+            bag, '--total-mass', repr(self._weighed_mass()), '--params', self.o.twin_params,
+            '--out', out], self.o.doctor_timeout)
+        report = json.loads(self._need(out / 'report.json', 'doctor').read_text())
+        self.result.doctor_report = report
+        self.result.extended_yaml = self._write_extended(report)
+        self._progress(f'  doctor: cause {report.get("cause")!r}, gain '
+                       f'{_fmt(report.get("gain"))} (its own held-out split)')
+        self._end('doctor', t)
+
+    def _run_tool(self, name: str, module: str, args: list[Any], timeout: float) -> None:
+        last = [self.clock()]
+
+        def show(child: Child) -> None:
+            if self.clock() - last[0] > 10.0:
+                last[0] = self.clock()
+                lines = child.last_lines(1)
+                self._progress(f'  {name} running ... {lines[0][:100] if lines else ""}')
+        self.sup.run(name, module, [str(a) for a in args], timeout=timeout,
+                     context=f'running {name}', on_wait=show)
+
+    def _write_extended(self, report: dict[str, Any]) -> Path:
+        """identified.yaml + the doctor's extended parameters -> RUN/doctor/extended.yaml."""
+        from kf_board_ros.model.params import field_names, load_params, to_ros_yaml
+        assert self.result.identified_yaml is not None
+        base = load_params(self.result.identified_yaml)
+        extended = report.get('extended') or {}
+        names = set(field_names())
+        changes = {k: v for k, v in (extended.get('params') or {}).items()
+                   if k in names and k not in ('torque',)}
+        if 'u' in (extended.get('params') or {}) and 'torque' in names:
+            changes['torque'] = extended['params']['u']
+        params = base
+        if changes:
+            if 'mu' in changes and 'mu_s' not in changes and base.mu_s is not None \
+                    and base.mu_s < changes['mu']:
+                changes['mu_s'] = None
+            params = base.replace(**changes)
+        path = self.o.run_dir / 'doctor' / 'extended.yaml'
+        path.write_text(to_ros_yaml(params, header=(
+            f'identified parameters + the doctor\'s extended model (effect '
+            f'{extended.get("effect")!r})')))
+        return path
+
+    def twin_params(self) -> dict[str, Any]:
+        """BoardParams of the three twins."""
+        from kf_board_ros.model.params import load_params
+        assert self.result.identified_yaml is not None and self.result.extended_yaml is not None
+        return {'before': load_params(self.o.twin_params),
+                'identified': load_params(self.result.identified_yaml),
+                'extended': load_params(self.result.extended_yaml)}
+
+    def stage_score(self) -> None:
+        """Held-out score: each twin's open-loop prediction of the validation run."""
+        t = self._begin('held-out score: the twins predict the validation run (offline)')
+        from kf_board_ros.bag.reader import read_experiment
+        from kf_board_ros.lab.compare import predict, run_data
+        data = run_data(read_experiment(self.result.bags['validation'], NAMESPACE), 'validation')
+        self.predictions = {}
+        for name, params in self.twin_params().items():
+            pred = predict(params, data)
+            self.predictions[name] = pred
+            self.result.scores[name] = pred.rmse
+        self.validation_data = data
+        s = self.result.scores
+        self._progress('  held-out RMSE of board x: ' + ', '.join(
+            f'{k} {v * 1e3:.2f} mm' for k, v in s.items()))
+        self._end('score', t)
+
+    def stage_replay(self) -> None:
+        """Stage 6: the replayed validation run beside the three twins (sim_node), recorded."""
+        t = self._begin('twins (sim_node: before, identified, extended) beside the replayed '
+                        'validation run')
+        import numpy as np
+        bag = self.result.bags['validation']
+        out = self.o.run_dir / 'bags' / 'replay'
+        theta0 = float(np.interp(0.0, self.validation_data.t_crank, self.validation_data.theta))
+        files = {'before': self.o.twin_params, 'identified': self.result.identified_yaml,
+                 'extended': self.result.extended_yaml}
+        for name in TWINS:
+            self.sup.start(f'twin_{name}', 'kf_board_ros.ros.sim_node', [
+                '--ros-args', '-r', f'__ns:=/twin/{name}', '-r', f'__node:=twin_{name}',
+                '--params-file', files[name],
+                '-r', f'motor/applied_torque:={NAMESPACE}/motor/torque_command',
+                '-p', 'torque:=0.0', '-p', f'theta_0:={theta0!r}', '-p', 'rate:=120.0'],
+                role=f'the {name} twin')
+        topics = '[' + ', '.join(f'/twin/{n}/board/pose' for n in TWINS) + ']'
+        self.sup.start('recorder_replay', 'kf_board_ros.ros.recorder_node', [
+            '--ros-args', '-r', '__node:=recorder_replay', '-p', f'output:={out}',
+            '-p', f'plant_namespace:={NAMESPACE}', '-p', f'topics:={topics}'],
+            role='the recorder of the replay')
+        self.sup.wait_for_line('recorder_replay', r'recording to', 60, 'starting the recorder')
+        for name in TWINS:
+            self.sup.wait_for_line(f'twin_{name}', r'twin running', 60,
+                                   f'starting the {name} twin')
+        self.sup.run('replayer', 'kf_board_ros.ros.replayer_node', [
+            '--ros-args', '-p', f'bag:={bag}', '-p', 'restamp:=true', '-p', 'delay:=2.0'],
+            timeout=self.validation_data.duration + 120.0, context='replaying the validation run')
+        self.sup.watch(0.5, 'recording the end of the replay')
+        self.sup.stop('recorder_replay')
+        for name in TWINS:
+            self.sup.stop(f'twin_{name}')
+        self._need(out / 'metadata.yaml', 'replay')
+        self.result.bags['replay'] = out
+        from kf_board_ros.lab.report import live_scores
+        self.result.live_scores = live_scores(out, NAMESPACE, TWINS)
+        self._progress('  live (ROS) RMSE of board x beside the replay: ' + ', '.join(
+            f'{k} {v * 1e3:.2f} mm' for k, v in self.result.live_scores.items()))
+        self._end('replay', t)
+
+
+def _fmt(value: Any) -> str:
+    if isinstance(value, (int, float)) and math.isfinite(value):
+        return f'{value:.3f}'
+    return str(value)
