@@ -22,8 +22,8 @@ truth_board:
     slider_angle: 0.3490658503988659   # pi/9 [rad]
 virtual_lab:
   ros__parameters:
-    motor_stall_torque: 0.6           # [N m] at 100 % power
-    motor_no_load_rpm: 400.0          # [rpm]
+    motor_stall_torque: 0.3           # [N m] at 100 % power (1 % power = 3 mN m)
+    motor_no_load_rpm: 2000.0         # [rpm] (fast: little back-EMF to compensate)
     mocap_rate: 120.0                 # [Hz]
     mocap_noise: 2.0e-4               # [m] std per axis
     mocap_latency: 0.004              # [s] capture -> transmit

@@ -162,7 +162,8 @@ class LabPipeline:
         self.sup.start('truth_board', 'kf_board_ros.lab.truth_board', [
             '--truth', self.o.run_dir / 'truth' / 'truth.yaml', '--ev3-port', '0',
             '--natnet-command-port', '0', '--data-port', str(data_port),
-            '--multicast-group', group], role=ROLE_TRUTH)
+            '--multicast-group', group, '--truth-log', self.o.run_dir / 'truth' / 'state.csv'],
+            role=ROLE_TRUTH)
         ev3 = self.sup.wait_for_line('truth_board', r'^ev3 tcp ([0-9.]+):(\d+)', 120,
                                      'starting the truth board')
         nat = self.sup.wait_for_line('truth_board', r'^natnet command port (\d+)', 30,

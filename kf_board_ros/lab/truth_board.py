@@ -210,6 +210,39 @@ class TruthBoard:
                 + (f'  PLANT ERROR: {self.brick.plant_error}' if self.brick.plant_error else ''))
 
 
+class TruthLogger:
+    """Samples the true state every ``period`` [s] into a CSV (a thread; stop() joins it)."""
+
+    def __init__(self, board: TruthBoard, path: str, period: float = 0.01) -> None:
+        self.board = board
+        self.period = period
+        self._file = open(path, 'w', encoding='utf-8')  # noqa: SIM115 (closed in stop)
+        self._file.write('t,x1,v,theta,omega,applied_torque\n')
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._loop, name='truth-log', daemon=True)
+
+    def start(self) -> TruthLogger:
+        """Start sampling."""
+        self._thread.start()
+        return self
+
+    def _loop(self) -> None:
+        brick = self.board.brick
+        while not self._stop.wait(self.period):
+            with brick.lock:
+                brick.advance_to(self.board.clock())
+                s = self.board.plant.stepper
+                row = (f'{self.board.plant.origin + s.t:.6f},{s.x1:.7f},{s.v:.7f},'
+                       f'{s.theta:.6f},{s.omega:.5f},{brick.applied_torque:.5f}\n')
+            self._file.write(row)
+
+    def stop(self) -> None:
+        """Stop sampling and close the file."""
+        self._stop.set()
+        self._thread.join(timeout=2.0)
+        self._file.close()
+
+
 def build_parser() -> argparse.ArgumentParser:
     """Command-line options."""
     ap = argparse.ArgumentParser(prog='truth_board', description=__doc__.splitlines()[0])
@@ -221,6 +254,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument('--data-port', type=int, default=1511, help='NatNet multicast data port')
     ap.add_argument('--unicast', action='store_true', help='NatNet unicast instead of multicast')
     ap.add_argument('--multicast-group', default='239.255.42.99')
+    ap.add_argument('--truth-log', help='write the true state (t, x1, v, theta, omega, applied '
+                    'torque) at 100 Hz to this CSV (for the report; never read by the pipeline)')
     ap.add_argument('--status-period', type=float, default=2.0,
                     help='print a status line every S seconds (0: never)')
     return ap
@@ -249,6 +284,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: done.set())
     board.start()
+    logger = None
+    if args.truth_log:
+        try:
+            logger = TruthLogger(board, args.truth_log).start()
+        except OSError as err:
+            board.close()
+            print(f'truth_board: cannot write {args.truth_log}: {err}', file=sys.stderr)
+            return 1
     print(f'ev3 tcp {board.ev3.host}:{board.ev3.port}', flush=True)
     print(f'natnet command port {board.natnet.command_port} data port {board.data_port} '
           f'group {board.multicast_group} {"unicast" if not board.multicast else "multicast"}',
@@ -260,6 +303,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             if args.status_period > 0:
                 print(board.status(), flush=True)
     finally:
+        if logger is not None:
+            logger.stop()
         board.close()
         print('truth_board: stopped; ' + board.status(), flush=True)
     return 0
