@@ -1,0 +1,413 @@
+"""The model doctor: what the base model gets wrong, which physical effect causes it, the gain.
+
+Steps (research notes Sec. 3-4):
+
+1. **Base fit** on the training span (the first 1 - ``holdout`` of the recording), as
+   ``identify`` does: kf_board_ros.ident.fit with M, m, the torque (``torque`` for a constant
+   command, ``torque_gain`` for a staircase) and mu free, the calibration / weighed-mass priors
+   when given, the noise levels estimated from the data (third differences) and kept fixed, so
+   that the residual can be compared with the noise.
+2. **Misfit beyond noise?** chi-square excess of the whitened residual, Ljung-Box whiteness per
+   channel, prior residuals (diagnostics.py). If not: ``discrepancy_detected`` false, no cause.
+3. **Screen** every candidate effect (effects.py) by a score (Lagrange-multiplier) test from the
+   base fit alone: the residual regressed on the effect's Jacobian column after projecting out
+   the base columns (all base parameters, offsets and every window's initial state):
+   LM = (j_perp . r)^2 / (j_perp . j_perp) / s^2, one-sided effects only in their physical
+   direction. The same projection measures **identifiability at this operating point**: if the
+   effect at its smallest plausible magnitude changes the residual by less than
+   ``detect_min`` (in chi-square units) once the base parameters have absorbed what they can,
+   the data cannot reveal it -- it is reported as confounded with that base change (the
+   regression coefficients name it) together with the experiment that separates it, and it is
+   never named as the cause.
+4. **Refit** the strongest ``top_k`` candidates with their parameter free, compare by BIC
+   (likelihood ratio with the known noise) and by the RMSE of the board position on the held-out
+   tail the fits never saw (free-run prediction from the end of the training span). The cause is
+   the candidate with the best BIC among those with a significant BIC gain and a held-out gain;
+   otherwise ``unexplained``, with a description of the residual.
+5. **Extend**: the fitted extension as BoardParams (a parameters file the simulator runs) and
+   the gain 1 - RMSE_extended / RMSE_base of the held-out board position.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from collections.abc import Mapping, Sequence
+
+import numpy as np
+
+from kf_board_ros.doctor.diagnostics import Diagnostics, describe_unexplained, diagnose_residuals
+from kf_board_ros.doctor.effects import EFFECTS, Effect
+from kf_board_ros.doctor.errors import DiagnosisError
+from kf_board_ros.doctor.shooting import Linearization, Priors, WindowSet, linearize
+from kf_board_ros.ident.data import FitData, noise_estimate, prepare
+from kf_board_ros.ident.errors import IdentError
+from kf_board_ros.ident.fit import default_free, fit, score
+from kf_board_ros.model.errors import ModelError
+from kf_board_ros.model.params import BoardParams
+
+BASE_REPORT_KEYS = ('M', 'm', 'u', 'mu', 'torque', 'torque_gain')
+
+
+@dataclasses.dataclass(frozen=True)
+class DoctorConfig:
+    """Settings of a diagnosis (defaults tuned on synthetic data, see docs/doctor.md).
+
+    holdout: fraction of the recording kept for the held-out test (the tail).
+    window: shooting window [s]; rtol: integrator tolerance of the fits; max_nfev /
+    refit_nfev: iteration limits of the base fit / the refits; workers: threads.
+    top_k: candidates refitted; lm_min: score statistic needed to refit a candidate;
+    detect_min: chi-square change a plausible instance must cause to be identifiable here;
+    bic_min: BIC improvement needed to name a cause; gain_min: held-out gain needed;
+    z_max, lb_alpha, prior_max: thresholds of the misfit test (diagnostics.Diagnostics).
+    """
+
+    holdout: float = 0.3
+    window: float = 1.5
+    rtol: float = 1e-7
+    max_nfev: int = 40
+    refit_nfev: int = 25
+    workers: int = 2
+    top_k: int = 3
+    lm_min: float = 15.0
+    detect_min: float = 25.0
+    bic_min: float = 10.0
+    gain_min: float = 0.02
+    z_max: float = 5.0
+    lb_alpha: float = 1e-4
+    prior_max: float = 4.0
+
+
+@dataclasses.dataclass
+class Screen:
+    """Score-test screening of one effect at the base fit.
+
+    lm: score statistic; delta: the one-step estimate of the effect parameter change;
+    explained_fraction: |j_perp| / |j| (0: fully absorbed by the base parameters);
+    detectability: chi-square change of a smallest plausible instance after absorption;
+    confounded: detectability below the threshold; absorbed_by: base-parameter changes that
+    imitate a smallest plausible instance (physical units).
+    """
+
+    effect: str
+    lm: float
+    delta: float
+    explained_fraction: float
+    detectability: float
+    confounded: bool
+    absorbed_by: dict[str, float]
+
+    def as_dict(self) -> dict:
+        """Plain dict."""
+        return dataclasses.asdict(self)
+
+
+@dataclasses.dataclass
+class Refit:
+    """One candidate refitted: its FitResult, parameters, BIC change, held-out RMSE."""
+
+    effect: str
+    result: object
+    params: BoardParams
+    value: float
+    delta_bic: float
+    lr: float
+    heldout_rmse_m: float
+
+
+@dataclasses.dataclass
+class Diagnosis:
+    """Everything the doctor found (see :meth:`report` for the JSON contract)."""
+
+    discrepancy_detected: bool
+    cause: str | None
+    reasons: list[str]
+    base: object
+    base_params: BoardParams
+    base_heldout_rmse_m: float
+    extended: Refit | None
+    refits: list[Refit]
+    screens: list[Screen]
+    diagnostics: Diagnostics
+    description: str | None
+    recommendations: list[dict]
+    data: FitData
+    train: FitData
+    t_split: float
+    timings: dict[str, float]
+    inputs: dict
+
+    @property
+    def gain(self) -> float | None:
+        """1 - extended / baseline held-out RMSE of the board position (None without cause)."""
+        if self.extended is None or not (self.base_heldout_rmse_m > 0):
+            return None
+        return 1.0 - self.extended.heldout_rmse_m / self.base_heldout_rmse_m
+
+    @property
+    def confounded(self) -> list[Screen]:
+        """Effects this recording cannot reveal (absorbed by base parameters)."""
+        return [s for s in self.screens if s.confounded]
+
+    def report(self) -> dict:
+        """The report.json content (interfaces.md) plus confounded, recommendations, details."""
+        ext = None
+        if self.extended is not None:
+            ext = {'effect': self.extended.effect,
+                   'params': _report_params(self.extended.params, self.extended.result,
+                                            self.extended.effect),
+                   'heldout_rmse_m': self.extended.heldout_rmse_m}
+        ranking = [{'effect': rf.effect,
+                    'params': _report_params(rf.params, rf.result, rf.effect),
+                    'delta_bic': rf.delta_bic, 'heldout_rmse_m': rf.heldout_rmse_m,
+                    'likelihood_ratio': rf.lr,
+                    'heldout_gain': (1.0 - rf.heldout_rmse_m / self.base_heldout_rmse_m
+                                     if self.base_heldout_rmse_m > 0 else None)}
+                   for rf in sorted(self.refits, key=lambda x: x.delta_bic)]
+        return _jsonable({
+            'discrepancy_detected': self.discrepancy_detected,
+            'cause': self.cause,
+            'baseline': {'params': _report_params(self.base_params, self.base, None),
+                         'heldout_rmse_m': self.base_heldout_rmse_m},
+            'extended': ext,
+            'gain': self.gain,
+            'ranking': ranking,
+            'confounded': [{'effect': s.effect, 'absorbed_by': s.absorbed_by,
+                            'detectability': s.detectability,
+                            'explained_fraction': s.explained_fraction,
+                            'meaning': EFFECTS[s.effect].absorbed_by,
+                            'experiment': EFFECTS[s.effect].experiment}
+                           for s in self.confounded],
+            'recommendations': self.recommendations,
+            'reasons': self.reasons,
+            'unexplained_description': self.description,
+            'screening': [s.as_dict() for s in sorted(self.screens, key=lambda s: -s.lm)],
+            'diagnostics': self.diagnostics.as_dict(),
+            'heldout': {'t_split_s': self.t_split, 'fraction': self.inputs.get('holdout')},
+            'inputs': self.inputs,
+            'timings_s': self.timings,
+        })
+
+
+def _jsonable(obj):
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, (np.floating, float)):
+        v = float(obj)
+        return v if math.isfinite(v) else None
+    if isinstance(obj, (np.integer,)):
+        return int(obj)
+    if isinstance(obj, np.bool_):
+        return bool(obj)
+    if isinstance(obj, np.ndarray):
+        return _jsonable(obj.tolist())
+    return obj
+
+
+def _report_params(p: BoardParams, result, effect: str | None) -> dict[str, float]:
+    out = {'M': p.M, 'm': p.m, 'u': float(getattr(result, 'u', p.torque_gain * p.torque)),
+           'mu': p.mu, 'torque': p.torque, 'torque_gain': p.torque_gain}
+    if effect is not None:
+        e = EFFECTS[effect]
+        out[e.param] = e.value(p)
+    return out
+
+
+def _sigma(data: FitData) -> dict[str, float]:
+    return {'x1': noise_estimate(data.tb, data.x1, 2e-5),
+            'slider_x': noise_estimate(data.ts, data.sx, 2e-5),
+            'slider_z': noise_estimate(data.ts, data.sz, 2e-5),
+            'theta': noise_estimate(data.te, data.theta, 1e-4)}
+
+
+def _with_latency(result) -> BoardParams:
+    """The fit's params with its sensor latency (the fit keeps it as a measurement shift)."""
+    tau = float(result.measurement.get('sensor_latency', result.params.sensor_latency))
+    return result.params.replace(sensor_latency=tau)
+
+
+def _heldout(result, data: FitData) -> float:
+    try:
+        return float(score(result, data)['rmse']['x1'])
+    except (IdentError, ModelError) as err:
+        raise DiagnosisError(f'held-out prediction failed: {err}') from err
+
+
+def _absorbed(lin: Linearization, j: np.ndarray, base_names: Sequence[str], step: float,
+              delta_plausible: float, params: BoardParams) -> dict[str, float]:
+    """Base-parameter changes that best imitate delta_plausible of the effect."""
+    beta, *_ = np.linalg.lstsq(lin.J, j, rcond=None)
+    out = {}
+    for i, name in enumerate(lin.names):
+        if name.startswith('window'):
+            continue
+        c = float(beta[i]) * delta_plausible
+        if name in base_names:  # columns are per relative change
+            value = params.mu_static if name == 'mu_s' else float(getattr(params, name))
+            c *= max(abs(value), 1e-3)
+        out[name] = c
+    return out
+
+
+def screen(lin: Linearization, params: BoardParams, base_names: Sequence[str],
+           effects: Mapping[str, Effect], detect_min: float) -> list[Screen]:
+    """Score test and identifiability of every effect at the base fit."""
+    q, _ = np.linalg.qr(lin.J)
+    r = lin.r
+    rperp = r - q @ (q.T @ r)
+    dof = max(lin.n - lin.J.shape[1], 1)
+    s2 = max(float(rperp @ rperp) / dof, 1e-12)
+    out = []
+    for eid, e in effects.items():
+        j = lin.effect_columns[eid]
+        jp = j - q @ (q.T @ j)
+        jj = float(jp @ jp)
+        nj = float(np.linalg.norm(j))
+        lo = e.plausible[0] * (params.mu if e.param == 'mu_s' else 1.0)
+        if jj <= 0.0 or nj == 0.0:
+            out.append(Screen(eid, 0.0, 0.0, 0.0, 0.0, True, {}))
+            continue
+        delta = -float(jp @ rperp) / jj
+        lm = float(jp @ rperp) ** 2 / jj / s2
+        if e.one_sided and delta < 0:
+            lm = 0.0
+        if e.param == 'mu_s' and params.mu_s is not None and params.mu_s > params.mu:
+            pass
+        det = lo * lo * jj
+        absorbed = _absorbed(lin, j, base_names, lin.effect_steps[eid], lo, params)
+        out.append(Screen(eid, lm, delta, math.sqrt(jj) / nj, det, det < detect_min, absorbed))
+    return out
+
+
+def _effect_free(e: Effect, params: BoardParams) -> tuple[str, tuple[float, float]]:
+    return e.param, e.fit_bounds(params)
+
+
+def _start_for(e: Effect, base, s: Screen) -> dict[str, float]:
+    start = dict(base.values)
+    p = base.params
+    lo, hi = e.fit_bounds(p)
+    if e.param == 'sensor_latency':
+        v = float(base.measurement.get('sensor_latency', 0.0)) + s.delta
+    elif e.param == 'mu_s':
+        v = p.mu_static + max(s.delta, 0.0)
+        v = max(v, p.mu * (1.0 + 0.5 * e.plausible[0]))
+    else:
+        v = e.value(p) + s.delta
+    start[e.param] = min(max(v, lo + 1e-3 * (hi - lo)), hi - 1e-3 * (hi - lo))
+    return start
+
+
+def diagnose(experiment, params0: BoardParams, *, calibration=None,
+             total_mass: float | None = None, config: DoctorConfig | None = None,
+             effects: Sequence[str] | None = None, log=None) -> Diagnosis:
+    """Run the doctor on one recording.
+
+    Args:
+        experiment: a kf_board_ros.bag Experiment (or an ident FitData).
+        params0: known constants and starting values.
+        calibration: ident CalibrationResult of pulley takes (or None).
+        total_mass: weighed M + m [kg] (or None).
+        config: DoctorConfig; effects: the candidate ids (default: all of effects.EFFECTS).
+        log: callable(str) for progress lines (or None).
+    """
+    cfg = config or DoctorConfig()
+    say = log or (lambda _msg: None)
+    timings: dict[str, float] = {}
+    t0 = time.perf_counter()
+    try:
+        data = experiment if isinstance(experiment, FitData) else prepare(experiment)
+    except IdentError as err:
+        raise DiagnosisError(f'cannot use the recording: {err}') from err
+    cands = {k: EFFECTS[k] for k in (effects or EFFECTS)}
+    t_lo, t_hi = data.t_start, data.t_end
+    if not 0.05 <= cfg.holdout <= 0.6:
+        raise DiagnosisError(f'holdout must be in [0.05, 0.6], got {cfg.holdout}')
+    t_split = t_lo + (1.0 - cfg.holdout) * (t_hi - t_lo)
+    if t_hi - t_split < 1.0 or t_split - t_lo < 3.0:
+        raise DiagnosisError(f'{data.source}: recording of {t_hi - t_lo:.1f} s is too short '
+                             '(need >= 3 s of training and >= 1 s held out)')
+    train = data.segment(t_lo, t_split)
+    sigma = _sigma(data)
+    fit_kw = dict(calibration=calibration, fixed_total_mass=total_mass, sigma=sigma,
+                  rtol=cfg.rtol, warmup_window=None, window=cfg.window, workers=cfg.workers)
+    base_free = default_free(train, params0)
+    say(f'base fit: free {", ".join(base_free)} on [{t_lo:.2f}, {t_split:.2f}) s')
+    try:
+        base = fit(train, params0, free=base_free, max_nfev=cfg.max_nfev, **fit_kw)
+    except (IdentError, ModelError) as err:
+        raise DiagnosisError(f'base fit failed: {err}') from err
+    timings['base_fit'] = time.perf_counter() - t0
+    base_params = _with_latency(base)
+    base_rss = 2.0 * base.cost
+    priors = Priors.from_inputs(calibration, total_mass)
+    t1 = time.perf_counter()
+    wset = WindowSet.from_fit(base)
+    try:
+        lin = linearize(train, base.params, wset, priors, list(base_free),
+                        {k: (e.param, e.probe(base.params)) for k, e in cands.items()})
+    except (ModelError, DiagnosisError) as err:
+        raise DiagnosisError(f'linearisation at the base fit failed: {err}') from err
+    diag = diagnose_residuals(lin, train)
+    screens = screen(lin, base.params, list(base_free), cands, cfg.detect_min)
+    timings['screening'] = time.perf_counter() - t1
+    base_ho = _heldout(base, data)
+    detected, reasons = diag.detected(z_max=cfg.z_max, lb_alpha=cfg.lb_alpha,
+                                      prior_max=cfg.prior_max)
+    say(f'misfit: {"yes" if detected else "no"} (chi2 excess {diag.chi2_excess:.1f}); '
+        f'base held-out RMSE {base_ho * 1e3:.3f} mm')
+    recommendations = [{'effect': s.effect, 'experiment': EFFECTS[s.effect].experiment,
+                        'why': f'{s.effect} is absorbed by '
+                               f'{EFFECTS[s.effect].absorbed_by} in this recording'}
+                       for s in screens if s.confounded]
+    inputs = {'source': data.source, 'duration_s': t_hi - t_lo,
+              'constant_torque': bool(data.constant_torque),
+              'calibration': calibration is not None, 'total_mass': total_mass,
+              'holdout': cfg.holdout, 'base_free': list(base_free), 'sigma': sigma}
+    common = dict(base=base, base_params=base_params, base_heldout_rmse_m=base_ho,
+                  screens=screens, diagnostics=diag, recommendations=recommendations,
+                  data=data, train=train, t_split=t_split, timings=timings, inputs=inputs)
+    if not detected:
+        timings['total'] = time.perf_counter() - t0
+        return Diagnosis(discrepancy_detected=False, cause=None, reasons=reasons, extended=None,
+                         refits=[], description=None, **common)
+    # refit the strongest identifiable candidates
+    ranked = sorted((s for s in screens if not s.confounded and s.lm >= cfg.lm_min),
+                    key=lambda s: -s.lm)[:cfg.top_k]
+    n = lin.n
+    refits: list[Refit] = []
+    t2 = time.perf_counter()
+    for s in ranked:
+        e = cands[s.effect]
+        name, bounds = _effect_free(e, base.params)
+        free = dict(base_free)
+        free[name] = bounds
+        say(f'refit {s.effect} (LM {s.lm:.0f})')
+        try:
+            res = fit(train, params0, free=free, start=_start_for(e, base, s),
+                      max_nfev=cfg.refit_nfev, **fit_kw)
+            ho = _heldout(res, data)
+        except (IdentError, ModelError, DiagnosisError) as err:
+            say(f'  refit of {s.effect} failed: {err}')
+            continue
+        rss = 2.0 * res.cost
+        lr = base_rss - rss
+        p_ext = _with_latency(res)
+        refits.append(Refit(s.effect, res, p_ext, e.value(p_ext), -lr + math.log(n), lr, ho))
+        say(f'  delta BIC {-lr + math.log(n):.1f}, held-out RMSE {ho * 1e3:.3f} mm')
+    timings['refits'] = time.perf_counter() - t2
+    best = None
+    for rf in sorted(refits, key=lambda x: x.delta_bic):
+        gain = 1.0 - rf.heldout_rmse_m / base_ho if base_ho > 0 else 0.0
+        if rf.delta_bic < -cfg.bic_min and gain > cfg.gain_min:
+            best = rf
+            break
+    description = None if best is not None else describe_unexplained(diag)
+    if best is None:
+        reasons.append('no candidate effect gives a significant BIC and held-out gain')
+    timings['total'] = time.perf_counter() - t0
+    return Diagnosis(discrepancy_detected=True, cause=best.effect if best else 'unexplained',
+                     reasons=reasons, extended=best, refits=refits, description=description,
+                     **common)
