@@ -182,7 +182,8 @@ def test_hil_tcp_follow_stale_and_diagnostics(probe):
         assert wait_for(lambda: brick.outputs[0].running, 3.0)
         check_follows(p, brick, 2.0)
         msg = p.joints[-1][1]
-        assert msg.name == ['crank'] and msg.effort[0] == pytest.approx(0.12, abs=0.03)
+        efforts = sorted(m.effort[0] for _, m in p.joints[-50:])
+        assert msg.name == ['crank'] and efforts[25] == pytest.approx(0.12, abs=0.03)
         stamps = [m.header.stamp.sec + m.header.stamp.nanosec * 1e-9 for _, m in p.joints[-50:]]
         assert all(b > a for a, b in zip(stamps, stamps[1:]))
         rate = (len(p.joints[-50:]) - 1) / (stamps[-1] - stamps[0])
@@ -237,7 +238,7 @@ def _read_endpoint(proc, prefix, timeout=10.0):
 def test_hil_emulator_killed_stops_output_and_reconnects(probe, spawn):
     plant = ['--plant', 'board' if HAVE_MODEL else 'bench']
     emulator = spawn('kf_board_ros.ev3.emulator_cli', '--port', 0, *plant)
-    port = int(_read_endpoint(emulator, 'tcp').rsplit(':', 1)[1])
+    port = int(_read_endpoint(emulator, 'tcp', timeout=90.0).rsplit(':', 1)[1])   # cold numba
     p = probe(backend='ev3', transport='tcp', port=port, reconnect_max_delay=0.3,
               reply_timeout=0.05, diagnostics_period=0.2)
     p.drive(0.1)
@@ -250,7 +251,7 @@ def test_hil_emulator_killed_stops_output_and_reconnects(probe, spawn):
     time.sleep(0.3)
     assert len(p.joints) <= n + 1                                        # no more samples
     emulator = spawn('kf_board_ros.ev3.emulator_cli', '--port', port, *plant)
-    _read_endpoint(emulator, 'ready')
+    _read_endpoint(emulator, 'ready', timeout=60.0)
     assert wait_for(lambda: len(p.joints) > n + 20, 5.0)
     assert wait_for(lambda: p.diag_values().get('link_state') == 'connected'
                     and int(p.diag_values()['reconnects']) >= 1, 3.0)

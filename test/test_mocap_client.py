@@ -158,13 +158,17 @@ def free_udp_port():
         return s.getsockname()[1]
 
 
-def run_client(emu, multicast, data_port, duration):
+def run_client(emu, multicast, data_port, duration, first_timeout=10.0):
+    """Run a client against emu for duration [s] after its first pose (waits first_timeout)."""
     transport = UdpTransport(server_address='127.0.0.1', local_address='127.0.0.1',
                              multicast=multicast, command_port=emu.command_port,
                              data_port=data_port, clock=time.time)
     client = NatNetClient(NatNetSession(multicast=multicast), transport, time.time)
     samples = []
     try:
+        end = time.time() + first_timeout
+        while time.time() < end and not samples:
+            samples += client.poll(0.02)
         end = time.time() + duration
         while time.time() < end:
             samples += client.poll(0.02)
@@ -191,11 +195,13 @@ def test_loopback_emulator_to_client(multicast, target, version):
     assert st.frames > 50
     assert {s.name for s in samples} == {'board', 'slider'}
     errors = []
+    first = samples[0].frame
     for s in samples:
         capture, poses = emu.captures[s.frame]
         assert s.position == pytest.approx(poses[s.name].position, abs=1e-6)
-        errors.append(abs(s.stamp - capture))
-    assert max(errors) < 1e-3
+        if s.frame > first + 20:  # after the clock offset filter has seen a few frames
+            errors.append(abs(s.stamp - capture))
+    assert errors and max(errors) < 1e-3
     assert st.malformed >= 1 and st.lost >= st.malformed
     assert st.malformed <= emu.stats.corrupted
     assert st.lost <= emu.stats.lost + emu.stats.corrupted

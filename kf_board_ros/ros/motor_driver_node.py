@@ -35,7 +35,7 @@ from kf_board_ros.ev3.driver import CommandWatchdog, Ev3Driver, SimActuator
 from kf_board_ros.ev3.errors import Ev3Error
 from kf_board_ros.ev3.link import Backoff, Ev3Link
 from kf_board_ros.ev3.motor import DcMotorModel
-from kf_board_ros.ev3.transport import make_transport
+from kf_board_ros.ev3.transport import hid_available, make_transport
 
 _STRING_CHOICES = {
     'backend': ('sim', 'ev3'),
@@ -57,7 +57,8 @@ PARAMETERS: dict[str, tuple[Any, str, tuple[float, float] | None]] = {
     'motor_port': ('A', 'EV3 output port of the crank motor, A..D', None),
     'gear_ratio': (1.0, 'crank turns per motor turn (negative reverses)', (-100.0, 100.0)),
     'stall_torque': (0.4, 'motor stall torque at 100 % power [N m]', (0.01, 10.0)),
-    'no_load_speed': (170.0, 'motor no-load speed at 100 % power [rpm]', (1.0, 2000.0)),
+    'no_load_speed': (170.0 * 2.0 * math.pi / 60.0,
+                      'motor no-load speed at 100 % power [rad/s] (EV3 large: 170 rpm)', (0.1, 200.0)),
     'command_timeout': (0.5, 'a torque command older than this stops the motor [s]', (0.01, 10.0)),
     'max_torque': (0.4, 'commands are clamped to +-max_torque [N m]', (0.0, 10.0)),
     'rate': (100.0, 'control loop / publish rate [Hz]', (1.0, 1000.0)),
@@ -66,7 +67,7 @@ PARAMETERS: dict[str, tuple[Any, str, tuple[float, float] | None]] = {
     'reconnect_max_delay': (2.0, 'ev3: longest reconnect backoff [s]', (0.05, 60.0)),
     'compensate_back_emf': (True, 'ev3: add the back-EMF term to the power so torque ~ command', None),
     'torque_speed_curve': (False, 'sim: limit the applied torque to the DC motor torque-speed band', None),
-    'velocity_time_constant': (0.02, 'ev3: low-pass time constant of the crank speed [s]', (0.0, 1.0)),
+    'velocity_filter': (0.02, 'ev3: low-pass time constant of the crank speed [s]', (0.0, 1.0)),
     'diagnostics_period': (1.0, 'period of /diagnostics messages [s]', (0.05, 60.0)),
     'autostart': (True, 'configure and activate at start-up', None),
 }
@@ -138,8 +139,7 @@ class MotorDriverNode(LifecycleNode):
     # lifecycle ----------------------------------------------------------------------------------
     def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
         try:
-            motor = DcMotorModel(self._param('stall_torque'),
-                                 self._param('no_load_speed') * 2.0 * math.pi / 60.0,
+            motor = DcMotorModel(self._param('stall_torque'), self._param('no_load_speed'),
                                  self._param('gear_ratio'))
         except ValueError as err:
             self.get_logger().error(f'bad motor parameters: {err}')
@@ -160,6 +160,10 @@ class MotorDriverNode(LifecycleNode):
                 JointState, 'joint_states', self.joint_states_callback, 10))
             self._timers.append(self.create_timer(period, self.sim_timer_callback))
         else:
+            if self._param('transport') == 'usb' and not hid_available():
+                self.get_logger().error('transport usb needs the hidapi module (pip install hidapi)')
+                self._teardown()
+                return TransitionCallbackReturn.FAILURE
             transport = make_transport(
                 self._param('transport'), host=self._param('host'), port=self._param('port'),
                 serial_device=self._param('serial_device'), serial_number=self._param('serial_number'),
@@ -169,7 +173,7 @@ class MotorDriverNode(LifecycleNode):
                            self._param('reply_timeout'),
                            Backoff(maximum=self._param('reconnect_max_delay')))
             self._driver = Ev3Driver(link, motor, self._param('max_torque'), self._watchdog,
-                                     self._param('velocity_time_constant'),
+                                     self._param('velocity_filter'),
                                      self._param('compensate_back_emf'))
             self._pubs['joints'] = self.create_publisher(JointState, 'joint_states', 10)
             if link.connect():
