@@ -2,7 +2,7 @@
 #
 # truth_board: the board that ev3_emulator and natnet_emulator stand in front of. It is NOT
 # the twin (config/paper_experiment.yaml): M, m and mu differ and one effect of
-# docs/interfaces.md is on (here static_friction: mu_s > mu). The pipeline does not read this
+# docs/interfaces.md is on (here viscous_friction: a board-floor drag c * x1dot). The pipeline does not read this
 # file; only the lab's truth_board process does, and the report compares the doctor's cause
 # with it at the end. `virtual_lab --effect ID --seed N` draws another truth instead.
 #
@@ -18,12 +18,12 @@ truth_board:
     d_c: 0.01
     g: 9.81
     mu: 0.092
-    mu_s: 0.17
+    viscous_friction: 0.45               # [N s/m] the hidden effect
     slider_angle: 0.3490658503988659   # pi/9 [rad]
 virtual_lab:
   ros__parameters:
     motor_stall_torque: 0.3           # [N m] at 100 % power (1 % power = 3 mN m)
-    motor_no_load_rpm: 2000.0         # [rpm] (fast: little back-EMF to compensate)
+    motor_no_load_rpm: 1800.0         # [rpm] (fast: little back-EMF to compensate)
     mocap_rate: 120.0                 # [Hz]
     mocap_noise: 2.0e-4               # [m] std per axis
     mocap_latency: 0.004              # [s] capture -> transmit

@@ -61,6 +61,7 @@ def twin_step(out: Path, extra_params: str | None, figures: bool) -> None:
 
 def build_parser() -> argparse.ArgumentParser:
     """Command-line options of virtual_lab."""
+    from kf_board_ros.lab.pipeline import STAGES
     from kf_board_ros.lab.truth import EFFECT_IDS
     ap = argparse.ArgumentParser(prog='virtual_lab', description=__doc__.split('\n\n')[0],
                                  formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -86,6 +87,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help='multiply the profiles\' times (e.g. 0.5 for a short run)')
     ap.add_argument('--no-replay', action='store_true',
                     help='skip the twins beside the replayed experiment (ROS stage)')
+    ap.add_argument('--until', choices=STAGES, default='report',
+                    help='stop after this stage (default: the whole pipeline)')
     ap.add_argument('--domain-id', type=int, help='ROS_DOMAIN_ID (default: a free one, leased)')
     ap.add_argument('--verbose', action='store_true', help="echo every child's output")
     return ap
@@ -118,7 +121,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         run_dir=run_dir, truth_file=Path(args.truth), effect=args.effect, seed=args.seed,
         experiment=Path(args.experiment), validation=Path(args.validation),
         twin_params=Path(args.twin_params), time_scale=args.time_scale,
-        replay=not args.no_replay)
+        replay=not args.no_replay, until=args.until)
     if args.effect is not None:
         print(f'virtual_lab: hidden truth drawn with --effect {args.effect} --seed {args.seed}')
     echo = (lambda name, line: print(f'    {name}: {line}', flush=True)) if args.verbose else None
@@ -148,7 +151,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             left = [n for n, c in codes.items() if c is None]
             if left:
                 print(f'virtual_lab: could not stop {left}', file=sys.stderr)
-    if status == 0:
+    if status == 0 and result.report_md is None:
+        print(f'virtual_lab: stopped after stage {args.until!r}; outputs in {run_dir}')
+    elif status == 0:
         r = result
         print(f'hidden cause {r.hidden_effects}, doctor named '
               f'{(r.doctor_report or {}).get("cause")!r}; held-out RMSE before '

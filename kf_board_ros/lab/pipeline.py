@@ -55,6 +55,10 @@ class LabOptions:
     identify_timeout: float = 600.0
     doctor_timeout: float = 900.0
     settle: float = 1.5                   # [s] board at rest before each experiment
+    until: str = 'report'                 # stop after this stage (STAGES)
+
+
+STAGES = ('truth', 'lab', 'experiments', 'identify', 'doctor', 'score', 'replay', 'report')
 
 
 @dataclasses.dataclass
@@ -111,20 +115,30 @@ class LabPipeline:
     def run(self) -> LabResult:
         """All stages in order; returns the result (raises LabError subclasses on failure)."""
         self.o.run_dir.mkdir(parents=True, exist_ok=True)
-        self.stage_truth()
-        self.stage_lab()
-        self.stage_experiments()
-        self.stop_lab()
-        self.stage_identify()
-        self.stage_doctor()
-        self.stage_score()
-        if self.o.replay:
-            self.stage_replay()
+        last = STAGES.index(self.o.until)
+        steps = [('truth', self.stage_truth), ('lab', self.stage_lab),
+                 ('experiments', self.stage_experiments), ('identify', self.stage_identify),
+                 ('doctor', self.stage_doctor), ('score', self.stage_score),
+                 ('replay', self.stage_replay), ('report', self.stage_report)]
+        for index, (name, stage) in enumerate(steps):
+            if index > last:
+                self._progress(f'stopping after stage {self.o.until!r} (--until)')
+                break
+            if name == 'replay' and not self.o.replay:
+                continue
+            if name == 'identify':
+                self.stop_lab()
+            stage()
+        if last < STAGES.index('identify'):
+            self.stop_lab()
+        return self.result
+
+    def stage_report(self) -> None:
+        """Stage 8: the report."""
         from kf_board_ros.lab.report import write_report
         t = self._begin('report')
         self.result.report_md = write_report(self.result, self.o, self)
         self._end('report', t)
-        return self.result
 
     def stage_truth(self) -> Truth:
         """Stage 1: build (or load) the hidden truth and write it for truth_board."""
@@ -178,7 +192,7 @@ class LabPipeline:
             '--ros-args', '-r', f'__ns:={NAMESPACE}', '-p', 'backend:=ev3', '-p', 'transport:=tcp',
             '-p', 'host:=127.0.0.1', '-p', f'port:={self.ports["ev3"]}',
             '-p', f'stall_torque:={hw.motor_stall_torque!r}',
-            '-p', f'no_load_speed:={hw.motor_no_load_rpm!r}', '-p', 'max_torque:=0.4',
+            '-p', f'no_load_speed:={hw.motor_no_load_speed!r}', '-p', 'max_torque:=0.4',
             '-p', 'rate:=100.0'], role='the EV3 bridge, ev3 back end over TCP')
         self.sup.start('mocap_node', 'kf_board_ros.ros.mocap_node', [
             '--ros-args', '-r', f'__ns:={NAMESPACE}', '-p', 'server_address:=127.0.0.1',
