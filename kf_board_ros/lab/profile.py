@@ -73,9 +73,15 @@ class TorqueProfile:
         times = tuple(float(t) if isinstance(t, int) and not isinstance(t, bool) else t
                       for t in times)
         duration = values.get('duration')
+        numeric = all(isinstance(t, float) and math.isfinite(t) for t in times)
         if duration is None or duration == 0.0:
-            step = (times[-1] / (len(times) - 1)) if len(times) > 1 else 5.0
-            duration = (times[-1] if times else 0.0) + step
+            if times and numeric:
+                step = (times[-1] / (len(times) - 1)) if len(times) > 1 else 5.0
+                duration = times[-1] + step
+            else:
+                duration = math.nan        # the constructor names the bad times first
+        if isinstance(duration, bool) or not isinstance(duration, (int, float)):
+            raise ProfileError(f'duration: {duration!r} is not a number')
         return cls(times, torques, float(duration))
 
     @classmethod
