@@ -1,0 +1,197 @@
+"""The virtual lab end to end (the README's main job), and its failure handling.
+
+* the whole run with a short experiment: every stage produces its output, the report names
+  the cause the lab hid (an effect id drawn at random at test time, seeded and printed), and the
+  twin after identification tracks the held-out run better than before (RMSE printed);
+* killing the emulators mid-run stops the run cleanly with a message naming what died;
+* SIGINT to the lab stops every child.
+"""
+import importlib.util
+import json
+import os
+import random
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from kf_board_ros.lab.truth import EFFECT_IDS
+
+pytestmark = [pytest.mark.ros, pytest.mark.slow]
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _children_of(pid: int) -> dict[int, str]:
+    """pid -> cmdline of the live direct children of ``pid``."""
+    out = {}
+    for entry in os.listdir('/proc'):
+        if not entry.isdigit():
+            continue
+        try:
+            with open(f'/proc/{entry}/stat') as f:
+                fields = f.read().rsplit(')', 1)[1].split()
+            if int(fields[1]) != pid or fields[0] == 'Z':
+                continue
+            with open(f'/proc/{entry}/cmdline', 'rb') as f:
+                out[int(entry)] = f.read().replace(b'\0', b' ').decode()
+        except (FileNotFoundError, ProcessLookupError, IndexError):
+            continue
+    return out
+
+
+def _gone(pid: int) -> bool:
+    try:
+        with open(f'/proc/{pid}/stat') as f:
+            return f.read().rsplit(')', 1)[1].split()[0] == 'Z'
+    except FileNotFoundError:
+        return True
+
+
+def _start_lab(tmp_path, *args):
+    env = dict(os.environ)
+    env.pop('ROS_DOMAIN_ID', None)          # the lab leases its own
+    return subprocess.Popen(
+        [sys.executable, '-u', '-m', 'kf_board_ros.lab.cli', '--no-figures', '--out',
+         str(tmp_path / 'out'), '--run-dir', str(tmp_path / 'run'), *args],
+        cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+        start_new_session=True)
+
+
+def _read_until(proc, pattern, timeout, seen):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        line = proc.stdout.readline()
+        if not line:
+            break
+        seen.append(line.rstrip())
+        print(line.rstrip())
+        if re.search(pattern, line):
+            return
+    raise AssertionError(f'no /{pattern}/ in the lab output:\n' + '\n'.join(seen))
+
+
+def _finish(proc, timeout, seen):
+    try:
+        rest, _ = proc.communicate(timeout=timeout)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    seen.extend(rest.splitlines())
+    print(rest)
+    return '\n'.join(seen)
+
+
+def test_killing_the_emulators_mid_run_stops_cleanly(tmp_path):
+    proc = _start_lab(tmp_path, '--time-scale', '0.5', '--until', 'experiments')
+    seen: list[str] = []
+    try:
+        _read_until(proc, r'identification run +\d', 120, seen)
+        children = _children_of(proc.pid)
+        truth = [p for p, cmd in children.items() if 'kf_board_ros.lab.truth_board' in cmd]
+        assert len(truth) == 1, children
+        assert any('motor_driver_node' in c for c in children.values())
+        assert any('mocap_node' in c for c in children.values())
+        os.kill(truth[0], signal.SIGKILL)
+        text = _finish(proc, 60, seen)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    assert proc.returncode == 3, text
+    assert ("virtual_lab: FAILED: child 'truth_board' (the EV3 emulator + NatNet emulator "
+            "serving the hidden truth board) died unexpectedly while running the "
+            "identification experiment (killed by SIGKILL)") in text
+    assert 'last output of truth_board:' in text and '| ready' in text
+    assert text.count('FAILED') == 1                         # one clear message
+    for pid in children:
+        deadline = time.monotonic() + 10
+        while not _gone(pid) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert _gone(pid), f'{children[pid]} left behind'
+
+
+def test_sigint_stops_the_lab_and_every_child(tmp_path):
+    proc = _start_lab(tmp_path, '--time-scale', '0.5', '--until', 'experiments')
+    seen: list[str] = []
+    try:
+        _read_until(proc, r'motor_driver_node connected', 120, seen)
+        children = _children_of(proc.pid)
+        assert len(children) >= 3, children
+        proc.send_signal(signal.SIGINT)
+        text = _finish(proc, 60, seen)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    assert proc.returncode == 130, text
+    assert 'virtual_lab: interrupted by SIGINT: stopping every child' in text
+    for pid in children:
+        deadline = time.monotonic() + 10
+        while not _gone(pid) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert _gone(pid), f'{children[pid]} left behind'
+
+
+def test_twin_only_is_the_old_main_job(tmp_path):
+    r = subprocess.run([sys.executable, '-m', 'kf_board_ros.lab.cli', '--twin-only',
+                        '--no-figures', '--out', str(tmp_path)], cwd=ROOT, capture_output=True,
+                       text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert re.search(r'Sec\. 3\.2 LEGO  : crank  18\.1\d rad/s  gait  2\.8\d Hz', r.stdout)
+
+
+def test_bad_options_are_clear(tmp_path):
+    r = subprocess.run([sys.executable, '-m', 'kf_board_ros.lab.cli', '--no-figures',
+                        '--effect', 'gremlins', '--run-dir', str(tmp_path / 'r')], cwd=ROOT,
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "unknown effect id 'gremlins'" in r.stderr
+
+
+def test_whole_lab_run_finds_the_hidden_cause(tmp_path):
+    """The README's main job with a short experiment (profiles at half their length)."""
+    seed = int(os.environ.get('KF_LAB_SEED', time.time_ns() % 100000))
+    effect = random.Random(seed).choice(EFFECT_IDS)
+    print(f'lab test: hidden effect {effect!r} (seed {seed}; rerun with KF_LAB_SEED={seed})')
+    doctor_ready = importlib.util.find_spec('kf_board_ros.doctor.cli') is not None
+    until = [] if doctor_ready else ['--until', 'identify']
+    proc = _start_lab(tmp_path, '--effect', effect, '--seed', str(seed), '--time-scale', '0.5',
+                      *until)
+    text = _finish(proc, 1500, [])
+    run = tmp_path / 'run'
+    assert proc.returncode == 0, text
+    # every stage produced its output
+    truth = run / 'truth' / 'truth.yaml'
+    assert truth.exists() and (run / 'truth' / 'state.csv').exists()
+    for bag in ('identification', 'validation'):
+        assert (run / 'bags' / bag / 'metadata.yaml').exists()
+    assert (run / 'identify' / 'identified.yaml').exists()
+    assert 'params' in json.loads((run / 'identify' / 'report.json').read_text())
+    for name in ('truth_board', 'motor_driver_node', 'mocap_node', 'recorder_identification',
+                 'experiment_identification', 'identify'):
+        assert (run / 'logs' / f'{name}.log').exists()
+    if not doctor_ready:
+        pytest.skip('the doctor CLI (kf_board_ros.doctor.cli, branch doctor) does not exist '
+                    'yet: stages doctor, score, replay and report were not run')
+    doctor = json.loads((run / 'doctor' / 'report.json').read_text())
+    assert (run / 'doctor' / 'extended.yaml').exists()
+    assert (run / 'bags' / 'replay' / 'metadata.yaml').exists()
+    report = json.loads((run / 'report.json').read_text())
+    md = (run / 'report.md').read_text()
+    assert (run / 'report_validation.png').stat().st_size > 10_000
+    assert f'report: {(run / "report.md").resolve()}' in text
+    rmse = report['heldout_rmse_m']
+    print(f'held-out RMSE of board x: before {rmse["before"] * 1e3:.2f} mm, identified '
+          f'{rmse["identified"] * 1e3:.2f} mm, identified + extended '
+          f'{rmse["extended"] * 1e3:.2f} mm; live twins {report["live_rmse_m"]}')
+    assert report['hidden_effects'] == [effect]
+    assert f'Hidden cause (the lab\'s truth): **{effect}**' in md
+    assert doctor['cause'] == effect, f'doctor named {doctor["cause"]!r}, the lab hid {effect!r}'
+    assert f'Cause named by the doctor: **{effect}**' in md and '**MATCH**' in md
+    assert rmse['extended'] < rmse['before']
+    assert set(report['live_rmse_m']) == {'before', 'identified', 'extended'}
