@@ -47,6 +47,8 @@ from kf_board_ros.model.errors import ModelError
 from kf_board_ros.model.params import BoardParams
 
 BASE_REPORT_KEYS = ('M', 'm', 'u', 'mu', 'torque', 'torque_gain')
+_STAIRCASE_TEXT = ('a torque staircase take (several command levels): the effects then act '
+                   'with different weights at each speed')
 
 
 @dataclasses.dataclass(frozen=True)
@@ -58,6 +60,9 @@ class DoctorConfig:
     refit_nfev: iteration limits of the base fit / the refits; workers: threads.
     top_k: candidates refitted; lm_min: score statistic needed to refit a candidate;
     detect_min: chi-square change a plausible instance must cause to be identifiable here;
+    explained_min: fraction of an effect's Jacobian column outside the span of the base
+    columns below which it is confounded; tie_bic: BIC difference within which two refitted
+    effects explain the data equally (reported as such);
     bic_min: BIC improvement needed to name a cause; gain_min: held-out gain needed;
     z_max, lb_alpha, prior_max: thresholds of the misfit test (diagnostics.Diagnostics).
     """
@@ -71,6 +76,9 @@ class DoctorConfig:
     top_k: int = 3
     lm_min: float = 15.0
     detect_min: float = 25.0
+    explained_min: float = 0.03
+    tie_bic: float = 10.0
+    always_refit: tuple[str, ...] = ('static_friction',)
     bic_min: float = 10.0
     gain_min: float = 0.02
     z_max: float = 5.0
@@ -136,6 +144,8 @@ class Diagnosis:
     t_split: float
     timings: dict[str, float]
     inputs: dict
+    ties: list[str] = dataclasses.field(default_factory=list)
+    prediction: object = None
 
     @property
     def gain(self) -> float | None:
@@ -178,6 +188,7 @@ class Diagnosis:
                             'meaning': EFFECTS[s.effect].absorbed_by,
                             'experiment': EFFECTS[s.effect].experiment}
                            for s in self.confounded],
+            'equally_explained_by': self.ties,
             'recommendations': self.recommendations,
             'reasons': self.reasons,
             'unexplained_description': self.description,
@@ -252,7 +263,8 @@ def _absorbed(lin: Linearization, j: np.ndarray, base_names: Sequence[str], step
 
 
 def screen(lin: Linearization, params: BoardParams, base_names: Sequence[str],
-           effects: Mapping[str, Effect], detect_min: float) -> list[Screen]:
+           effects: Mapping[str, Effect], detect_min: float, explained_min: float
+           ) -> list[Screen]:
     """Score test and identifiability of every effect at the base fit."""
     q, _ = np.linalg.qr(lin.J)
     r = lin.r
@@ -273,11 +285,11 @@ def screen(lin: Linearization, params: BoardParams, base_names: Sequence[str],
         lm = float(jp @ rperp) ** 2 / jj / s2
         if e.one_sided and delta < 0:
             lm = 0.0
-        if e.param == 'mu_s' and params.mu_s is not None and params.mu_s > params.mu:
-            pass
         det = lo * lo * jj
+        frac = math.sqrt(jj) / nj
         absorbed = _absorbed(lin, j, base_names, lin.effect_steps[eid], lo, params)
-        out.append(Screen(eid, lm, delta, math.sqrt(jj) / nj, det, det < detect_min, absorbed))
+        out.append(Screen(eid, lm, delta, frac, det, det < detect_min or frac < explained_min,
+                          absorbed))
     return out
 
 
@@ -351,7 +363,8 @@ def diagnose(experiment, params0: BoardParams, *, calibration=None,
     except (ModelError, DiagnosisError) as err:
         raise DiagnosisError(f'linearisation at the base fit failed: {err}') from err
     diag = diagnose_residuals(lin, train)
-    screens = screen(lin, base.params, list(base_free), cands, cfg.detect_min)
+    screens = screen(lin, base.params, list(base_free), cands, cfg.detect_min,
+                     cfg.explained_min)
     timings['screening'] = time.perf_counter() - t1
     base_ho = _heldout(base, data)
     detected, reasons = diag.detected(z_max=cfg.z_max, lb_alpha=cfg.lb_alpha,
@@ -368,7 +381,8 @@ def diagnose(experiment, params0: BoardParams, *, calibration=None,
               'holdout': cfg.holdout, 'base_free': list(base_free), 'sigma': sigma}
     common = dict(base=base, base_params=base_params, base_heldout_rmse_m=base_ho,
                   screens=screens, diagnostics=diag, recommendations=recommendations,
-                  data=data, train=train, t_split=t_split, timings=timings, inputs=inputs)
+                  data=data, train=train, t_split=t_split, timings=timings, inputs=inputs,
+                  prediction=lin.prediction)
     if not detected:
         timings['total'] = time.perf_counter() - t0
         return Diagnosis(discrepancy_detected=False, cause=None, reasons=reasons, extended=None,
@@ -376,6 +390,8 @@ def diagnose(experiment, params0: BoardParams, *, calibration=None,
     # refit the strongest identifiable candidates
     ranked = sorted((s for s in screens if not s.confounded and s.lm >= cfg.lm_min),
                     key=lambda s: -s.lm)[:cfg.top_k]
+    ranked += [s for s in screens if s.effect in cfg.always_refit and s not in ranked
+               and not s.confounded and s.lm > 0]
     n = lin.n
     refits: list[Refit] = []
     t2 = time.perf_counter()
@@ -405,9 +421,20 @@ def diagnose(experiment, params0: BoardParams, *, calibration=None,
             best = rf
             break
     description = None if best is not None else describe_unexplained(diag)
+    ties = []
     if best is None:
         reasons.append('no candidate effect gives a significant BIC and held-out gain')
+    else:
+        ties = [rf.effect for rf in refits if rf is not best
+                and rf.delta_bic - best.delta_bic < cfg.tie_bic and rf.delta_bic < -cfg.bic_min]
+        if ties:
+            reasons.append(f'{", ".join(ties)} explain(s) the data almost as well as '
+                           f'{best.effect} (BIC within {cfg.tie_bic:g}): confounded in this '
+                           'recording; a torque staircase separates them')
+            recommendations.append({'effect': best.effect, 'experiment': _STAIRCASE_TEXT,
+                                    'why': f'{best.effect} and {", ".join(ties)} are nearly '
+                                           'equivalent here'})
     timings['total'] = time.perf_counter() - t0
     return Diagnosis(discrepancy_detected=True, cause=best.effect if best else 'unexplained',
                      reasons=reasons, extended=best, refits=refits, description=description,
-                     **common)
+                     ties=ties, **common)

@@ -1,0 +1,130 @@
+"""``doctor BAG [--calibration TAKE:HANGING_MASS_KG]... [--total-mass KG] [--params FILE]
+[--out DIR]``: find what the simulation gets wrong in a recording, name the cause, extend.
+
+Writes DIR/report.json (interfaces.md), DIR/extended.yaml (a parameters file the simulator
+runs), DIR/report.md with DIR/residuals.png and DIR/heldout.png. Exit status 0 on a completed
+diagnosis (whatever it found), 2 on unusable inputs.
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from kf_board_ros.bag.check import check_experiment
+from kf_board_ros.bag.errors import BagError
+from kf_board_ros.bag.experiment import CALIBRATION_TOPICS
+from kf_board_ros.bag.reader import read_experiment
+from kf_board_ros.doctor.doctor import DoctorConfig, diagnose
+from kf_board_ros.doctor.errors import DoctorError, ReportWriteError
+from kf_board_ros.doctor.report import write
+from kf_board_ros.ident.calibration import calibrate
+from kf_board_ros.ident.errors import IdentError
+from kf_board_ros.model.errors import ModelError
+from kf_board_ros.model.params import BoardParams, load_params
+
+DEFAULT_PARAMS = 'config/paper_experiment.yaml'
+
+
+def _calibration_arg(text: str) -> tuple[str, float]:
+    path, sep, mass = text.rpartition(':')
+    if not sep or not path:
+        raise argparse.ArgumentTypeError(f'{text!r}: expected TAKE:HANGING_MASS_KG')
+    try:
+        value = float(mass)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(f'{text!r}: hanging mass {mass!r} is not a number'
+                                         ) from err
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f'{text!r}: hanging mass must be > 0 kg')
+    return path, value
+
+
+def _positive(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(f'{text!r} is not a number') from err
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f'{text!r}: must be > 0')
+    return value
+
+
+def default_params() -> BoardParams:
+    """config/paper_experiment.yaml from the source tree or the installed share directory,
+    else the embedded Sec. 3.2 values."""
+    here = Path(__file__).resolve().parents[2] / DEFAULT_PARAMS
+    candidates = [here]
+    try:
+        from ament_index_python.packages import get_package_share_directory  # noqa: PLC0415
+        candidates.append(Path(get_package_share_directory('kf_board_ros')) / DEFAULT_PARAMS)
+    except (ImportError, LookupError, ValueError):
+        pass
+    for path in candidates:
+        if path.is_file():
+            return load_params(path)
+    return BoardParams.paper_experiment()
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser."""
+    ap = argparse.ArgumentParser(prog='doctor', description=__doc__.split('\n\n')[0])
+    ap.add_argument('bag', help='the recording (rosbag2 directory or .mcap/.db3 file)')
+    ap.add_argument('--calibration', action='append', type=_calibration_arg, default=[],
+                    metavar='TAKE:HANGING_MASS_KG',
+                    help='a pulley calibration take (bag) and its hanging mass [kg]; repeat')
+    ap.add_argument('--total-mass', type=_positive, default=None, metavar='KG',
+                    help='weighed total mass M + m [kg]')
+    ap.add_argument('--params', default=None, metavar='FILE',
+                    help=f'known constants and starting values (default {DEFAULT_PARAMS})')
+    ap.add_argument('--out', default='doctor_out', metavar='DIR', help='output directory')
+    ap.add_argument('--namespace', default='/kf_board', help='namespace of the plant topics')
+    ap.add_argument('--no-plots', action='store_true', help='skip the PNG plots')
+    ap.add_argument('--quiet', action='store_true', help='no progress lines')
+    return ap
+
+
+def run(args: argparse.Namespace) -> dict:
+    """Run a diagnosis for parsed arguments; returns the report dict."""
+    log = (lambda _m: None) if args.quiet else (lambda m: print(f'doctor: {m}', flush=True))
+    params0 = load_params(args.params) if args.params else default_params()
+    experiment = read_experiment(args.bag, args.namespace)
+    check = check_experiment(experiment)
+    if not check.ok:
+        raise DoctorError(f'{args.bag}: unusable recording:\n{check.summary()}')
+    calibration = None
+    if args.calibration:
+        takes = []
+        for path, mass in args.calibration:
+            take = read_experiment(path, args.namespace)
+            tcheck = check_experiment(take, CALIBRATION_TOPICS)
+            if not tcheck.ok:
+                raise DoctorError(f'calibration take {path}: unusable:\n{tcheck.summary()}')
+            takes.append((take, mass))
+        calibration = calibrate(takes, g=params0.g)
+        log(f'calibration: inertial mass {calibration.inertial_mass:.4f} kg, friction '
+            f'{calibration.friction_force:.4f} N')
+    diag = diagnose(experiment, params0, calibration=calibration, total_mass=args.total_mass,
+                    config=DoctorConfig(), log=log)
+    rep = write(diag, args.out, plots=not args.no_plots)
+    cause = rep['cause'] if rep['discrepancy_detected'] else 'none (model explains the data)'
+    gain = f', held-out gain {rep["gain"]:.2f}' if rep.get('gain') is not None else ''
+    log(f'cause: {cause}{gain}; report in {args.out}/report.md')
+    return rep
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``doctor``."""
+    args = build_parser().parse_args(argv)
+    try:
+        run(args)
+    except (BagError, IdentError, ModelError, DoctorError, ReportWriteError) as err:
+        print(f'doctor: error: {err}', file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
