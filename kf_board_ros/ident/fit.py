@@ -5,7 +5,7 @@ Measured channels (see :mod:`kf_board_ros.ident.data`): board marker x, slider-m
 y_w = (x1, theta, v, omega) is the core simulator (events located) with
 
     x1      = x1(t - tau)                             (board marker; its offset is in x1_w)
-    slider  = (x2 - x1, z2)(t - tau) + (slider_offset_x, slider_offset_z)
+    slider  = (x2, z2)(t - tau) + (slider_offset_x, slider_offset_z)     (slider marker)
     theta   = theta(t) + encoder_offset
 
 with tau = ``sensor_latency`` (mocap stamps lag the encoder by tau). Every window has its own
@@ -41,7 +41,7 @@ from scipy.optimize import least_squares
 
 from kf_board_ros.ident.calibration import CalibrationResult
 from kf_board_ros.ident.data import CHANNELS, FitData, noise_estimate, prepare
-from kf_board_ros.ident.errors import FitError
+from kf_board_ros.ident.errors import DataError, FitError
 from kf_board_ros.model.errors import ModelError
 from kf_board_ros.model.params import BoardParams, field_names
 from kf_board_ros.model.simulator import simulate
@@ -99,15 +99,27 @@ class Direction:
 
 @dataclasses.dataclass(frozen=True)
 class ChannelTrace:
-    """One measured channel and the model's prediction: t [s], y, yhat (same units)."""
+    """One measured channel and the model's prediction: t [s], y, yhat (same units).
+
+    ref: a reference subtracted from both for display and the fit % (the model board x for
+    the slider x channel, so that it shows the slider relative to the board), or None.
+    """
 
     t: np.ndarray
     y: np.ndarray
     yhat: np.ndarray
+    ref: np.ndarray | None = None
+
+    def shown(self) -> tuple[np.ndarray, np.ndarray]:
+        """(y, yhat) minus the reference."""
+        if self.ref is None:
+            return self.y, self.yhat
+        return self.y - self.ref, self.yhat - self.ref
 
     def nrmse_fit(self) -> float:
         """NRMSE fit percentage 100 (1 - |y - yhat| / |y - mean(y)|) (MATLAB's compare)."""
-        den = float(np.linalg.norm(self.y - self.y.mean()))
+        y, _ = self.shown()
+        den = float(np.linalg.norm(y - y.mean()))
         if den == 0.0 or self.y.size == 0:
             return float('nan')
         return 100.0 * (1.0 - float(np.linalg.norm(self.y - self.yhat)) / den)
@@ -356,7 +368,8 @@ class _Problem:
 
     def simulate_window(self, w: _Window, params: BoardParams, meas: Mapping[str, float],
                         zs: np.ndarray, t_extra: np.ndarray | None = None):
-        """Simulate one window; return (x1, sx, sz, theta predictions, trajectory)."""
+        """Simulate one window; return the predictions of x1, slider x, slider z, theta and
+        the model board x at the slider samples."""
         d = self.data
         tau = meas['sensor_latency']
         tb = d.tb[w.ib] - tau - w.ws
@@ -378,10 +391,10 @@ class _Problem:
         th = tr.theta[inv]
         nb, ns = tb.size, ts.size
         pb = x1[:nb]
-        psx = (x2 - x1)[nb:nb + ns] + meas['slider_offset_x']
+        psx = x2[nb:nb + ns] + meas['slider_offset_x']
         psz = z2[nb:nb + ns] + meas['slider_offset_z']
         pth = th[nb + ns:nb + ns + te.size] + meas['encoder_offset']
-        return pb, psx, psz, pth, tr, inv
+        return pb, psx, psz, pth, x1[nb:nb + ns]
 
     def window_residual(self, k: int, params: BoardParams, meas: Mapping[str, float],
                         zs: np.ndarray) -> np.ndarray:
@@ -389,7 +402,7 @@ class _Problem:
         d = self.data
         n = int(self.offsets[k + 1] - self.offsets[k])
         try:
-            pb, psx, psz, pth, _, _ = self.simulate_window(w, params, meas, zs)
+            pb, psx, psz, pth, _ = self.simulate_window(w, params, meas, zs)
         except ModelError:
             self.failures += 1
             return np.full(n, _FAIL_RESIDUAL)
@@ -480,26 +493,28 @@ class _Problem:
         return (np.concatenate([lo, np.full(n, -np.inf)]),
                 np.concatenate([hi, np.full(n, np.inf)]))
 
-    def traces(self, x: np.ndarray) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]:
-        """Per channel (t, y, yhat) over all windows."""
+    def traces(self, x: np.ndarray) -> dict[str, tuple]:
+        """Per channel (t, y, yhat, ref or None) over all windows."""
         zg, zs = self.split(x)
         params, meas = self.build(self.values(zg))
         d = self.data
-        acc = {c: ([], [], []) for c in CHANNELS}
+        acc = {c: ([], [], [], []) for c in CHANNELS}
         for k, w in enumerate(self.windows):
             try:
-                pb, psx, psz, pth, _, _ = self.simulate_window(w, params, meas, zs[k])
+                pb, psx, psz, pth, ref = self.simulate_window(w, params, meas, zs[k])
             except ModelError:
                 continue
-            for c, t, y, p in (('x1', d.tb[w.ib], d.x1[w.ib], pb),
-                               ('slider_x', d.ts[w.is_], d.sx[w.is_], psx),
-                               ('slider_z', d.ts[w.is_], d.sz[w.is_], psz),
-                               ('theta', d.te[w.ie], d.theta[w.ie], pth)):
+            for c, t, y, p, rf in (('x1', d.tb[w.ib], d.x1[w.ib], pb, None),
+                                   ('slider_x', d.ts[w.is_], d.sx[w.is_], psx, ref),
+                                   ('slider_z', d.ts[w.is_], d.sz[w.is_], psz, None),
+                                   ('theta', d.te[w.ie], d.theta[w.ie], pth, None)):
                 acc[c][0].append(t)
                 acc[c][1].append(y)
                 acc[c][2].append(p)
-        return {c: tuple(np.concatenate(v) if v else np.zeros(0) for v in acc[c])
-                for c in CHANNELS}
+                if rf is not None:
+                    acc[c][3].append(rf)
+        return {c: tuple(np.concatenate(v) if v else (None if i == 3 else np.zeros(0))
+                         for i, v in enumerate(acc[c])) for c in CHANNELS}
 
 
 # --------------------------------------------------------------------------- priors
@@ -623,7 +638,8 @@ def fit(data: FitData | object, params0: BoardParams,
         fixed_total_mass: float | tuple[float, float] | None = None,
         calibration: CalibrationResult | None = None,
         offsets: Sequence[str] = DEFAULT_OFFSETS, start: Mapping[str, float] | None = None,
-        window: float = 1.5, warmup_window: float | None = 0.3, rtol: float = 1e-9,
+        window: float = 1.5, warmup_window: float | None = 0.3, warmup_span: float = 4.0,
+        rtol: float = 1e-9,
         workers: int = 2, max_nfev: int = 60, use_calibration_friction: bool = True,
         unidentifiable_sd: float = 0.1, sigma: Mapping[str, float] | None = None) -> FitResult:
     """Fit the model to one experiment (multiple shooting, least squares).
@@ -639,7 +655,7 @@ def fit(data: FitData | object, params0: BoardParams,
         offsets: measurement parameters added to ``free`` with default bounds.
         start: starting values overriding params0 (physical units).
         window: shooting window length [s]; warmup_window: a first pass with shorter windows
-            (robust against a far start), None to skip.
+            over the first ``warmup_span`` [s] (robust against a far start), None to skip.
         rtol: integrator tolerance of the fit. workers: threads for the window simulations.
         max_nfev: iteration limit per pass.
         unidentifiable_sd: a direction with a larger sd (log units: relative) is reported.
@@ -674,19 +690,30 @@ def fit(data: FitData | object, params0: BoardParams,
     try:
         z = space.z0.copy()
         nfev = 0
-        passes = ([warmup_window] if warmup_window and warmup_window < window else []) + [window]
+        # passes: (window, data): a warm-up with short windows on the first few seconds
+        # (robust against a far start, and cheap), the full fit, a refit with the noise
+        # levels re-estimated from its residuals
+        passes: list[tuple[float, FitData]] = []
+        if warmup_window and warmup_window < window:
+            t_w = min(data.t_end, data.t_start + warmup_span)
+            try:
+                passes.append((warmup_window, data.segment(data.t_start, t_w + 1e-9)))
+            except DataError:
+                pass
+        passes.append((window, data))
         if refine:
-            passes.append(window)
+            passes.append((window, data))
         prob = None
         sol = None
-        for i, win in enumerate(passes):
-            if refine and i == len(passes) - 1 and prob is not None and sol is not None:
+        for i, (win, dat) in enumerate(passes):
+            same = prob is not None and sol is not None and win == prob_window and \
+                dat is prob.data
+            if refine and i == len(passes) - 1 and same:
                 tr = prob.traces(sol.x)
                 sig = {c: max(float(np.sqrt(np.mean((tr[c][1] - tr[c][2]) ** 2))),
                               2e-5 if c != 'theta' else 1e-4) for c in CHANNELS}
-            states = sol.x[prob.ng:].reshape(prob.nw, 4) if (
-                prob is not None and sol is not None and win == prob_window) else None
-            prob = _Problem(data, params0, space, win, sig, priors, rtol, executor, pad)
+            states = sol.x[prob.ng:].reshape(prob.nw, 4) if same else None
+            prob = _Problem(dat, params0, space, win, sig, priors, rtol, executor, pad)
             prob_window = win
             lo, hi = prob.zbounds_full()
             x0 = np.clip(prob.x0(z, states), lo, hi)
@@ -770,7 +797,8 @@ def predict(result: FitResult, data: FitData, t0: float, y0: np.ndarray
     nb, ns = tm['x1'].size, tm['slider_x'].size
     out = {'x1': ChannelTrace(data.tb[sel['x1']], data.x1[sel['x1']], x1[:nb]),
            'slider_x': ChannelTrace(data.ts[sel['slider_x']], data.sx[sel['slider_x']],
-                                    (x2 - x1)[nb:nb + ns] + meas['slider_offset_x']),
+                                    x2[nb:nb + ns] + meas['slider_offset_x'],
+                                    x1[nb:nb + ns]),
            'slider_z': ChannelTrace(data.ts[sel['slider_z']], data.sz[sel['slider_z']],
                                     z2[nb:nb + ns] + meas['slider_offset_z']),
            'theta': ChannelTrace(data.te[sel['theta']], data.theta[sel['theta']],
