@@ -332,8 +332,17 @@ class LabPipeline:
                      context=f'running {name}', on_wait=show)
 
     def _write_extended(self, report: dict[str, Any]) -> Path:
-        """identified.yaml + the doctor's extended parameters -> RUN/doctor/extended.yaml."""
+        """The extended twin's parameters file: the doctor's DIR/extended.yaml when it wrote
+        one, else identified.yaml + the report's extended params -> RUN/doctor/extended.yaml."""
+        from kf_board_ros.model.errors import ParameterError
         from kf_board_ros.model.params import field_names, load_params, to_ros_yaml
+        path = self.o.run_dir / 'doctor' / 'extended.yaml'
+        if path.exists():
+            try:
+                load_params(path)
+                return path
+            except ParameterError as err:
+                raise StageError(f'the doctor wrote an unusable {path}: {err}') from err
         assert self.result.identified_yaml is not None
         base = load_params(self.result.identified_yaml)
         extended = report.get('extended') or {}
@@ -348,7 +357,6 @@ class LabPipeline:
                     and base.mu_s < changes['mu']:
                 changes['mu_s'] = None
             params = base.replace(**changes)
-        path = self.o.run_dir / 'doctor' / 'extended.yaml'
         path.write_text(to_ros_yaml(params, header=(
             f'identified parameters + the doctor\'s extended model (effect '
             f'{extended.get("effect")!r})')))
