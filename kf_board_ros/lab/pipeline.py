@@ -229,7 +229,6 @@ class LabPipeline:
             '--ros-args', '-r', '__node:=' + recorder, '-p', f'output:={bag}',
             '-p', f'plant_namespace:={NAMESPACE}'], role=f'the recorder of the {name} run')
         self.sup.wait_for_line(recorder, r'recording to', 60, f'starting the {name} recorder')
-        self.sup.watch(self.o.settle, f'settling before the {name} run')
         started: dict[str, float] = {}
         last = [0.0]
 
@@ -245,7 +244,7 @@ class LabPipeline:
         self.sup.run(f'experiment_{name}', 'kf_board_ros.ros.torque_profile_node', [
             '--ros-args', '-r', f'__ns:={NAMESPACE}', '-r', f'__node:=experiment_{name}',
             '--params-file', params_file, '-p', 'wait_for_subscribers:=2',
-            '-p', 'start_delay:=1.0'], timeout=profile.duration + 90.0,
+            '-p', f'start_delay:={self.o.settle!r}'], timeout=profile.duration + 90.0,
             context=f'running the {name} experiment', on_wait=show,
             role=f'the torque profile of the {name} run')
         self.sup.watch(0.5, f'recording the end of the {name} run')
@@ -336,6 +335,10 @@ class LabPipeline:
         one, else identified.yaml + the report's extended params -> RUN/doctor/extended.yaml."""
         from kf_board_ros.model.errors import ParameterError
         from kf_board_ros.model.params import field_names, load_params, to_ros_yaml
+        if not report.get('extended'):
+            # no effect named: the twin after identification is the identified base model
+            assert self.result.identified_yaml is not None
+            return self.result.identified_yaml
         path = self.o.run_dir / 'doctor' / 'extended.yaml'
         if path.exists():
             try:

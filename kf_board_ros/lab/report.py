@@ -14,7 +14,7 @@ from kf_board_ros.lab.errors import StageError
 
 LABELS = {'before': 'twin before (its own parameters)',
           'identified': 'twin identified (base model)',
-          'extended': 'twin identified + extended (doctor)'}
+          'extended': 'twin after: extended by the doctor (= identified if no effect named)'}
 
 
 def live_scores(bag: Path, namespace: str, twins: tuple[str, ...]) -> dict[str, float]:

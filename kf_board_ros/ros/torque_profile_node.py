@@ -3,7 +3,8 @@
 Parameters: ``torque_profile_times`` [s] (double[], ascending from 0), ``torque_profile_values``
 [N m] (double[]), ``duration`` [s] (0: last step + mean step), ``rate`` [Hz] (publish rate,
 default 100), ``wait_for_subscribers`` (int: start once this many subscribers of
-motor/torque_command are matched, default 1), ``start_delay`` [s]. After ``duration`` it
+motor/torque_command are matched, default 1), ``start_delay`` [s] (0 is commanded meanwhile, so a
+recording shows the motor off before the profile). After ``duration`` it
 publishes 0 a few times and exits (status 0), printing ``profile done``.
 
     python -m kf_board_ros.ros.torque_profile_node --ros-args \
@@ -82,6 +83,7 @@ class TorqueProfileNode(Node):
             if self._matched_ns is None:
                 self._matched_ns = now
             if now - self._matched_ns < self._delay * 1e9:
+                self._pub.publish(Float64(data=0.0))    # the log shows the motor off until then
                 return
             self._start_ns = now
             print('profile started', flush=True)
