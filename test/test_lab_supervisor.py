@@ -109,7 +109,8 @@ def test_killed_child_reported_with_signal_name():
         child = sup.start('victim', 'lab_child', [])
         sup.wait_for_line('victim', '^ready$', 10)
         os.kill(child.pid, signal.SIGKILL)
-        with pytest.raises(ChildDiedError, match=r"'victim' died unexpectedly .*killed by SIGKILL"):
+        with pytest.raises(ChildDiedError,
+                           match=r"'victim' died unexpectedly .*killed by SIGKILL"):
             sup.watch(5)
 
 

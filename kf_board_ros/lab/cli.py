@@ -31,8 +31,9 @@ def twin_summary(params: BoardParams, t_end: float = 20.0) -> str:
     traj = simulate(params, t_end)
     g = trajectory_gait(traj)
     return (f'crank {g.crank_speed:6.2f} rad/s  gait {g.gait_frequency:5.2f} Hz  '
-            f'{g.displacement_per_cycle * 1e3:6.2f} mm/cycle  (back {g.backward_per_cycle * 1e3:5.2f}'
-            f' mm)  {g.average_velocity:6.3f} m/s  stick {g.stick_fraction * 100:4.1f} %  '
+            f'{g.displacement_per_cycle * 1e3:6.2f} mm/cycle  '
+            f'(back {g.backward_per_cycle * 1e3:5.2f} mm)  {g.average_velocity:6.3f} m/s  '
+            f'stick {g.stick_fraction * 100:4.1f} %  '
             f'no contact {g.flight_fraction * 100:4.1f} %')
 
 

@@ -11,7 +11,7 @@ class ChildStartError(LabError):
 
 
 class ChildDiedError(LabError):
-    """A child exited while the lab still needed it; carries its name, exit code and last output."""
+    """A child exited while the lab still needed it (name, exit code, last output lines)."""
 
     def __init__(self, name: str, command: str, returncode: int | None,
                  last_lines: list[str], context: str = '', role: str = '') -> None:

@@ -196,7 +196,8 @@ class LabPipeline:
             '-p', 'rate:=100.0'], role='the EV3 bridge, ev3 back end over TCP')
         self.sup.start('mocap_node', 'kf_board_ros.ros.mocap_node', [
             '--ros-args', '-r', f'__ns:={NAMESPACE}', '-p', 'server_address:=127.0.0.1',
-            '-p', 'local_address:=127.0.0.1', '-p', f'command_port:={self.ports["natnet_command"]}',
+            '-p', 'local_address:=127.0.0.1',
+            '-p', f'command_port:={self.ports["natnet_command"]}',
             '-p', f'data_port:={data_port}', '-p', 'multicast:=true',
             '-p', f'multicast_group:={group}', '-p', "up_axis:='y'"],
             role='the OptiTrack/NatNet ingest')

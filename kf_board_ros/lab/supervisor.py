@@ -11,8 +11,9 @@ period. The children also get PR_SET_PDEATHSIG(SIGTERM) (Linux), so even a SIGKI
 none behind. ``Supervisor.signals()`` turns SIGINT/SIGTERM of the lab itself into
 :class:`Interrupted` in the main thread, whose unwinding stops every child.
 
-A child that exits while it is still needed (not stopped by the supervisor, not a run-to-completion
-child) makes :meth:`Supervisor.check` raise :class:`ChildDiedError` naming it, with its last output.
+A child that exits while it is still needed (not stopped by the supervisor, not a
+run-to-completion child) makes :meth:`Supervisor.check` raise :class:`ChildDiedError` naming it,
+with its last output.
 """
 from __future__ import annotations
 
@@ -81,7 +82,7 @@ class DomainLease:
 
 
 def lab_environment(domain_id: int, base: Mapping[str, str] | None = None) -> dict[str, str]:
-    """The environment of every child: ``base`` (default os.environ) with the lab's ROS settings."""
+    """The children's environment: ``base`` (default os.environ) with the lab's ROS settings."""
     env = dict(os.environ if base is None else base)
     env['ROS_DOMAIN_ID'] = str(domain_id)
     env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'

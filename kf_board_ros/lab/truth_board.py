@@ -128,7 +128,8 @@ class TruthPoseSource:
         def noisy(p: Sequence[float]) -> tuple[float, float, float]:
             if n <= 0:
                 return (float(p[0]), float(p[1]), float(p[2]))
-            return tuple(float(v) + self.rng.gauss(0.0, n) for v in p)  # type: ignore[return-value]
+            x, y, z = (float(v) + self.rng.gauss(0.0, n) for v in p)
+            return (x, y, z)
         return {'board': BodyPose(noisy((x1 + bo[0], bo[1], bo[2]))),
                 'slider': BodyPose(noisy((x2 + so[0], so[1], z2 + so[2])))}
 
@@ -246,7 +247,8 @@ class TruthLogger:
 def build_parser() -> argparse.ArgumentParser:
     """Command-line options."""
     ap = argparse.ArgumentParser(prog='truth_board', description=__doc__.splitlines()[0])
-    ap.add_argument('--truth', required=True, help='truth file (sections truth_board, virtual_lab)')
+    ap.add_argument('--truth', required=True,
+                    help='truth file (sections truth_board, virtual_lab)')
     ap.add_argument('--host', default='127.0.0.1', help='loopback address to serve on')
     ap.add_argument('--ev3-port', type=int, default=0, help='EV3 TCP port (0 = any free)')
     ap.add_argument('--natnet-command-port', type=int, default=0,
