@@ -66,7 +66,8 @@ def _plots(pipeline_data: Any, predictions: dict[str, Any], run_dir: Path) -> li
     import matplotlib.pyplot as plt
     paths = []
     colors = {'before': 'tab:red', 'identified': 'tab:orange', 'extended': 'tab:green'}
-    fig, axes = plt.subplots(2, 1, figsize=(9, 7), sharex=True)
+    fig, axes = plt.subplots(3, 1, figsize=(9, 8), sharex=True,
+                             gridspec_kw={'height_ratios': [3, 2, 1]})
     first = next(iter(predictions.values()))
     axes[0].plot(first.t, first.x_meas * 1e3, 'k', lw=2, label='measured (mocap, held-out run)')
     for name, pred in predictions.items():
@@ -75,15 +76,14 @@ def _plots(pipeline_data: Any, predictions: dict[str, Any], run_dir: Path) -> li
         axes[1].plot(pred.t, (pred.x_twin - pred.x_meas) * 1e3, color=colors.get(name), lw=1.2,
                      label=name)
     data = pipeline_data
-    ax2 = axes[0].twinx()
-    ax2.step(data.t_cmd, data.u_cmd, where='post', color='0.6', lw=0.8)
-    ax2.set_ylabel('commanded torque [N m]', color='0.5')
+    axes[2].step(data.t_cmd, data.u_cmd, where='post', color='0.3', lw=1.0)
+    axes[2].set_ylabel('command [N m]')
     axes[0].set_ylabel('board displacement x [mm]')
     axes[0].legend(loc='upper left', fontsize=8)
     axes[0].set_title('Held-out validation run: measured board vs the twins (open loop)')
     axes[1].axhline(0, color='k', lw=0.5)
     axes[1].set_ylabel('twin - measured [mm]')
-    axes[1].set_xlabel('time since the first command [s]')
+    axes[2].set_xlabel('time since the first command [s]')
     axes[1].legend(fontsize=8)
     fig.tight_layout()
     path = run_dir / 'report_validation.png'
