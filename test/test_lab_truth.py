@@ -240,3 +240,32 @@ def test_free_udp_port_is_bindable():
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(('127.0.0.1', port))
     assert random.Random(0).random() < 1
+
+
+class _RunawayStepper:
+    """A stepper whose board accelerates without bound (what a missed friction event gives)."""
+
+    def __init__(self):
+        self.t = self.x1 = self.v = self.theta = self.omega = 0.0
+
+    def advance(self, dt, torque):
+        self.t += dt
+        self.v += 100.0 * dt
+        self.x1 += self.v * dt
+
+    def slider_position(self):
+        return (self.x1 + 0.1, 0.03)
+
+
+def test_a_runaway_truth_is_a_plant_error_not_data():
+    pytest.importorskip('kf_board_ros.ev3.emulator')
+    from kf_board_ros.ev3.emulator import VirtualBrick
+    from kf_board_ros.ev3.motor import DcMotorModel
+    from kf_board_ros.lab.truth_board import TruthPlant
+    now = [0.0]
+    plant = TruthPlant(_RunawayStepper(), 0.0)
+    brick = VirtualBrick(plant, DcMotorModel(0.3, 100.0, 1.0), lambda: now[0])
+    now[0] = 1.0
+    brick.advance_to(now[0])
+    assert brick.plant_error is not None and 'runs away' in brick.plant_error
+    assert plant.stepper.v <= 2.1

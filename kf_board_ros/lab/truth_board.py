@@ -49,8 +49,9 @@ class TruthPlant:
     """
 
     def __init__(self, stepper: Any, origin: float, history: float = 5.0,
-                 substep: float = 1e-3) -> None:
+                 substep: float = 1e-3, max_speed: float = 2.0) -> None:
         self.stepper = stepper
+        self.max_speed = max_speed
         self.origin = origin
         self._lock = threading.Lock()
         size = int(history / substep) + 16
@@ -69,9 +70,17 @@ class TruthPlant:
         return float(self.stepper.omega)
 
     def advance(self, dt: float, torque: float) -> None:
-        """Integrate ``dt`` [s] at crank torque [N m] (ValueError/RuntimeError from the core)."""
+        """Integrate ``dt`` [s] at crank torque [N m] (ValueError/RuntimeError from the core).
+
+        A board faster than ``max_speed`` [m/s] (ten times what this board can walk) is a
+        failed simulation, not a measurement: RuntimeError (the brick then freezes the crank
+        and the process exits with the reason).
+        """
         self.stepper.advance(dt, torque)
         self._record()
+        if not abs(self.stepper.v) <= self.max_speed:
+            raise RuntimeError(f'the truth board runs away: v = {self.stepper.v:.3f} m/s at '
+                               f't = {self.stepper.t:.3f} s (a model core failure)')
 
     def _record(self) -> None:
         x2, z2 = self.stepper.slider_position()
@@ -299,17 +308,26 @@ def main(argv: Sequence[str] | None = None) -> int:
           f'group {board.multicast_group} {"unicast" if not board.multicast else "multicast"}',
           flush=True)
     print('ready', flush=True)
+    code = 0
     try:
         period = args.status_period if args.status_period > 0 else 3600.0
-        while not done.wait(period):
-            if args.status_period > 0:
+        last = time.monotonic()
+        while not done.wait(0.2):
+            with board.brick.lock:
+                board.brick.advance_to(board.clock())
+            if board.brick.plant_error:
+                print(f'truth_board: {board.brick.plant_error}', file=sys.stderr, flush=True)
+                code = 1
+                break
+            if time.monotonic() - last >= period:
+                last = time.monotonic()
                 print(board.status(), flush=True)
     finally:
         if logger is not None:
             logger.stop()
         board.close()
         print('truth_board: stopped; ' + board.status(), flush=True)
-    return 0
+    return code
 
 
 if __name__ == '__main__':
