@@ -327,6 +327,9 @@ def diagnose(experiment, params0: BoardParams, *, calibration=None,
     """
     cfg = config or DoctorConfig()
     say = log or (lambda _msg: None)
+    if params0.mu_s is not None and params0.mu_s <= params0.mu:
+        # a parameters file states mu_s = mu explicitly: the base model has no static excess
+        params0 = params0.replace(mu_s=None)
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
     try:

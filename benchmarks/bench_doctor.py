@@ -1,0 +1,98 @@
+"""Benchmark of the model doctor (prints; asserts nothing).
+
+1. Wall time of a full diagnosis of a 20 s experiment (goal < 2 min on 2 cores).
+2. A confusion table over random trials: every effect id (and 'none') hidden at a random
+   plausible magnitude (kf_board_ros.doctor.trials), diagnosed blind; rows = hidden effect,
+   columns = named cause; per-effect detection rate, mean held-out gain, mean wall time.
+
+    python benchmarks/bench_doctor.py [--quick] [--trials N] [--duration S]
+        [--protocol staircase|constant] [--seed K]
+
+``--quick`` (CI): the 20 s timing with a constant take, then one trial each of three effects.
+Protocol 'staircase' is the doctor's recommended take: a 4-level torque staircase, with pulley
+takes and the weighed mass for wheel_inertia and motor_torque_speed; 'constant' is one
+constant-torque take (the three torque/mass-like effects are then expected as 'confounded').
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from kf_board_ros.doctor.doctor import diagnose  # noqa: E402
+from kf_board_ros.doctor.effects import EFFECT_IDS  # noqa: E402
+from kf_board_ros.doctor.trials import START, make_trial  # noqa: E402
+from kf_board_ros.ident.calibration import calibrate  # noqa: E402
+
+NEEDS_PULLEY = ('wheel_inertia', 'motor_torque_speed')
+
+
+def one(rng, effect: str | None, duration: float, protocol: str):
+    """Run one trial; returns (named cause or 'none', gain, wall time, confounded ids)."""
+    stair = protocol == 'staircase'
+    trial = make_trial(rng, [effect] if effect else [], duration=duration, staircase_take=stair,
+                       pulley=stair and effect in NEEDS_PULLEY)
+    cal = calibrate(trial.takes) if trial.takes else None
+    t = time.perf_counter()
+    d = diagnose(trial.experiment, START, calibration=cal, total_mass=trial.total_mass)
+    wall = time.perf_counter() - t
+    named = d.cause if d.discrepancy_detected else 'none'
+    return named, d.gain, wall, [s.effect for s in d.confounded], trial.effects
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
+    ap.add_argument('--quick', action='store_true')
+    ap.add_argument('--trials', type=int, default=3, help='trials per effect')
+    ap.add_argument('--duration', type=float, default=10.0, help='trial length [s]')
+    ap.add_argument('--protocol', choices=('staircase', 'constant'), default='staircase')
+    ap.add_argument('--seed', type=int, default=12345)
+    args = ap.parse_args(argv)
+    rng = np.random.default_rng(args.seed)
+
+    # 1. timing of a 20 s diagnosis
+    t = time.perf_counter()
+    named, gain, wall, conf, eff = one(rng, 'viscous_friction', 20.0, 'constant')
+    print(f'full diagnosis of a 20 s constant-torque experiment ({eff}): {wall:.1f} s '
+          f'(goal < 120 s); named {named}, gain {gain if gain is None else round(gain, 3)}; '
+          f'generation + diagnosis {time.perf_counter() - t:.1f} s', flush=True)
+
+    # 2. confusion table
+    effects = (['sensor_latency', 'rod_mass', 'viscous_friction'] if args.quick
+               else [None] + list(EFFECT_IDS))
+    n = 1 if args.quick else args.trials
+    cols = list(EFFECT_IDS) + ['unexplained', 'none']
+    table = {(e or 'none'): dict.fromkeys(cols, 0) for e in effects}
+    gains = {(e or 'none'): [] for e in effects}
+    walls = []
+    for e in effects:
+        for _ in range(n):
+            named, gain, wall, conf, eff = one(rng, e, args.duration, args.protocol)
+            key = e or 'none'
+            table[key][named if named in cols else 'unexplained'] += 1
+            if gain is not None and named == e:
+                gains[key].append(gain)
+            walls.append(wall)
+            print(f'  hidden {key:30s} {str(eff):60s} -> {named:28s} gain '
+                  f'{"-" if gain is None else f"{gain:.2f}"}  {wall:.1f} s', flush=True)
+    short = {c: c[:6] for c in cols}
+    print(f'\nconfusion table ({args.protocol} protocol, {args.duration:g} s takes, {n} '
+          f'trial(s) per effect): rows hidden, columns named')
+    print(f'{"hidden":30s} ' + ' '.join(f'{short[c]:>6s}' for c in cols) + '  detect  gain')
+    for key, row in table.items():
+        total = sum(row.values())
+        right = row.get(key, 0) if key != 'none' else row['none']
+        g = np.mean(gains[key]) if gains[key] else float('nan')
+        print(f'{key:30s} ' + ' '.join(f'{row[c]:6d}' for c in cols)
+              + f'  {right / total:6.2f}  {g:5.2f}')
+    print(f'mean wall time per diagnosis {np.mean(walls):.1f} s ({len(walls)} trials)')
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -1,0 +1,123 @@
+"""The doctor's pieces: effect catalogue, residual statistics, command-line errors."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from kf_board_ros.doctor import diagnostics as D
+from kf_board_ros.doctor.cli import main
+from kf_board_ros.doctor.effects import EFFECT_IDS, EFFECTS, get_effect
+from kf_board_ros.doctor.errors import EffectError
+from kf_board_ros.model.params import BoardParams
+from kf_board_ros.model.simulator import simulate
+
+INTERFACE_IDS = ('static_friction', 'viscous_friction', 'direction_dependent_friction',
+                 'floor_slope', 'sensor_latency', 'wheel_inertia', 'rod_mass',
+                 'slider_guide_friction', 'motor_torque_speed')
+
+
+def test_catalogue_covers_the_interface_ids():
+    assert set(EFFECT_IDS) == set(INTERFACE_IDS)
+    for e in EFFECTS.values():
+        assert e.meaning and e.absorbed_by and e.experiment
+        lo, hi = e.plausible
+        assert 0 < lo < hi
+        assert e.param in BoardParams.__dataclass_fields__
+
+
+@pytest.mark.parametrize('effect_id', EFFECT_IDS)
+def test_null_value_is_the_base_model_and_an_instance_changes_it(effect_id):
+    e = EFFECTS[effect_id]
+    p = BoardParams.paper_experiment().replace(mu=0.25, torque=0.25)
+    assert e.magnitude(p) == pytest.approx(0.0)
+    base = simulate(p, 1.0, rtol=1e-9)
+    same = simulate(e.apply(p, 0.0), 1.0, rtol=1e-9)
+    np.testing.assert_allclose(same.x1, base.x1, atol=1e-12)
+    mag = e.plausible[1]
+    q = e.apply(p, mag)
+    assert e.magnitude(q) == pytest.approx(mag)
+    if effect_id != 'sensor_latency':  # a measurement effect: the dynamics are unchanged
+        changed = simulate(q, 1.0, rtol=1e-9)
+        assert np.max(np.abs(changed.x1 - base.x1)) > 1e-5 or np.max(
+            np.abs(changed.theta - base.theta)) > 1e-3
+
+
+def test_bad_effects_are_refused():
+    with pytest.raises(EffectError, match='unknown effect'):
+        get_effect('gremlins')
+    with pytest.raises(EffectError):
+        EFFECTS['viscous_friction'].apply(BoardParams(), -1.0)
+    with pytest.raises(EffectError):
+        EFFECTS['static_friction'].apply(BoardParams(), -0.1)
+    with pytest.raises(EffectError):
+        EFFECTS['floor_slope'].apply(BoardParams(), 0.9)
+
+
+def test_ljung_box_tells_white_from_correlated():
+    rng = np.random.default_rng(0)
+    white = rng.standard_normal(2000)
+    q, p = D.ljung_box(white, 20)
+    assert p > 1e-3
+    ar = np.zeros(2000)
+    for i in range(1, 2000):
+        ar[i] = 0.5 * ar[i - 1] + white[i]
+    q2, p2 = D.ljung_box(ar, 20)
+    assert p2 < 1e-10 and q2 > q
+    # segments: correlation only across borders does not count
+    seg = np.repeat(np.arange(200), 10)
+    blocks = np.repeat(rng.standard_normal(200), 10)
+    assert D.ljung_box(blocks, 5)[1] < 1e-10
+    assert D.ljung_box(blocks + 1e-9 * white, 5, seg)[0] > 0  # defined, finite
+    assert math.isnan(D.ljung_box(white[:10], 20)[0])
+
+
+def test_chi2_excess_spectrum_and_cross_correlation():
+    rng = np.random.default_rng(1)
+    r = rng.standard_normal(5000)
+    assert abs(D.chi2_excess(r, 5000)) < 4
+    assert D.chi2_excess(1.2 * r, 5000) > 10
+    t = np.arange(0, 10, 1 / 120)
+    f, share = D.spectrum_peak(t, np.sin(2 * np.pi * 3.3 * t) + 0.1 * rng.standard_normal(t.size))
+    assert f == pytest.approx(3.3, abs=0.15) and share > 0.3
+    x = rng.standard_normal(1000)
+    c, lag = D.cross_correlation(np.roll(x, 3), x)
+    assert lag == 3 and c > 0.9
+
+
+def test_cli_refuses_missing_bag(tmp_path, capsys):
+    assert main([str(tmp_path / 'nope'), '--out', str(tmp_path / 'o'), '--quiet']) == 2
+    assert 'nope' in capsys.readouterr().err
+
+
+@pytest.mark.parametrize('arg', ['take', 'take:', 'take:abc', 'take:-1', 'take:nan'])
+def test_cli_refuses_bad_calibration_argument(tmp_path, arg):
+    with pytest.raises(SystemExit) as exc:
+        main([str(tmp_path), '--calibration', arg])
+    assert exc.value.code == 2
+
+
+def test_cli_refuses_garbage_bag_and_missing_topics(tmp_path, capsys):
+    from kf_board_ros.bag.experiment import Experiment, PoseSeries
+    from kf_board_ros.bag.writer import write_experiment
+    junk = tmp_path / 'junk'
+    junk.mkdir()
+    (junk / 'metadata.yaml').write_text('::: not yaml [')
+    assert main([str(junk), '--quiet', '--out', str(tmp_path / 'o1')]) == 2
+    assert 'junk' in capsys.readouterr().err
+    t = 100 + np.arange(200) / 120
+    board = PoseSeries.from_arrays(t, np.zeros((200, 3)))
+    bag = write_experiment(tmp_path / 'board_only', Experiment(board=board))
+    assert main([str(bag), '--quiet', '--out', str(tmp_path / 'o2')]) == 2
+    err = capsys.readouterr().err
+    assert 'joint_states' in err and 'slider/pose' in err
+
+
+def test_cli_refuses_too_short_recording(tmp_path, capsys):
+    from kf_board_ros.bag.writer import write_experiment
+    from kf_board_ros.doctor.trials import make_trial
+    trial = make_trial(np.random.default_rng(3), [], duration=2.0)
+    bag = write_experiment(tmp_path / 'short', trial.experiment)
+    assert main([str(bag), '--quiet', '--out', str(tmp_path / 'o')]) == 2
+    assert 'too short' in capsys.readouterr().err
