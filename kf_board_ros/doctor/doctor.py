@@ -39,7 +39,8 @@ import numpy as np
 from kf_board_ros.doctor.diagnostics import Diagnostics, describe_unexplained, diagnose_residuals
 from kf_board_ros.doctor.effects import EFFECTS, Effect
 from kf_board_ros.doctor.errors import DiagnosisError
-from kf_board_ros.doctor.shooting import Linearization, Priors, WindowSet, linearize
+from kf_board_ros.doctor.shooting import (Linearization, Priors, WindowSet, linearize,
+                                          predict_windows, residual_vector)
 from kf_board_ros.ident.data import FitData, noise_estimate, prepare
 from kf_board_ros.ident.errors import IdentError
 from kf_board_ros.ident.fit import default_free, fit, score
@@ -71,7 +72,7 @@ class DoctorConfig:
     window: float = 1.5
     rtol: float = 1e-7
     max_nfev: int = 40
-    refit_nfev: int = 25
+    refit_nfev: int = 40
     workers: int = 2
     top_k: int = 3
     lm_min: float = 15.0
@@ -79,6 +80,8 @@ class DoctorConfig:
     explained_min: float = 0.03
     tie_bic: float = 10.0
     always_refit: tuple[str, ...] = ('static_friction',)
+    contender_fraction: float = 0.05
+    heldout_decides: float = 0.1
     bic_min: float = 10.0
     gain_min: float = 0.02
     z_max: float = 5.0
@@ -297,18 +300,57 @@ def _effect_free(e: Effect, params: BoardParams) -> tuple[str, tuple[float, floa
     return e.param, e.fit_bounds(params)
 
 
-def _start_for(e: Effect, base, s: Screen) -> dict[str, float]:
-    start = dict(base.values)
+def _line_search(e: Effect, base, s: Screen, train: FitData, wset: WindowSet, priors: Priors,
+                 rtol: float) -> tuple[float, float]:
+    """Start value of the effect parameter for its refit: the best residual over a grid of
+    plausible magnitudes (both signs where physical) and the score-test step, with the base
+    parameters and window states held (static friction: with mu lowered too). Returns
+    (value, rss there, mu there)."""
     p = base.params
-    lo, hi = e.fit_bounds(p)
-    if e.param == 'sensor_latency':
-        v = float(base.measurement.get('sensor_latency', 0.0)) + s.delta
-    elif e.param == 'mu_s':
-        v = p.mu_static + max(s.delta, 0.0)
-        v = max(v, p.mu * (1.0 + 0.5 * e.plausible[0]))
+    lo_b, hi_b = e.fit_bounds(p)
+    tau0 = float(base.measurement.get('sensor_latency', 0.0))
+    null = tau0 if e.param == 'sensor_latency' else e.null_value(p)
+    lo, hi = e.plausible
+    mags = [0.5 * lo, lo, 0.5 * (lo + hi), hi, 2.0 * hi]
+    if e.param == 'mu_s':
+        # the base fit has raised mu to imitate the stick phases: try a lower kinetic part too
+        values = [(mk, mk * (1.0 + m)) for mk in (p.mu, p.mu * (1 - 0.5 * lo), p.mu * (1 - lo))
+                  for m in mags]
     else:
-        v = e.value(p) + s.delta
-    start[e.param] = min(max(v, lo + 1e-3 * (hi - lo)), hi - 1e-3 * (hi - lo))
+        signs = (1.0,) if e.one_sided else (1.0, -1.0)
+        values = [null + sg * m for m in mags for sg in signs] + [null + s.delta]
+    best = (null, math.inf, p.mu)
+    for v in values:
+        mk = p.mu
+        if e.param == 'mu_s':
+            mk, v = v
+        else:
+            v = min(max(v, lo_b + 1e-3 * (hi_b - lo_b)), hi_b - 1e-3 * (hi_b - lo_b))
+        meas = dict(wset.measurement)
+        try:
+            if e.param == 'sensor_latency':
+                meas['sensor_latency'] = v
+                q = p
+            elif e.param == 'mu_s':
+                q = p.replace(mu=mk, mu_s=max(v, mk))
+            else:
+                q = p.replace(**{e.param: v})
+            pred = predict_windows(train, q, wset, meas=meas, rtol=rtol)
+        except (ModelError, DiagnosisError):
+            continue
+        r = residual_vector(pred, wset.sigma, q, priors)
+        rss = float(r @ r)
+        if rss < best[1]:
+            best = (v, rss, mk)
+    return best
+
+
+def _start_for(e: Effect, base, value: float, mu: float) -> dict[str, float]:
+    start = dict(base.values)
+    if e.param == 'mu_s':
+        start['mu'] = mu
+    lo, hi = e.fit_bounds(base.params)
+    start[e.param] = min(max(value, lo + 1e-3 * (hi - lo)), hi - 1e-3 * (hi - lo))
     return start
 
 
@@ -394,7 +436,7 @@ def diagnose(experiment, params0: BoardParams, *, calibration=None,
     ranked = sorted((s for s in screens if not s.confounded and s.lm >= cfg.lm_min),
                     key=lambda s: -s.lm)[:cfg.top_k]
     ranked += [s for s in screens if s.effect in cfg.always_refit and s not in ranked
-               and not s.confounded and s.lm > 0]
+               and not s.confounded]
     n = lin.n
     refits: list[Refit] = []
     t2 = time.perf_counter()
@@ -403,9 +445,10 @@ def diagnose(experiment, params0: BoardParams, *, calibration=None,
         name, bounds = _effect_free(e, base.params)
         free = dict(base_free)
         free[name] = bounds
-        say(f'refit {s.effect} (LM {s.lm:.0f})')
+        v0, rss0, mu0 = _line_search(e, base, s, train, wset, priors, cfg.rtol)
+        say(f'refit {s.effect} (LM {s.lm:.0f}; start {e.param} = {v0:.4g}, RSS {rss0:.0f})')
         try:
-            res = fit(train, params0, free=free, start=_start_for(e, base, s),
+            res = fit(train, params0, free=free, start=_start_for(e, base, v0, mu0),
                       max_nfev=cfg.refit_nfev, **fit_kw)
             ho = _heldout(res, data)
         except (IdentError, ModelError, DiagnosisError) as err:
@@ -418,18 +461,27 @@ def diagnose(experiment, params0: BoardParams, *, calibration=None,
         say(f'  delta BIC {-lr + math.log(n):.1f}, held-out RMSE {ho * 1e3:.3f} mm')
     timings['refits'] = time.perf_counter() - t2
     best = None
-    for rf in sorted(refits, key=lambda x: x.delta_bic):
-        gain = 1.0 - rf.heldout_rmse_m / base_ho if base_ho > 0 else 0.0
-        if rf.delta_bic < -cfg.bic_min and gain > cfg.gain_min:
-            best = rf
-            break
+    good = [rf for rf in sorted(refits, key=lambda x: x.delta_bic)
+            if rf.delta_bic < -cfg.bic_min
+            and (1.0 - rf.heldout_rmse_m / base_ho if base_ho > 0 else 0.0) > cfg.gain_min]
+    if good:
+        best = good[0]
+        # near-equivalent in-sample: the held-out error (data no fit saw) decides
+        margin = max(cfg.tie_bic, cfg.contender_fraction * abs(best.delta_bic))
+        contenders = [rf for rf in good if rf.delta_bic - best.delta_bic < margin]
+        sharpest = min(contenders, key=lambda x: x.heldout_rmse_m)
+        if sharpest.heldout_rmse_m < (1.0 - cfg.heldout_decides) * best.heldout_rmse_m:
+            say(f'{sharpest.effect} and {best.effect} fit the training span alike; the held-out '
+                f'error decides for {sharpest.effect}')
+            best = sharpest
     description = None if best is not None else describe_unexplained(diag)
     ties = []
     if best is None:
         reasons.append('no candidate effect gives a significant BIC and held-out gain')
     else:
         ties = [rf.effect for rf in refits if rf is not best
-                and rf.delta_bic - best.delta_bic < cfg.tie_bic and rf.delta_bic < -cfg.bic_min]
+                and abs(rf.delta_bic - best.delta_bic) < cfg.tie_bic
+                and rf.delta_bic < -cfg.bic_min]
         if ties:
             reasons.append(f'{", ".join(ties)} explain(s) the data almost as well as '
                            f'{best.effect} (BIC within {cfg.tie_bic:g}): confounded in this '

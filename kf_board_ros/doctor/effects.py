@@ -106,20 +106,20 @@ EFFECTS: Mapping[str, Effect] = {e.id: e for e in (
            'velocity reverses and breaks away later',
            'mu (a larger kinetic coefficient imitates the longer stick phases only on average)',
            'the constant-torque take already separates it (stick phases, breakaway instants)'),
-    Effect('viscous_friction', 'viscous_friction', 'N s/m', (0.0, 20.0), (0.3, 1.0), True,
+    Effect('viscous_friction', 'viscous_friction', 'N s/m', (0.0, 20.0), (0.2, 0.6), True,
            'board-floor friction proportional to the board velocity, -c x1dot (rolling '
            'resistance, lubricated contact)',
            'mu (a larger Coulomb coefficient takes the mean dissipation)',
            'the constant-torque take separates it through the velocity dependence within a '
            'cycle; a staircase (several speeds) makes it certain'),
-    Effect('direction_dependent_friction', 'mu_backward_delta', '-', (-0.5, 0.5), (0.03, 0.08),
+    Effect('direction_dependent_friction', 'mu_backward_delta', '-', (-0.5, 0.5), (0.015, 0.04),
            False,
            'friction larger (or smaller) when the board moves backward (wheel ratchet, pile '
            'direction of a carpet): mu_backward = mu + delta',
            'mu and floor_slope (a slope also favours one direction)',
            'the constant-torque take separates it when the board slips both ways (backward '
            'slip each cycle)'),
-    Effect('floor_slope', 'floor_slope', 'rad', (-0.2, 0.2), (0.015, 0.04), False,
+    Effect('floor_slope', 'floor_slope', 'rad', (-0.2, 0.2), (0.01, 0.03), False,
            'the floor is tilted along x: a constant force -(M + m) g sin(beta) on the board',
            'mu_backward_delta and mu (friction asymmetry looks like a slope)',
            'the constant-torque take separates it (the force acts in stick phases too); '

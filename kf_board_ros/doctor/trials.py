@@ -23,9 +23,9 @@ from kf_board_ros.ident.calibration import pulley_take
 from kf_board_ros.ident.synthetic import staircase, synthesize
 from kf_board_ros.model.params import BoardParams
 
-START = BoardParams.paper_experiment().replace(mu=0.25, torque=0.25, slider_angle=math.pi / 6)
-NOMINAL_CRANK_SPEED = 25.0  # [rad/s] at START
-STAIRCASE_LEVELS = (0.20, 0.25, 0.29, 0.23)
+START = BoardParams.paper_experiment().replace(mu=0.15, torque=0.18)
+NOMINAL_CRANK_SPEED = 18.0  # [rad/s] at START
+STAIRCASE_LEVELS = (0.15, 0.19, 0.23, 0.17)
 HANGING_MASSES = (0.06, 0.10)
 
 
