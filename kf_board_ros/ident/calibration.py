@@ -24,7 +24,7 @@ from collections.abc import Sequence
 import numpy as np
 from scipy.optimize import least_squares
 
-from kf_board_ros.ident._experiment import Experiment, PoseSeries
+from kf_board_ros.bag.experiment import Experiment, PoseSeries
 from kf_board_ros.ident.errors import CalibrationError
 from kf_board_ros.ident.synthetic import SensorModel
 from kf_board_ros.model.params import BoardParams
@@ -153,7 +153,7 @@ def _take_arrays(take: Experiment | tuple[np.ndarray, np.ndarray], label: str
 
 
 def fit_take(take: Experiment | tuple[np.ndarray, np.ndarray], hanging_mass: float, *,
-             end: float | None = None, label: str = '') -> TakeFit:
+             end: float | None = None, label: str = '', max_rms: float = 1e-3) -> TakeFit:
     """Acceleration of one take by least squares of x(t) = x0 + a/2 max(0, t - t_r)^2.
 
     Args:
@@ -161,6 +161,8 @@ def fit_take(take: Experiment | tuple[np.ndarray, np.ndarray], hanging_mass: flo
         hanging_mass: W [kg].
         end: use samples up to this time [s] after the first one (before the mass lands).
         label: name of the take in error messages.
+        max_rms: largest rms residual of the parabola [m]; more means the recording is not a
+            uniformly accelerated pull (the mass landed, the string went slack, not a take).
     """
     label = label or (getattr(take, 'source', '') or 'take')
     if not (math.isfinite(hanging_mass) and hanging_mass > 0):
@@ -172,6 +174,9 @@ def fit_take(take: Experiment | tuple[np.ndarray, np.ndarray], hanging_mass: flo
         t, x = t[sel], x[sel]
     disp = np.abs(x - x[0])
     span = float(disp.max())
+    if not span < 100.0:
+        raise CalibrationError(f'calibration take {label}: implausible board displacement '
+                               f'{span:.3g} m (a take is under a few metres)')
     if span < 5e-3:
         raise CalibrationError(f'calibration take {label}: the board moves {span * 1e3:.2f} mm '
                                '(no pull recorded)')
@@ -187,8 +192,11 @@ def fit_take(take: Experiment | tuple[np.ndarray, np.ndarray], hanging_mass: flo
         return x0 + 0.5 * a * np.maximum(0.0, t - tr) ** 2 - x
 
     z0 = np.array([float(np.median(x[~late])) if np.any(~late) else x[0], sign * a0, tr0])
-    sol = least_squares(resid, z0, method='lm', x_scale=np.array([1e-3, abs(a0), 0.05]))
-    if not sol.success:
+    try:
+        sol = least_squares(resid, z0, method='lm', x_scale=np.array([1e-3, abs(a0), 0.05]))
+    except ValueError as err:
+        raise CalibrationError(f'calibration take {label}: parabola fit failed: {err}') from err
+    if not sol.success or not np.all(np.isfinite(sol.x)):
         raise CalibrationError(f'calibration take {label}: parabola fit failed: {sol.message}')
     n = t.size
     r = sol.fun
@@ -198,6 +206,10 @@ def fit_take(take: Experiment | tuple[np.ndarray, np.ndarray], hanging_mass: flo
     except np.linalg.LinAlgError as err:
         raise CalibrationError(f'calibration take {label}: singular parabola fit: {err}') from err
     a = float(sol.x[1])
+    if math.sqrt(s2) > max_rms:
+        raise CalibrationError(f'calibration take {label}: not a uniformly accelerated pull '
+                               f'(parabola residual {math.sqrt(s2) * 1e3:.2f} mm rms > '
+                               f'{max_rms * 1e3:.2f} mm; trim the take before the mass lands)')
     if a * sign <= 0:
         raise CalibrationError(f'calibration take {label}: no acceleration found')
     return TakeFit(hanging_mass=float(hanging_mass), acceleration=abs(a),
