@@ -29,14 +29,14 @@ NEEDS_PULLEY = ('wheel_inertia', 'motor_torque_speed')
 CONSTANT_CONFOUNDED = ('wheel_inertia', 'slider_guide_friction', 'motor_torque_speed')
 
 
-def run_doctor(tmp_path, trial, name: str = 'run') -> dict:
+def run_doctor(tmp_path, trial, name: str = 'run', plots: bool = False) -> dict:
     """Write the trial as bags, run the CLI blind, return report.json."""
     bag = tmp_path / f'{name}_bag'
     write_experiment(bag, trial.experiment)
     params = tmp_path / 'start.yaml'
     params.write_text(to_ros_yaml(START))
     argv = [str(bag), '--params', str(params), '--out', str(tmp_path / f'{name}_out'),
-            '--no-plots', '--quiet']
+            '--quiet'] + ([] if plots else ['--no-plots'])
     for i, (take, mass) in enumerate(trial.takes):
         path = write_calibration_take(tmp_path / f'{name}_take{i}', take.board)
         argv += ['--calibration', f'{path}:{mass}']
@@ -89,17 +89,32 @@ def test_two_effects_stronger_named_first(tmp_path):
     rng = np.random.default_rng(4242)
     trial = make_trial(rng, {'rod_mass': 0.45, 'viscous_friction': 0.3}, duration=DURATION,
                        staircase_take=True)
-    rep = run_doctor(tmp_path, trial)
+    rep = run_doctor(tmp_path, trial, plots=True)
     info = _summary(rep, trial)
     assert rep['cause'] == 'rod_mass', info
     assert rep['ranking'][0]['effect'] == 'rod_mass'
     assert rep['gain'] > 0
+    # the human report and its plots
+    out = tmp_path / 'run_out'
+    md = (out / 'report.md').read_text()
+    assert 'rod_mass' in md and 'residuals.png' in md
+    for png in ('residuals.png', 'heldout.png'):
+        assert (out / png).stat().st_size > 10_000
+    # the extended parameters file runs in the simulator and carries the effect
+    from kf_board_ros.model.params import load_params
+    from kf_board_ros.model.simulator import simulate
+    ext = load_params(out / 'extended.yaml')
+    assert ext.rod_mass_fraction == pytest.approx(rep['extended']['params']['rod_mass_fraction'])
+    assert simulate(ext, 0.5).x1.size > 0
 
 
 @pytest.mark.parametrize('effect_id', CONSTANT_CONFOUNDED)
 def test_constant_take_reports_confounded_not_a_false_cause(tmp_path, effect_id):
-    seed = 2000 + EFFECT_IDS.index(effect_id)
-    trial = make_trial(np.random.default_rng(seed), [effect_id], duration=DURATION)
+    # the lower half of the plausible range: at its top, guide friction shows on a constant
+    # take through the crank-angle shape of its torque loss (and is then named, rightly)
+    rng = np.random.default_rng(2000 + EFFECT_IDS.index(effect_id))
+    lo, hi = EFFECTS[effect_id].plausible
+    trial = make_trial(rng, {effect_id: rng.uniform(lo, 0.5 * (lo + hi))}, duration=DURATION)
     rep = run_doctor(tmp_path, trial)
     info = _summary(rep, trial)
     assert rep['cause'] in (None, 'unexplained'), info

@@ -62,7 +62,8 @@ class DoctorConfig:
     top_k: candidates refitted; lm_min: score statistic needed to refit a candidate;
     detect_min: chi-square change a plausible instance must cause to be identifiable here;
     explained_min: fraction of an effect's Jacobian column outside the span of the base
-    columns below which it is confounded; tie_bic: BIC difference within which two refitted
+    columns below which it is confounded, unless its score exceeds lm_strong (the data then
+    do show the part the base parameters cannot absorb); tie_bic: BIC difference within which two refitted
     effects explain the data equally (reported as such);
     bic_min: BIC improvement needed to name a cause; gain_min: held-out gain needed;
     z_max, lb_alpha, prior_max: thresholds of the misfit test (diagnostics.Diagnostics).
@@ -78,6 +79,7 @@ class DoctorConfig:
     lm_min: float = 15.0
     detect_min: float = 25.0
     explained_min: float = 0.03
+    lm_strong: float = 150.0
     tie_bic: float = 10.0
     always_refit: tuple[str, ...] = ('static_friction',)
     contender_fraction: float = 0.05
@@ -266,8 +268,8 @@ def _absorbed(lin: Linearization, j: np.ndarray, base_names: Sequence[str], step
 
 
 def screen(lin: Linearization, params: BoardParams, base_names: Sequence[str],
-           effects: Mapping[str, Effect], detect_min: float, explained_min: float
-           ) -> list[Screen]:
+           effects: Mapping[str, Effect], detect_min: float, explained_min: float,
+           lm_strong: float = math.inf) -> list[Screen]:
     """Score test and identifiability of every effect at the base fit."""
     q, _ = np.linalg.qr(lin.J)
     r = lin.r
@@ -291,8 +293,8 @@ def screen(lin: Linearization, params: BoardParams, base_names: Sequence[str],
         det = lo * lo * jj
         frac = math.sqrt(jj) / nj
         absorbed = _absorbed(lin, j, base_names, lin.effect_steps[eid], lo, params)
-        out.append(Screen(eid, lm, delta, frac, det, det < detect_min or frac < explained_min,
-                          absorbed))
+        confounded = (det < detect_min or frac < explained_min) and lm < lm_strong
+        out.append(Screen(eid, lm, delta, frac, det, confounded, absorbed))
     return out
 
 
@@ -409,7 +411,7 @@ def diagnose(experiment, params0: BoardParams, *, calibration=None,
         raise DiagnosisError(f'linearisation at the base fit failed: {err}') from err
     diag = diagnose_residuals(lin, train)
     screens = screen(lin, base.params, list(base_free), cands, cfg.detect_min,
-                     cfg.explained_min)
+                     cfg.explained_min, cfg.lm_strong)
     timings['screening'] = time.perf_counter() - t1
     base_ho = _heldout(base, data)
     detected, reasons = diag.detected(z_max=cfg.z_max, lb_alpha=cfg.lb_alpha,

@@ -101,7 +101,7 @@ _PULLEY = ('pulley calibration takes (paper Eq. 20-21, two or more hanging masse
            'M + m)')
 
 EFFECTS: Mapping[str, Effect] = {e.id: e for e in (
-    Effect('static_friction', 'mu_s', '-', (1e-4, 3.0), (0.15, 0.5), True,
+    Effect('static_friction', 'mu_s', '-', (1e-4, 3.0), (0.35, 0.7), True,
            'static friction coefficient above the kinetic one: the board sticks when its '
            'velocity reverses and breaks away later',
            'mu (a larger kinetic coefficient imitates the longer stick phases only on average)',

@@ -7,12 +7,14 @@ test of a candidate effect regresses the residual on the effect's Jacobian colum
 base parameters' columns. This module rebuilds them with the same prediction the fit uses:
 
     board     x1(t - tau)                          (tau = sensor_latency; marker offset in x1_w)
-    slider    (x2 - x1, z2)(t - tau) + (slider_offset_x, slider_offset_z)
+    slider    (x2, z2)(t - tau) + (slider_offset_x, slider_offset_z)   (slider marker)
     theta     theta(t) + encoder_offset
 
 with each window simulated from its state at its start ws (``FitResult.shooting``,
 ``FitResult.window_states``), residuals (prediction - data) / sigma per channel, plus the prior
-residuals (calibration inertial mass and friction, weighed total mass) as in the fit.
+residuals (calibration inertial mass and friction, weighed total mass) as in the fit. (The
+fit's weak priors on the window states are left out: the projection lets the states move
+freely, which is the conservative choice for the score test.)
 """
 from __future__ import annotations
 
@@ -157,7 +159,7 @@ def predict_windows(data, params: BoardParams, wset: WindowSet, *,
         x1, x2, z2, th = tr.x1[inv], tr.x2[inv], tr.z2[inv], tr.theta[inv]
         parts = {'x1': (slice(0, nb), data.tb[idx['x1']], data.x1[idx['x1']], x1[:nb]),
                  'slider_x': (slice(nb, nb + ns), data.ts[idx['slider']], data.sx[idx['slider']],
-                              (x2 - x1)[nb:nb + ns] + meas.get('slider_offset_x', 0.0)),
+                              x2[nb:nb + ns] + meas.get('slider_offset_x', 0.0)),
                  'slider_z': (slice(nb, nb + ns), data.ts[idx['slider']], data.sz[idx['slider']],
                               z2[nb:nb + ns] + meas.get('slider_offset_z', 0.0)),
                  'theta': (slice(nb + ns, nb + ns + te.size), data.te[idx['theta']],
