@@ -91,9 +91,9 @@ def test_written_outputs_load_and_run_in_the_simulator(calibrated, tmp_path):
 
 def test_staircase_torque_with_known_total_mass_recovers_the_gain():
     truth = START.replace(M=0.102, m=0.066, mu=0.07, torque_gain=0.9)
-    tu, uu = staircase([0.17, 0.21, 0.19], 2.5)
+    tu, uu = staircase([0.17, 0.21, 0.19], 2.0)
     rng = np.random.default_rng(4)
-    run = synthesize(truth, 7.5, rng, torque=(tu, uu))
+    run = synthesize(truth, 6.0, rng, torque=(tu, uu))
     ident = identify(run.experiment, START, total_mass=truth.M + truth.m)
     report = report_dict(ident)
     assert 'torque_gain' in report['free'] and 'torque' not in report['free']
@@ -101,8 +101,8 @@ def test_staircase_torque_with_known_total_mass_recovers_the_gain():
     lo, hi = report['intervals']['torque_gain']
     assert lo <= 0.9 <= hi
     _check_recovery(report, truth, names=('M', 'm', 'mu'))
-    # u = gain x the time-weighted mean command over the fitted 70 % (0 .. 5.25 s)
-    mean_cmd = (0.17 * 2.5 + 0.21 * 2.5 + 0.19 * 0.25) / 5.25
+    # u = gain x the time-weighted mean command over the fitted 70 % (0 .. 4.2 s)
+    mean_cmd = (0.17 * 2.0 + 0.21 * 2.0 + 0.19 * 0.2) / 4.2
     assert report['params']['u'] == pytest.approx(report['params']['torque_gain'] * mean_cmd,
                                                   rel=0.01)
 
@@ -175,3 +175,30 @@ def test_bad_experiments_give_errors_naming_the_stream():
     short = synthesize(START, 0.5, np.random.default_rng(2)).experiment
     with pytest.raises(DataError, match='lasts'):
         identify(short, START, total_mass=0.17)
+
+
+def test_optional_time_offset_and_crank_damping():
+    truth = START.replace(M=0.12, m=0.05, torque=0.19, mu=0.09, d_c=0.012,
+                          sensor_latency=0.006)
+    rng = np.random.default_rng(5)
+    run = synthesize(truth, 6.0, rng)
+    cal = calibrate([(pulley_take(truth, w, rng), w) for w in (0.03, 0.06)], truth.g)
+    free = {'M': None, 'm': None, 'torque': None, 'mu': None, 'd_c': None,
+            'sensor_latency': None}
+    ident = identify(run.experiment, START, calibration=cal, free=free)
+    report = report_dict(ident)
+    _check_recovery(report, truth, names=('M', 'm', 'mu'))
+    # u and d_c freed together rest on the crank's small speed ripple, which a 1-degree
+    # encoder resolves badly (its error is structured at the cycle scale): a few % and
+    # intervals too narrow by 2-3x (measured on synthetic data; docs/identification.md)
+    for name in ('u', 'd_c'):
+        assert report['params'][name] == pytest.approx(_truth_value(truth, name), rel=0.05)
+    assert report['correlations']['matrix'][report['free'].index('torque')][
+        report['free'].index('d_c')] > 0.9
+    assert report['params']['sensor_latency'] == pytest.approx(0.006, abs=1.5e-3)
+    lo, hi = report['intervals']['sensor_latency']
+    assert lo <= 0.006 <= hi
+    # at a steady crank speed a time shift looks like an encoder offset: said, not hidden
+    texts = ' '.join(d['combination'] for d in report['unidentifiable'])
+    assert 'sensor_latency' in texts and 'encoder_offset' in texts
+    assert ident.fit.bic() > ident.fit.rss

@@ -1,4 +1,4 @@
-"""sim_node as a ROS node: topics, params files, parameter refusal, input, reset, sim time, SIGINT."""
+"""sim_node as a ROS node: topics, params files, refusal, input, reset, sim time, SIGINT."""
 import math
 import os
 import signal
@@ -213,7 +213,29 @@ def test_subprocess_refuses_negative_mass_with_nonzero_exit(spawn):
     out, _ = proc.communicate(timeout=STARTUP_TIMEOUT)
     text = out.decode(errors='replace')
     assert proc.returncode == 1, text
-    assert 'refusing to start: invalid parameter M' in text and 'Traceback' not in text
+    assert 'refusing to start: invalid parameter M: -0.2 is outside' in text, text
+    assert 'Traceback' not in text
+
+
+def test_subprocess_refuses_bad_params_files(spawn, tmp_path):
+    files = {'neg.yaml': '/**:\n  ros__parameters:\n    M: -3.0\n',
+             'typo.yaml': '/**:\n  ros__parameters:\n    mu_k: 0.3\n',
+             'garbage.yaml': '/**:\n  ros__parameters:\n    M: [1, 2\n\x00',
+             'missing.yaml': None}
+    procs = {}
+    for name, text in files.items():
+        if text is not None:
+            (tmp_path / name).write_text(text)
+        procs[name] = spawn('kf_board_ros.ros.sim_node', '--ros-args', '--params-file',
+                            tmp_path / name)
+    expect = {'neg.yaml': 'invalid parameter M: -3.0 is outside', 'typo.yaml': 'mu_k',
+              'garbage.yaml': 'garbage.yaml', 'missing.yaml': 'missing.yaml'}
+    for name, proc in procs.items():
+        out, _ = proc.communicate(timeout=STARTUP_TIMEOUT)
+        text = out.decode(errors='replace')
+        assert proc.returncode == 1, (name, text)
+        assert 'refusing to start' in text and expect[name] in text, (name, text)
+        assert 'Traceback' not in text, text
 
 
 def test_refuses_bad_parameters_at_runtime(ros_context, executor):
@@ -243,6 +265,11 @@ def test_accepted_runtime_change_rebuilds_keeping_state(ros_context, executor):
     assert twin.params.mu == 0.1 and twin.params.torque == 0.0 and twin.rebuilds == 1
     assert twin.t >= t and twin.sample().x1 == pytest.approx(x1, abs=0.02)
     assert node.set_parameters([Parameter('frame_id', value='map')])[0].successful
+    assert node.set_parameters([Parameter('rate', value=50)])[0].successful
+    assert node._tick_timer.timer_period_ns == 20_000_000
+    for garbage in ([1.0, 2.0], [b'x'], True, -7, 'heavy'):
+        assert not node.set_parameters([Parameter('M', value=garbage)])[0].successful
+    assert node.get_parameter('M').value == 0.2
     probe = Probe(ros_context, {'board/pose': PoseStamped})
     executor.add_node(probe.node)
     assert spin_until(executor, lambda: probe.msgs['board/pose'], 10.0)

@@ -78,7 +78,7 @@ def make_trial(rng: np.random.Generator, effects: Mapping[str, float] | Sequence
     truth = truth_params(rng, effects, start)
     torque = None
     if staircase_take:
-        levels = np.array(STAIRCASE_LEVELS) * truth.torque / start.torque
+        levels = np.array(STAIRCASE_LEVELS) * truth.torque / START.torque
         torque = staircase(list(levels), duration / len(levels))
     run = synthesize(truth, duration, rng, torque=torque, t0=100.0 + 10 * rng.random())
     takes = []

@@ -54,7 +54,7 @@ SCALE_GROUP = ('M', 'm', 'torque', 'torque_gain', 'I', 'd_c', 'wheel_inertia',
 #: default bounds (physical units)
 DEFAULT_BOUNDS: Mapping[str, tuple[float, float]] = {
     'M': (1e-3, 10.0), 'm': (1e-3, 10.0), 'torque': (1e-4, 10.0), 'torque_gain': (0.02, 50.0),
-    'mu': (1e-4, 2.0), 'mu_s': (1e-4, 3.0), 'd_c': (1e-6, 1.0), 'I': (1e-8, 1e-2),
+    'mu': (1e-4, 2.0), 'mu_s': (0.0, 1.0), 'd_c': (1e-6, 1.0), 'I': (1e-8, 1e-2),
     'r': (1e-3, 0.2), 'l': (5e-3, 0.5), 'slider_angle': (-1.5, 1.5),
     'viscous_friction': (0.0, 20.0), 'mu_backward_delta': (-0.5, 0.5),
     'floor_slope': (-0.2, 0.2), 'sensor_latency': (-0.03, 0.03), 'wheel_inertia': (0.0, 5.0),
@@ -64,7 +64,7 @@ DEFAULT_BOUNDS: Mapping[str, tuple[float, float]] = {
 }
 #: typical scale of linearly scaled parameters
 LINEAR_SCALE: Mapping[str, float] = {
-    'slider_offset_x': 0.01, 'slider_offset_z': 0.01, 'encoder_offset': 0.1,
+    'slider_offset_x': 0.01, 'slider_offset_z': 0.01, 'encoder_offset': 0.1, 'mu_s': 0.01,
     'sensor_latency': 0.005, 'floor_slope': 0.01, 'mu_backward_delta': 0.01,
     'viscous_friction': 0.1, 'wheel_inertia': 0.01, 'rod_mass_fraction': 0.1,
     'guide_friction': 0.05, 'motor_torque_speed': 0.001, 'slider_angle': 0.05,
@@ -141,10 +141,15 @@ class FitResult:
     directions: poorly determined directions (empty when all are fixed by the data).
     scale: summary of the scale direction (members, sd of the common log-scale, anchored_by).
     sigma: noise std per channel used as weights; train: ChannelTrace per channel of the
-        fitted segment (multiple-shooting predictions); u: applied torque [N m] (gain x time-weighted
-        mean command); shooting: (sim start, first sample, end, sim end) [s] per window;
-        window_states: fitted (x1 marker, theta encoder, v, omega) at each sim start; cost, nfev, success, message, wall_time [s],
-        n_residuals, simulation_failures; priors: the prior residual terms used.
+        fitted segment (multiple-shooting predictions); u: applied torque [N m] (gain x
+        time-weighted mean command); shooting: (sim start, first sample, end, sim end) [s]
+        per window; window_states: fitted (x1 marker, theta encoder, v, omega) at each sim
+        start; measurement: slider_offset_x/z [m], encoder_offset [rad], sensor_latency [s];
+        cost, nfev, success, message, wall_time [s], n_residuals, simulation_failures;
+        priors: the prior residual terms used; rtol: integrator tolerance of the fit;
+        data_span: (first, last) sample time of the fitted data [s]; rss: sum of squared
+        weighted data residuals (priors excluded); n_data: number of data residuals;
+        n_params: free parameters including the window states.
     """
 
     params: BoardParams
@@ -172,6 +177,14 @@ class FitResult:
     priors: tuple[str, ...]
     rtol: float
     data_span: tuple[float, float]
+    rss: float = float('nan')
+    n_data: int = 0
+    n_params: int = 0
+
+    def bic(self) -> float:
+        """Bayesian information criterion of the weighted data residuals (Gaussian, known
+        weights): rss + n_params log(n_data). Compare fits only with the same ``sigma``."""
+        return self.rss + self.n_params * math.log(max(self.n_data, 1))
 
     def fit_percent(self) -> dict[str, float]:
         """NRMSE fit % per channel on the fitted segment."""
@@ -235,6 +248,9 @@ def _space(free: Mapping[str, tuple[float, float] | None], params0: BoardParams,
             raise FitError(f'{name}: bounds must be finite with lo < hi, got ({lo}, {hi})')
         value = _start_value(name, params0, start)
         use_log = lo > 0
+        if name == 'mu_s':   # fitted as the excess mu_s - mu >= 0 (the bounds apply to it)
+            value -= float(start.get('mu', params0.mu))
+            use_log = False
         value = min(max(value, lo + 1e-6 * (hi - lo)), hi - 1e-6 * (hi - lo))
         if use_log:
             scale = 1.0
@@ -340,7 +356,10 @@ class _Problem:
         return x[:self.ng], x[self.ng:].reshape(self.nw, 4)
 
     def values(self, zg: np.ndarray) -> dict[str, float]:
-        return dict(zip(self.space.names, self.space.phys(zg)))
+        vals = dict(zip(self.space.names, (float(v) for v in self.space.phys(zg))))
+        if 'mu_s' in vals:   # the excess over mu
+            vals['mu_s'] += vals.get('mu', self.params0.mu)
+        return vals
 
     def build(self, values: Mapping[str, float]) -> tuple[BoardParams, dict[str, float]]:
         changes = {n: values[n] for n in self.model_names}
@@ -604,7 +623,10 @@ def _statistics(prob: _Problem, x: np.ndarray, J: np.ndarray, r: np.ndarray,
         ng, dtype=bool)
     zg = x[:ng]
     dp = prob.space.dphys(zg)
-    cov_p = cov_z * np.outer(dp, dp)
+    dmat = np.diag(dp)
+    if 'mu_s' in names and 'mu' in names:   # mu_s = mu + excess
+        dmat[names.index('mu_s'), names.index('mu')] = dp[names.index('mu')]
+    cov_p = dmat @ cov_z @ dmat.T
     sd = np.sqrt(np.maximum(np.diag(cov_p), 0.0))
     sd = np.where(undetermined, np.inf, sd)
     with np.errstate(invalid='ignore', divide='ignore'):
@@ -648,7 +670,8 @@ def fit(data: FitData | object, params0: BoardParams,
         data: FitData (see :func:`kf_board_ros.ident.data.prepare`) or an Experiment.
         params0: known constants and starting values.
         free: parameter name -> (lo, hi) bounds or None (DEFAULT_BOUNDS); names are BoardParams
-            fields or MEASUREMENT_PARAMS. None: :func:`default_free` (M, m, torque or
+            fields or MEASUREMENT_PARAMS. ``mu_s`` is fitted as its excess over mu (bounds on
+            mu_s - mu, default (0, 1)), so it never falls below mu. None: :func:`default_free` (M, m, torque or
             torque_gain, mu).
         fixed_total_mass: weighed M + m [kg] (or (value, se)); a prior residual.
         calibration: pulley result (prior residuals on M + m + wheel_inertia and the friction).
@@ -710,8 +733,14 @@ def fit(data: FitData | object, params0: BoardParams,
                 dat is prob.data
             if refine and i == len(passes) - 1 and same:
                 tr = prob.traces(sol.x)
-                sig = {c: max(float(np.sqrt(np.mean((tr[c][1] - tr[c][2]) ** 2))),
+                new = {c: max(float(np.sqrt(np.mean((tr[c][1] - tr[c][2]) ** 2))),
                               2e-5 if c != 'theta' else 1e-4) for c in CHANNELS}
+                close = all(0.8 < new[c] / sig[c] < 1.25 for c in CHANNELS)
+                sig = new
+                if close:   # the weights hardly change: keep the solution, rescale only
+                    prob.sigma = sig
+                    prob._cache_x = None
+                    break
             states = sol.x[prob.ng:].reshape(prob.nw, 4) if same else None
             prob = _Problem(dat, params0, space, win, sig, priors, rtol, executor, pad)
             prob_window = win
@@ -719,7 +748,7 @@ def fit(data: FitData | object, params0: BoardParams,
             x0 = np.clip(prob.x0(z, states), lo, hi)
             sol = least_squares(prob.residual, x0, jac=prob.jacobian, bounds=(lo, hi),
                                 method='trf', x_scale='jac', max_nfev=max_nfev,
-                                xtol=1e-8, ftol=1e-8, gtol=1e-8)
+                                xtol=1e-7, ftol=1e-6, gtol=1e-8)
             nfev += sol.nfev
             z = sol.x[:prob.ng]
         # statistics from a central-difference Jacobian at a finer integrator tolerance
@@ -751,7 +780,9 @@ def fit(data: FitData | object, params0: BoardParams,
             message=str(sol.message), wall_time=time.perf_counter() - t_wall,
             n_residuals=prob.n_res, simulation_failures=prob.failures,
             priors=tuple(p[0] for p in priors), rtol=rtol,
-            data_span=(data.t_start, data.t_end))
+            data_span=(data.t_start, data.t_end),
+            rss=float(r[:prob.n_data] @ r[:prob.n_data]), n_data=prob.n_data,
+            n_params=int(sol.x.size))
     finally:
         if executor is not None:
             executor.shutdown(wait=True)
