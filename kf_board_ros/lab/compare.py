@@ -75,6 +75,8 @@ class Prediction:
     omega_twin: np.ndarray  # [rad/s]
     rmse: float            # [m] RMSE of x over t
     final_error: float     # [m] twin - measured at the end
+    rmse_cycle: float = float('nan')   # [m] RMSE of the crank-cycle averaged x (the walking
+    #                                    progress, insensitive to the phase within a cycle)
 
 
 def predict(params: Any, data: RunData, rtol: float = 1e-8) -> Prediction:
@@ -94,6 +96,10 @@ def predict(params: Any, data: RunData, rtol: float = 1e-8) -> Prediction:
     times, values = data.t_cmd.copy(), data.u_cmd.copy()
     keep = np.concatenate(([True], np.diff(times) > 0))
     times, values = times[keep], values[keep]
+    # change points only: the command log repeats each step at 100 Hz, and every table
+    # breakpoint is a place where the integrator restarts (fewer is faster and safer)
+    change = np.concatenate(([True], np.diff(values) != 0))
+    times, values = times[change], values[change]
     times[0] = 0.0
     t_eval = np.clip(t - latency, 0.0, t_end)
     order = np.argsort(t_eval, kind='stable')
@@ -111,7 +117,27 @@ def predict(params: Any, data: RunData, rtol: float = 1e-8) -> Prediction:
         raise StageError(f'the twin simulation stopped at t = {traj.t[-1]:.3f} s')
     meas = data.x_board[mask]
     err = x - meas
-    return Prediction(t, x, meas, w, float(np.sqrt(np.mean(err ** 2))), float(err[-1]))
+    return Prediction(t, x, meas, w, float(np.sqrt(np.mean(err ** 2))), float(err[-1]),
+                      cycle_rmse(t, x, meas, data))
+
+
+def cycle_rmse(t: np.ndarray, x_twin: np.ndarray, x_meas: np.ndarray, data: RunData) -> float:
+    """RMSE [m] of twin vs measured displacement, each averaged over one crank revolution
+    (2 pi / the mean measured crank speed while driven), on a uniform 10 ms grid."""
+    driven = (data.t_crank >= 0) & (data.t_crank <= data.t_cmd[-1] if data.t_cmd.size else True)
+    speeds = data.omega[driven] if np.any(driven) else data.omega
+    speed = float(np.nanmean(np.abs(speeds))) if speeds.size else 0.0
+    if not (math.isfinite(speed) and speed > 0.5):
+        return float('nan')
+    period = 2 * math.pi / speed
+    grid = np.arange(t[0], t[-1], 0.01)
+    n = int(round(period / 0.01))
+    if grid.size <= n or n < 2:
+        return float('nan')
+    kernel = np.ones(n) / n
+    a = np.convolve(np.interp(grid, t, x_twin), kernel, mode='valid')
+    b = np.convolve(np.interp(grid, t, x_meas), kernel, mode='valid')
+    return float(np.sqrt(np.mean((a - b) ** 2)))
 
 
 def gain(before: float, after: float) -> float:

@@ -74,6 +74,7 @@ class LabResult:
     doctor_report: dict[str, Any] | None = None
     extended_yaml: Path | None = None
     scores: dict[str, float] = dataclasses.field(default_factory=dict)
+    cycle_scores: dict[str, float] = dataclasses.field(default_factory=dict)
     live_scores: dict[str, float] = dataclasses.field(default_factory=dict)
     report_md: Path | None = None
     stage_times: dict[str, float] = dataclasses.field(default_factory=dict)
@@ -385,10 +386,12 @@ class LabPipeline:
             pred = predict(params, data)
             self.predictions[name] = pred
             self.result.scores[name] = pred.rmse
+            self.result.cycle_scores[name] = pred.rmse_cycle
         self.validation_data = data
         s = self.result.scores
         self._progress('  held-out RMSE of board x: ' + ', '.join(
-            f'{k} {v * 1e3:.2f} mm' for k, v in s.items()))
+            f'{k} {v * 1e3:.2f} mm' for k, v in s.items()) + '; cycle-averaged: ' + ', '.join(
+            f'{k} {v * 1e3:.2f} mm' for k, v in self.result.cycle_scores.items()))
         self._end('score', t)
 
     def stage_replay(self) -> None:

@@ -176,7 +176,7 @@ def write_report(result: Any, options: Any, pipeline: Any | None = None) -> Path
     md.write_text('\n'.join(lines) + '\n')
     summary = {
         'hidden_effects': hidden, 'cause': cause, 'match': verdict == 'MATCH',
-        'heldout_rmse_m': s, 'gain': gain_total, 'gain_extension': gain_ext,
+        'heldout_rmse_m': s, 'heldout_cycle_rmse_m': result.cycle_scores, 'gain': gain_total, 'gain_extension': gain_ext,
         'doctor_gain': doctor.get('gain'), 'live_rmse_m': result.live_scores,
         'figures': [str(p) for p in figures], 'bags': {k: str(v) for k, v in result.bags.items()},
         'stage_times_s': result.stage_times,
