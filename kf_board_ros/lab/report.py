@@ -119,6 +119,9 @@ def write_report(result: Any, options: Any, pipeline: Any | None = None) -> Path
         f'- Gain (1 - after/before): **{_fmt(gain_total, 1, 3)}**; gain of the extension alone '
         f'(1 - extended/identified): {_fmt(gain_ext, 1, 3)}; the doctor\'s own gain (its '
         f'held-out split of the identification run): {_fmt(doctor.get("gain"), 1, 3)}',
+        '- Held-out RMSE averaged over each crank revolution (walking progress, insensitive to '
+        'the phase within a cycle): ' + ', '.join(
+            f'{k} {_fmt(v, 1e3)} mm' for k, v in result.cycle_scores.items()),
     ]
     if result.live_scores:
         lines.append('- Live twins (sim_node) beside the replayed validation run, RMSE of board '
