@@ -290,13 +290,30 @@ class LabPipeline:
         assert truth is not None
         return round(truth.params.M + truth.params.m, 4)      # a kitchen scale: 0.1 g
 
+    def known_params(self) -> Path:
+        """The known constants and starting values for identify and doctor: the twin's file,
+        rewritten with mu_s left out when it equals mu (``mu_s: 0.08`` beside ``mu: 0.08``
+        means "no static excess", but a tool that fits mu would keep mu_s = 0.08 fixed)."""
+        from kf_board_ros.model.params import load_params, to_ros_yaml
+        params = load_params(self.o.twin_params)
+        if params.mu_s is None or params.mu_s != params.mu:
+            return self.o.twin_params
+        path = self.o.run_dir / 'known_params.yaml'
+        if not path.exists():
+            text = to_ros_yaml(params.replace(mu_s=None), header=(
+                f'{self.o.twin_params} without mu_s (= mu): the known constants and starting '
+                'values of identify and doctor'))
+            path.write_text('\n'.join(line for line in text.splitlines()
+                                      if not line.strip().startswith('mu_s:')) + '\n')
+        return path
+
     def stage_identify(self) -> None:
         """Stage 4: identify on the identification bag."""
         t = self._begin('identify (M, m, u, mu) on the identification run')
         out = self.o.run_dir / 'identify'
         bag = self.result.bags['identification']
         self._run_tool('identify', 'kf_board_ros.ident.cli', [
-            bag, '--total-mass', repr(self._weighed_mass()), '--params', self.o.twin_params,
+            bag, '--total-mass', repr(self._weighed_mass()), '--params', self.known_params(),
             '--out', out], self.o.identify_timeout)
         self.result.identified_yaml = self._need(out / 'identified.yaml', 'identify')
         report = self._need(out / 'report.json', 'identify')
@@ -312,7 +329,7 @@ class LabPipeline:
         out = self.o.run_dir / 'doctor'
         bag = self.result.bags['identification']
         self._run_tool('doctor', 'kf_board_ros.doctor.cli', [
-            bag, '--total-mass', repr(self._weighed_mass()), '--params', self.o.twin_params,
+            bag, '--total-mass', repr(self._weighed_mass()), '--params', self.known_params(),
             '--out', out], self.o.doctor_timeout)
         report = json.loads(self._need(out / 'report.json', 'doctor').read_text())
         self.result.doctor_report = report
