@@ -18,7 +18,8 @@ Steps (research notes Sec. 3-4):
    ``detect_min`` (in chi-square units) once the base parameters have absorbed what they can,
    the data cannot reveal it -- it is reported as confounded with that base change (the
    regression coefficients name it) together with the experiment that separates it, and it is
-   never named as the cause.
+   never named as the cause unless its score is strong (``lm_strong``: the data then show the
+   small part of it the base parameters cannot absorb).
 4. **Refit** the strongest ``top_k`` candidates with their parameter free, compare by BIC
    (likelihood ratio with the known noise) and by the RMSE of the board position on the held-out
    tail the fits never saw (free-run prediction from the end of the training span). The cause is
@@ -98,8 +99,11 @@ class Screen:
     lm: score statistic; delta: the one-step estimate of the effect parameter change;
     explained_fraction: |j_perp| / |j| (0: fully absorbed by the base parameters);
     detectability: chi-square change of a smallest plausible instance after absorption;
-    confounded: detectability below the threshold; absorbed_by: base-parameter changes that
-    imitate a smallest plausible instance (physical units).
+    confounded: (nearly) in the span of the base columns at this operating point (explained
+    fraction or detectability below the thresholds); eligible: may be refitted and named (not
+    confounded, or a score so strong that the data do show the part the base cannot absorb);
+    absorbed_by: base-parameter changes that imitate a smallest plausible instance (physical
+    units).
     """
 
     effect: str
@@ -109,6 +113,7 @@ class Screen:
     detectability: float
     confounded: bool
     absorbed_by: dict[str, float]
+    eligible: bool = True
 
     def as_dict(self) -> dict:
         """Plain dict."""
@@ -162,7 +167,7 @@ class Diagnosis:
     @property
     def confounded(self) -> list[Screen]:
         """Effects this recording cannot reveal (absorbed by base parameters)."""
-        return [s for s in self.screens if s.confounded]
+        return [s for s in self.screens if s.confounded and s.effect != self.cause]
 
     def report(self) -> dict:
         """The report.json content (interfaces.md) plus confounded, recommendations, details."""
@@ -284,7 +289,7 @@ def screen(lin: Linearization, params: BoardParams, base_names: Sequence[str],
         nj = float(np.linalg.norm(j))
         lo = e.plausible[0] * (params.mu if e.param == 'mu_s' else 1.0)
         if jj <= 0.0 or nj == 0.0:
-            out.append(Screen(eid, 0.0, 0.0, 0.0, 0.0, True, {}))
+            out.append(Screen(eid, 0.0, 0.0, 0.0, 0.0, True, {}, eligible=False))
             continue
         delta = -float(jp @ rperp) / jj
         lm = float(jp @ rperp) ** 2 / jj / s2
@@ -293,8 +298,9 @@ def screen(lin: Linearization, params: BoardParams, base_names: Sequence[str],
         det = lo * lo * jj
         frac = math.sqrt(jj) / nj
         absorbed = _absorbed(lin, j, base_names, lin.effect_steps[eid], lo, params)
-        confounded = (det < detect_min or frac < explained_min) and lm < lm_strong
-        out.append(Screen(eid, lm, delta, frac, det, confounded, absorbed))
+        confounded = det < detect_min or frac < explained_min
+        out.append(Screen(eid, lm, delta, frac, det, confounded, absorbed,
+                          eligible=not confounded or lm >= lm_strong))
     return out
 
 
@@ -435,10 +441,10 @@ def diagnose(experiment, params0: BoardParams, *, calibration=None,
         return Diagnosis(discrepancy_detected=False, cause=None, reasons=reasons, extended=None,
                          refits=[], description=None, **common)
     # refit the strongest identifiable candidates
-    ranked = sorted((s for s in screens if not s.confounded and s.lm >= cfg.lm_min),
+    ranked = sorted((s for s in screens if s.eligible and s.lm >= cfg.lm_min),
                     key=lambda s: -s.lm)[:cfg.top_k]
     ranked += [s for s in screens if s.effect in cfg.always_refit and s not in ranked
-               and not s.confounded]
+               and s.eligible]
     n = lin.n
     refits: list[Refit] = []
     t2 = time.perf_counter()
@@ -492,6 +498,9 @@ def diagnose(experiment, params0: BoardParams, *, calibration=None,
                                     'why': f'{best.effect} and {", ".join(ties)} are nearly '
                                            'equivalent here'})
     timings['total'] = time.perf_counter() - t0
+    if best is not None:   # named: the data did separate it
+        recommendations[:] = [r for r in recommendations if r['effect'] != best.effect
+                              or r['why'].endswith('equivalent here')]
     return Diagnosis(discrepancy_detected=True, cause=best.effect if best else 'unexplained',
                      reasons=reasons, extended=best, refits=refits, description=description,
                      ties=ties, **common)
