@@ -121,3 +121,27 @@ def test_cli_refuses_too_short_recording(tmp_path, capsys):
     bag = write_experiment(tmp_path / 'short', trial.experiment)
     assert main([str(bag), '--quiet', '--out', str(tmp_path / 'o')]) == 2
     assert 'too short' in capsys.readouterr().err
+
+
+def test_misfit_verdict_and_unexplained_description():
+    lb_white = {'Q': 20.0, 'p': 0.4, 'n': 800}
+    base = dict(rss=3000.0, n=3200, dof=3100, chi2_excess=-1.3,
+                ljung_box={'x1': lb_white, 'slider_x': lb_white, 'slider_z': lb_white,
+                           'theta': {'Q': 900.0, 'p': 0.0, 'n': 700}},
+                channel_rms={}, prior_residuals=[0.5],
+                cross_correlation={'sgn_v': {'lag0': 0.1, 'max': 0.6, 'lag': 2},
+                                   'omega': {'lag0': 0.0, 'max': -0.2, 'lag': 0},
+                                   'cos_theta': {'lag0': 0.0, 'max': 0.05, 'lag': 0}},
+                spectrum={'dominant_hz': 6.2, 'power_share': 0.4, 'crank_hz': 3.1,
+                          'ratio_to_crank': 2.0},
+                by_phase={}, by_motion={}, stick={}, gait={})
+    # the encoder's quantisation residual is not white, yet it is no misfit
+    assert D.Diagnostics(**base).detected() == (False, [])
+    bad = dict(base, chi2_excess=12.0)
+    ok, reasons = D.Diagnostics(**bad).detected()
+    assert ok and 'noise level' in reasons[0]
+    prior = dict(base, prior_residuals=[0.1, -7.5])
+    assert D.Diagnostics(**prior).detected()[0]
+    text = D.describe_unexplained(D.Diagnostics(**bad))
+    assert text.index('sgn_v') < text.index('omega')
+    assert '6.20 Hz' in text and '2.00 x the crank' in text

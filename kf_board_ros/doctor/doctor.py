@@ -48,7 +48,6 @@ from kf_board_ros.ident.fit import default_free, fit, score
 from kf_board_ros.model.errors import ModelError
 from kf_board_ros.model.params import BoardParams
 
-BASE_REPORT_KEYS = ('M', 'm', 'u', 'mu', 'torque', 'torque_gain')
 _STAIRCASE_TEXT = ('a torque staircase take (several command levels): the effects then act '
                    'with different weights at each speed')
 
@@ -64,8 +63,8 @@ class DoctorConfig:
     detect_min: chi-square change a plausible instance must cause to be identifiable here;
     explained_min: fraction of an effect's Jacobian column outside the span of the base
     columns below which it is confounded, unless its score exceeds lm_strong (the data then
-    do show the part the base parameters cannot absorb); tie_bic: BIC difference within which two refitted
-    effects explain the data equally (reported as such);
+    do show the part the base parameters cannot absorb); tie_bic: BIC difference within which
+    two refitted effects explain the data equally (reported as such);
     bic_min: BIC improvement needed to name a cause; gain_min: held-out gain needed;
     z_max, lb_alpha, prior_max: thresholds of the misfit test (diagnostics.Diagnostics).
     """

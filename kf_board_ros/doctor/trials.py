@@ -13,7 +13,6 @@ never sticks below mu_s = 2.2 mu).
 from __future__ import annotations
 
 import dataclasses
-import math
 from collections.abc import Mapping, Sequence
 
 import numpy as np
@@ -93,8 +92,3 @@ def make_trial(rng: np.random.Generator, effects: Mapping[str, float] | Sequence
 def magnitude_text(effects: Mapping[str, float]) -> str:
     """'a=1.2e-3, b=...' for messages."""
     return ', '.join(f'{k}={v:.3g}' for k, v in effects.items()) or 'none'
-
-
-def is_close(a: float, b: float, rel: float) -> bool:
-    """Relative closeness helper for the benchmark's parameter-recovery column."""
-    return math.isclose(a, b, rel_tol=rel)
