@@ -47,6 +47,7 @@ def calibrated():
 def test_calibrated_fit_recovers_m_m_u_mu_within_2_percent_and_intervals_cover(calibrated):
     truth, ident, report = calibrated
     _check_recovery(report, truth)
+    assert report['warnings'] == []
     for name in BASE:       # the start really was away from the truth
         assert abs(_truth_value(START, name) / _truth_value(truth, name) - 1) > 0.05
     assert report['scale']['identifiable'] is True
@@ -181,7 +182,7 @@ def test_optional_time_offset_and_crank_damping():
     truth = START.replace(M=0.12, m=0.05, torque=0.19, mu=0.09, d_c=0.012,
                           sensor_latency=0.006)
     rng = np.random.default_rng(5)
-    run = synthesize(truth, 6.0, rng)
+    run = synthesize(truth, 5.0, rng)
     cal = calibrate([(pulley_take(truth, w, rng), w) for w in (0.03, 0.06)], truth.g)
     free = {'M': None, 'm': None, 'torque': None, 'mu': None, 'd_c': None,
             'sensor_latency': None}
@@ -195,6 +196,7 @@ def test_optional_time_offset_and_crank_damping():
         assert report['params'][name] == pytest.approx(_truth_value(truth, name), rel=0.05)
     assert report['correlations']['matrix'][report['free'].index('torque')][
         report['free'].index('d_c')] > 0.9
+    assert any('encoder resolution' in w and 'd_c' in w for w in report['warnings'])
     assert report['params']['sensor_latency'] == pytest.approx(0.006, abs=1.5e-3)
     lo, hi = report['intervals']['sensor_latency']
     assert lo <= 0.006 <= hi
