@@ -37,6 +37,8 @@ setup(
             'motive_csv_to_bag = kf_board_ros.mocap.csv_to_bag:main',
             'gait_sweep = kf_board_ros.model.sweep_cli:main',
             'virtual_lab = kf_board_ros.lab.cli:main',
+            'torque_profile_node = kf_board_ros.ros.torque_profile_node:main',
+            'truth_board = kf_board_ros.lab.truth_board:main',
         ],
     },
 )
