@@ -196,8 +196,13 @@ class Child:
             pass
 
     def close(self) -> None:
-        """Join the reader and close the log (after the process has exited)."""
-        self._reader.join(timeout=2.0)
+        """Join the reader and close the log (after the process has exited).
+
+        The reader ends at EOF, once every process holding the pipe is gone; on a loaded
+        machine that takes a while after a group SIGKILL, so the wait is generous (it is only
+        reached at shutdown, and only long if something kept the pipe open).
+        """
+        self._reader.join(timeout=10.0)
         if self._log is not None:
             self._log.close()
             self._log = None
