@@ -194,7 +194,7 @@ class Diagnosis:
             'confounded': [{'effect': s.effect, 'absorbed_by': s.absorbed_by,
                             'detectability': s.detectability,
                             'explained_fraction': s.explained_fraction,
-                            'meaning': EFFECTS[s.effect].absorbed_by,
+                            'description': EFFECTS[s.effect].absorbed_by,
                             'experiment': EFFECTS[s.effect].experiment}
                            for s in self.confounded],
             'equally_explained_by': self.ties,

@@ -150,8 +150,10 @@ EFFECTS: Mapping[str, Effect] = {e.id: e for e in (
            'motor torque falling with the crank speed (DC-motor back-EMF): applied = k u - '
            'k_w omega; the same form as extra crank damping d_c',
            'torque (a free constant torque at one speed); always d_c (identical form)',
-           _STAIRCASE + '; only a motor current measurement separates it from crank damping',
-           needs=('staircase',)),
+           _STAIRCASE + ', together with ' + _PULLEY + ': with the masses fixed, the crank '
+           'speed ripple fixes the total crank damping d_c + k_w, and with d_c known k_w; only '
+           'a motor current measurement separates it from a change of d_c',
+           needs=('staircase', 'calibration', 'total_mass')),
 )}
 
 EFFECT_IDS: tuple[str, ...] = tuple(EFFECTS)

@@ -116,7 +116,7 @@ def markdown(diag: Diagnosis, rep: dict, images: list[str]) -> str:
         lines += ['## Confounded in this recording', '']
         for c in rep['confounded']:
             big = sorted(c['absorbed_by'].items(), key=lambda kv: -abs(kv[1]))[:3]
-            lines.append(f'- `{c["effect"]}`: absorbed by {c["meaning"]} (a smallest plausible '
+            lines.append(f'- `{c["effect"]}`: absorbed by {c["description"]} (a smallest plausible '
                          f'instance looks like ' + ', '.join(f'{k} {v:+.3g}' for k, v in big)
                          + f'). Separate it with: {c["experiment"]}.')
         lines.append('')
