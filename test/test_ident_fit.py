@@ -47,6 +47,7 @@ def calibrated():
 def test_calibrated_fit_recovers_m_m_u_mu_within_2_percent_and_intervals_cover(calibrated):
     truth, ident, report = calibrated
     _check_recovery(report, truth)
+    assert report['warnings'] == []
     for name in BASE:       # the start really was away from the truth
         assert abs(_truth_value(START, name) / _truth_value(truth, name) - 1) > 0.05
     assert report['scale']['identifiable'] is True
@@ -175,3 +176,31 @@ def test_bad_experiments_give_errors_naming_the_stream():
     short = synthesize(START, 0.5, np.random.default_rng(2)).experiment
     with pytest.raises(DataError, match='lasts'):
         identify(short, START, total_mass=0.17)
+
+
+def test_optional_time_offset_and_crank_damping():
+    truth = START.replace(M=0.12, m=0.05, torque=0.19, mu=0.09, d_c=0.012,
+                          sensor_latency=0.006)
+    rng = np.random.default_rng(5)
+    run = synthesize(truth, 5.0, rng)
+    cal = calibrate([(pulley_take(truth, w, rng), w) for w in (0.03, 0.06)], truth.g)
+    free = {'M': None, 'm': None, 'torque': None, 'mu': None, 'd_c': None,
+            'sensor_latency': None}
+    ident = identify(run.experiment, START, calibration=cal, free=free)
+    report = report_dict(ident)
+    _check_recovery(report, truth, names=('M', 'm', 'mu'))
+    # u and d_c freed together rest on the crank's small speed ripple, which a 1-degree
+    # encoder resolves badly (its error is structured at the cycle scale): a few % and
+    # intervals too narrow by 2-3x (measured on synthetic data; docs/identification.md)
+    for name in ('u', 'd_c'):
+        assert report['params'][name] == pytest.approx(_truth_value(truth, name), rel=0.05)
+    assert report['correlations']['matrix'][report['free'].index('torque')][
+        report['free'].index('d_c')] > 0.9
+    assert any('encoder resolution' in w and 'd_c' in w for w in report['warnings'])
+    assert report['params']['sensor_latency'] == pytest.approx(0.006, abs=1.5e-3)
+    lo, hi = report['intervals']['sensor_latency']
+    assert lo <= 0.006 <= hi
+    # at a steady crank speed a time shift looks like an encoder offset: said, not hidden
+    texts = ' '.join(d['combination'] for d in report['unidentifiable'])
+    assert 'sensor_latency' in texts and 'encoder_offset' in texts
+    assert ident.fit.bic() > ident.fit.rss
