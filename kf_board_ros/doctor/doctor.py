@@ -354,9 +354,12 @@ def _line_search(e: Effect, base, s: Screen, train: FitData, wset: WindowSet, pr
 
 def _start_for(e: Effect, base, value: float, mu: float) -> dict[str, float]:
     start = dict(base.values)
-    if e.param == 'mu_s':
-        start['mu'] = mu
     lo, hi = e.fit_bounds(base.params)
+    if e.param == 'mu_s':   # bounds on the excess over mu
+        start['mu'] = mu
+        excess = min(max(value - mu, lo + 1e-3 * (hi - lo)), hi - 1e-3 * (hi - lo))
+        start['mu_s'] = mu + excess
+        return start
     start[e.param] = min(max(value, lo + 1e-3 * (hi - lo)), hi - 1e-3 * (hi - lo))
     return start
 

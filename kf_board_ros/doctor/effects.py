@@ -79,9 +79,10 @@ class Effect:
         return 1e-3 * self.plausible[0]
 
     def fit_bounds(self, params: BoardParams) -> tuple[float, float]:
-        """Bounds of ``param`` in a fit starting from params (mu_s: from mu up)."""
+        """Bounds of ``param`` in a fit starting from params. mu_s: bounds of the excess
+        mu_s - mu (kf_board_ros.ident.fit fits static friction as its excess over mu)."""
         if self.param == 'mu_s':
-            return (max(params.mu, 1e-4), max(3.0 * params.mu, params.mu + 0.5))
+            return (0.0, max(2.0 * params.mu, 0.3))
         return self.bounds
 
     def describe(self) -> dict:
