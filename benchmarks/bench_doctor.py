@@ -70,16 +70,18 @@ def main(argv=None) -> int:
     table = {(e or 'none'): dict.fromkeys(cols, 0) for e in effects}
     gains = {(e or 'none'): [] for e in effects}
     walls = []
-    for e in effects:
-        for _ in range(n):
-            named, gain, wall, conf, eff = one(rng, e, args.duration, args.protocol)
+    for row, e in enumerate(effects):
+        for k in range(n):
+            # one generator per trial: any row can be reproduced alone (--seed, row, k)
+            trial_rng = np.random.default_rng([args.seed, row, k])
+            named, gain, wall, conf, eff = one(trial_rng, e, args.duration, args.protocol)
             key = e or 'none'
             table[key][named if named in cols else 'unexplained'] += 1
             if gain is not None and named == e:
                 gains[key].append(gain)
             walls.append(wall)
-            print(f'  hidden {key:30s} {str(eff):60s} -> {named:28s} gain '
-                  f'{"-" if gain is None else f"{gain:.2f}"}  {wall:.1f} s', flush=True)
+            print(f'  [{args.seed},{row},{k}] hidden {key:30s} {str(eff):60s} -> {named:28s} '
+                  f'gain {"-" if gain is None else f"{gain:.2f}"}  {wall:.1f} s', flush=True)
     short = {c: c[:6] for c in cols}
     print(f'\nconfusion table ({args.protocol} protocol, {args.duration:g} s takes, {n} '
           f'trial(s) per effect): rows hidden, columns named')
