@@ -48,8 +48,9 @@ from kf_board_ros.ident.fit import default_free, fit, score
 from kf_board_ros.model.errors import ModelError
 from kf_board_ros.model.params import BoardParams
 
-_STAIRCASE_TEXT = ('a torque staircase take (several command levels): the effects then act '
-                   'with different weights at each speed')
+_STAIRCASE_TEXT = ('takes at other operating points (a torque staircase up to higher crank '
+                   'speeds: the effects then act with different weights, and the normal force '
+                   'varies more within a cycle)')
 
 
 @dataclasses.dataclass(frozen=True)
@@ -495,7 +496,7 @@ def diagnose(experiment, params0: BoardParams, *, calibration=None,
         if ties:
             reasons.append(f'{", ".join(ties)} explain(s) the data almost as well as '
                            f'{best.effect} (BIC within {cfg.tie_bic:g}): confounded in this '
-                           'recording; a torque staircase separates them')
+                           'recording')
             recommendations.append({'effect': best.effect, 'experiment': _STAIRCASE_TEXT,
                                     'why': f'{best.effect} and {", ".join(ties)} are nearly '
                                            'equivalent here'})
