@@ -26,7 +26,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from kf_board_ros.doctor.doctor import diagnose  # noqa: E402
 from kf_board_ros.doctor.effects import EFFECT_IDS  # noqa: E402
-from kf_board_ros.doctor.trials import START, make_trial  # noqa: E402
+from kf_board_ros.doctor.trials import START, TrialError, make_trial  # noqa: E402
 from kf_board_ros.ident.calibration import calibrate  # noqa: E402
 
 NEEDS_PULLEY = ('wheel_inertia', 'motor_torque_speed')
@@ -70,12 +70,18 @@ def main(argv=None) -> int:
     table = {(e or 'none'): dict.fromkeys(cols, 0) for e in effects}
     gains = {(e or 'none'): [] for e in effects}
     walls = []
+    invalid = 0
     for row, e in enumerate(effects):
         for k in range(n):
             # one generator per trial: any row can be reproduced alone (--seed, row, k)
             trial_rng = np.random.default_rng([args.seed, row, k])
-            named, gain, wall, conf, eff = one(trial_rng, e, args.duration, args.protocol)
             key = e or 'none'
+            try:
+                named, gain, wall, conf, eff = one(trial_rng, e, args.duration, args.protocol)
+            except TrialError as err:
+                invalid += 1
+                print(f'  [{args.seed},{row},{k}] hidden {key:30s} skipped: {err}', flush=True)
+                continue
             table[key][named if named in cols else 'unexplained'] += 1
             if gain is not None and named == e:
                 gains[key].append(gain)
@@ -87,12 +93,13 @@ def main(argv=None) -> int:
           f'trial(s) per effect): rows hidden, columns named')
     print(f'{"hidden":30s} ' + ' '.join(f'{short[c]:>6s}' for c in cols) + '  detect  gain')
     for key, row in table.items():
-        total = sum(row.values())
+        total = max(sum(row.values()), 1)
         right = row.get(key, 0) if key != 'none' else row['none']
         g = np.mean(gains[key]) if gains[key] else float('nan')
         print(f'{key:30s} ' + ' '.join(f'{row[c]:6d}' for c in cols)
               + f'  {right / total:6.2f}  {g:5.2f}')
-    print(f'mean wall time per diagnosis {np.mean(walls):.1f} s ({len(walls)} trials)')
+    print(f'mean wall time per diagnosis {np.mean(walls):.1f} s ({len(walls)} trials; '
+          f'{invalid} skipped: invalid simulated truth)')
     return 0
 
 

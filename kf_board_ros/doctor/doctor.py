@@ -67,7 +67,9 @@ class DoctorConfig:
     do show the part the base parameters cannot absorb); tie_bic: BIC difference within which
     two refitted effects explain the data equally (reported as such);
     bic_min: BIC improvement needed to name a cause; gain_min: held-out gain needed;
-    z_max, lb_alpha, prior_max: thresholds of the misfit test (diagnostics.Diagnostics).
+    z_max, lb_alpha, prior_max: thresholds of the misfit test (diagnostics.Diagnostics);
+    restart_ratio: a base fit whose RSS exceeds this many times the number of residuals is
+    redone with the identification fit's warm-up pass (robust start).
     """
 
     holdout: float = 0.3
@@ -85,6 +87,7 @@ class DoctorConfig:
     always_refit: tuple[str, ...] = ('static_friction',)
     contender_fraction: float = 0.05
     heldout_decides: float = 0.1
+    restart_ratio: float = 25.0
     bic_min: float = 10.0
     gain_min: float = 0.02
     z_max: float = 5.0
@@ -405,8 +408,18 @@ def diagnose(experiment, params0: BoardParams, *, calibration=None,
     say(f'base fit: free {", ".join(base_free)} on [{t_lo:.2f}, {t_split:.2f}) s')
     try:
         base = fit(train, params0, free=base_free, max_nfev=cfg.max_nfev, **fit_kw)
+        if 2.0 * base.cost > cfg.restart_ratio * base.n_residuals:
+            # far from any sensible fit (a local minimum from a far start): the ident fit's
+            # robust start (a warm-up pass with short windows on the first seconds)
+            say(f'base fit: RSS {2 * base.cost:.3g} for {base.n_residuals} residuals; '
+                'restarting with the warm-up pass')
+            kw = dict(fit_kw, warmup_window=0.3)
+            again = fit(train, params0, free=base_free, max_nfev=cfg.max_nfev, **kw)
+            if again.cost < base.cost:
+                base = again
     except (IdentError, ModelError) as err:
         raise DiagnosisError(f'base fit failed: {err}') from err
+    hopeless = 2.0 * base.cost > cfg.restart_ratio * base.n_residuals
     timings['base_fit'] = time.perf_counter() - t0
     base_params = _with_latency(base)
     base_rss = 2.0 * base.cost
@@ -443,6 +456,16 @@ def diagnose(experiment, params0: BoardParams, *, calibration=None,
         timings['total'] = time.perf_counter() - t0
         return Diagnosis(discrepancy_detected=False, cause=None, reasons=reasons, extended=None,
                          refits=[], description=None, **common)
+    if hopeless:
+        # no extension of a model that cannot follow the recording at all can be trusted
+        reasons.append(f'the base model cannot follow this recording at all (RSS '
+                       f'{2 * base.cost:.3g} for {base.n_residuals} residuals, also after a '
+                       'robust restart): check the recording and the parameters file; no '
+                       'effect is screened')
+        timings['total'] = time.perf_counter() - t0
+        return Diagnosis(discrepancy_detected=True, cause='unexplained', reasons=reasons,
+                         extended=None, refits=[], description=describe_unexplained(diag),
+                         **common)
     # refit the strongest identifiable candidates
     ranked = sorted((s for s in screens if s.eligible and s.lm >= cfg.lm_min),
                     key=lambda s: -s.lm)[:cfg.top_k]

@@ -18,14 +18,20 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 
 from kf_board_ros.doctor.effects import EFFECTS
+from kf_board_ros.doctor.errors import DoctorError
 from kf_board_ros.ident.calibration import pulley_take
 from kf_board_ros.ident.synthetic import staircase, synthesize
+from kf_board_ros.model.dynamics import SLIP_NEG, SLIP_POS
 from kf_board_ros.model.params import BoardParams
 
 START = BoardParams.paper_experiment().replace(mu=0.15, torque=0.18)
 NOMINAL_CRANK_SPEED = 18.0  # [rad/s] at START
 STAIRCASE_LEVELS = (0.15, 0.19, 0.23, 0.17)
 HANGING_MASSES = (0.06, 0.10)
+
+
+class TrialError(DoctorError):
+    """The synthetic truth is not a valid experiment (a simulator failure)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -80,6 +86,12 @@ def make_trial(rng: np.random.Generator, effects: Mapping[str, float] | Sequence
         levels = np.array(STAIRCASE_LEVELS) * truth.torque / START.torque
         torque = staircase(list(levels), duration / len(levels))
     run = synthesize(truth, duration, rng, torque=torque, t0=100.0 + 10 * rng.random())
+    tr = run.truth
+    wrong = ((tr.mode == SLIP_POS) & (tr.v < -1e-6)) | ((tr.mode == SLIP_NEG) & (tr.v > 1e-6))
+    if np.any(wrong):
+        raise TrialError(f'the simulated truth slips against its mode from t = '
+                         f'{tr.t[np.argmax(wrong)]:.4f} s (a missed velocity-zero event of the '
+                         f'simulator; truth {truth}, effects {dict(effects)})')
     takes = []
     total = None
     if pulley:
