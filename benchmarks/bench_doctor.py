@@ -93,11 +93,11 @@ def main(argv=None) -> int:
           f'trial(s) per effect): rows hidden, columns named')
     print(f'{"hidden":30s} ' + ' '.join(f'{short[c]:>6s}' for c in cols) + '  detect  gain')
     for key, row in table.items():
-        total = max(sum(row.values()), 1)
+        total = sum(row.values())
         right = row.get(key, 0) if key != 'none' else row['none']
         g = np.mean(gains[key]) if gains[key] else float('nan')
-        print(f'{key:30s} ' + ' '.join(f'{row[c]:6d}' for c in cols)
-              + f'  {right / total:6.2f}  {g:5.2f}')
+        rate = f'{right / total:6.2f}' if total else '   n/a'
+        print(f'{key:30s} ' + ' '.join(f'{row[c]:6d}' for c in cols) + f'  {rate}  {g:5.2f}')
     print(f'mean wall time per diagnosis {np.mean(walls):.1f} s ({len(walls)} trials; '
           f'{invalid} skipped: invalid simulated truth)')
     return 0
