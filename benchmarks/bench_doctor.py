@@ -26,7 +26,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from kf_board_ros.doctor.doctor import diagnose  # noqa: E402
 from kf_board_ros.doctor.effects import EFFECT_IDS  # noqa: E402
-from kf_board_ros.doctor.trials import START, make_trial  # noqa: E402
+from kf_board_ros.doctor.trials import START, TrialError, make_trial  # noqa: E402
 from kf_board_ros.ident.calibration import calibrate  # noqa: E402
 
 NEEDS_PULLEY = ('wheel_inertia', 'motor_torque_speed')
@@ -70,16 +70,24 @@ def main(argv=None) -> int:
     table = {(e or 'none'): dict.fromkeys(cols, 0) for e in effects}
     gains = {(e or 'none'): [] for e in effects}
     walls = []
-    for e in effects:
-        for _ in range(n):
-            named, gain, wall, conf, eff = one(rng, e, args.duration, args.protocol)
+    invalid = 0
+    for row, e in enumerate(effects):
+        for k in range(n):
+            # one generator per trial: any row can be reproduced alone (--seed, row, k)
+            trial_rng = np.random.default_rng([args.seed, row, k])
             key = e or 'none'
+            try:
+                named, gain, wall, conf, eff = one(trial_rng, e, args.duration, args.protocol)
+            except TrialError as err:
+                invalid += 1
+                print(f'  [{args.seed},{row},{k}] hidden {key:30s} skipped: {err}', flush=True)
+                continue
             table[key][named if named in cols else 'unexplained'] += 1
             if gain is not None and named == e:
                 gains[key].append(gain)
             walls.append(wall)
-            print(f'  hidden {key:30s} {str(eff):60s} -> {named:28s} gain '
-                  f'{"-" if gain is None else f"{gain:.2f}"}  {wall:.1f} s', flush=True)
+            print(f'  [{args.seed},{row},{k}] hidden {key:30s} {str(eff):60s} -> {named:28s} '
+                  f'gain {"-" if gain is None else f"{gain:.2f}"}  {wall:.1f} s', flush=True)
     short = {c: c[:6] for c in cols}
     print(f'\nconfusion table ({args.protocol} protocol, {args.duration:g} s takes, {n} '
           f'trial(s) per effect): rows hidden, columns named')
@@ -88,9 +96,10 @@ def main(argv=None) -> int:
         total = sum(row.values())
         right = row.get(key, 0) if key != 'none' else row['none']
         g = np.mean(gains[key]) if gains[key] else float('nan')
-        print(f'{key:30s} ' + ' '.join(f'{row[c]:6d}' for c in cols)
-              + f'  {right / total:6.2f}  {g:5.2f}')
-    print(f'mean wall time per diagnosis {np.mean(walls):.1f} s ({len(walls)} trials)')
+        rate = f'{right / total:6.2f}' if total else '   n/a'
+        print(f'{key:30s} ' + ' '.join(f'{row[c]:6d}' for c in cols) + f'  {rate}  {g:5.2f}')
+    print(f'mean wall time per diagnosis {np.mean(walls):.1f} s ({len(walls)} trials; '
+          f'{invalid} skipped: invalid simulated truth)')
     return 0
 
 

@@ -79,9 +79,10 @@ class Effect:
         return 1e-3 * self.plausible[0]
 
     def fit_bounds(self, params: BoardParams) -> tuple[float, float]:
-        """Bounds of ``param`` in a fit starting from params (mu_s: from mu up)."""
+        """Bounds of ``param`` in a fit starting from params. mu_s: bounds of the excess
+        mu_s - mu (kf_board_ros.ident.fit fits static friction as its excess over mu)."""
         if self.param == 'mu_s':
-            return (max(params.mu, 1e-4), max(3.0 * params.mu, params.mu + 0.5))
+            return (0.0, max(2.0 * params.mu, 0.3))
         return self.bounds
 
     def describe(self) -> dict:
@@ -150,8 +151,10 @@ EFFECTS: Mapping[str, Effect] = {e.id: e for e in (
            'motor torque falling with the crank speed (DC-motor back-EMF): applied = k u - '
            'k_w omega; the same form as extra crank damping d_c',
            'torque (a free constant torque at one speed); always d_c (identical form)',
-           _STAIRCASE + '; only a motor current measurement separates it from crank damping',
-           needs=('staircase',)),
+           _STAIRCASE + ', together with ' + _PULLEY + ': with the masses fixed, the crank '
+           'speed ripple fixes the total crank damping d_c + k_w, and with d_c known k_w; only '
+           'a motor current measurement separates it from a change of d_c',
+           needs=('staircase', 'calibration', 'total_mass')),
 )}
 
 EFFECT_IDS: tuple[str, ...] = tuple(EFFECTS)
