@@ -8,7 +8,6 @@ diagnosis (whatever it found), 2 on unusable inputs.
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -21,35 +20,12 @@ from kf_board_ros.doctor.doctor import DoctorConfig, diagnose
 from kf_board_ros.doctor.errors import DoctorError, ReportWriteError
 from kf_board_ros.doctor.report import write
 from kf_board_ros.ident.calibration import calibrate
+from kf_board_ros.ident.cli import calibration_arg, positive_float
 from kf_board_ros.ident.errors import IdentError
 from kf_board_ros.model.errors import ModelError
 from kf_board_ros.model.params import BoardParams, load_params
 
 DEFAULT_PARAMS = 'config/paper_experiment.yaml'
-
-
-def _calibration_arg(text: str) -> tuple[str, float]:
-    path, sep, mass = text.rpartition(':')
-    if not sep or not path:
-        raise argparse.ArgumentTypeError(f'{text!r}: expected TAKE:HANGING_MASS_KG')
-    try:
-        value = float(mass)
-    except ValueError as err:
-        raise argparse.ArgumentTypeError(f'{text!r}: hanging mass {mass!r} is not a number'
-                                         ) from err
-    if not (math.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f'{text!r}: hanging mass must be > 0 kg')
-    return path, value
-
-
-def _positive(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError as err:
-        raise argparse.ArgumentTypeError(f'{text!r} is not a number') from err
-    if not (math.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f'{text!r}: must be > 0')
-    return value
 
 
 def default_params() -> BoardParams:
@@ -72,10 +48,10 @@ def build_parser() -> argparse.ArgumentParser:
     """The argument parser."""
     ap = argparse.ArgumentParser(prog='doctor', description=__doc__.split('\n\n')[0])
     ap.add_argument('bag', help='the recording (rosbag2 directory or .mcap/.db3 file)')
-    ap.add_argument('--calibration', action='append', type=_calibration_arg, default=[],
+    ap.add_argument('--calibration', action='append', type=calibration_arg, default=[],
                     metavar='TAKE:HANGING_MASS_KG',
                     help='a pulley calibration take (bag) and its hanging mass [kg]; repeat')
-    ap.add_argument('--total-mass', type=_positive, default=None, metavar='KG',
+    ap.add_argument('--total-mass', type=positive_float, default=None, metavar='KG',
                     help='weighed total mass M + m [kg]')
     ap.add_argument('--params', default=None, metavar='FILE',
                     help=f'known constants and starting values (default {DEFAULT_PARAMS})')

@@ -19,7 +19,8 @@ from pathlib import Path
 from kf_board_ros.ident.errors import IdentError
 
 
-def _calibration_arg(text: str) -> tuple[str, float]:
+def calibration_arg(text: str) -> tuple[str, float]:
+    """argparse type of ``--calibration TAKE:HANGING_MASS_KG`` (shared with ``doctor``)."""
     path, sep, mass = text.rpartition(':')
     if not sep or not path:
         raise argparse.ArgumentTypeError(f'{text!r}: expected TAKE:HANGING_MASS_KG')
@@ -33,7 +34,8 @@ def _calibration_arg(text: str) -> tuple[str, float]:
     return path, value
 
 
-def _positive(text: str) -> float:
+def positive_float(text: str) -> float:
+    """argparse type of a positive finite number (shared with ``doctor``)."""
     try:
         value = float(text)
     except ValueError as err:
@@ -62,10 +64,10 @@ def build_parser() -> argparse.ArgumentParser:
         prog='identify', description='Fit the KF board model (M, m, u, mu, ...) to a recorded '
         'experiment; the scale needs a pulley calibration take or the weighed total mass.')
     p.add_argument('bag', help='recording (rosbag2 directory or .mcap/.db3 file)')
-    p.add_argument('--calibration', action='append', type=_calibration_arg, default=[],
+    p.add_argument('--calibration', action='append', type=calibration_arg, default=[],
                    metavar='TAKE:HANGING_MASS_KG',
                    help='pulley take (board/pose only) and its hanging mass; two or more')
-    p.add_argument('--total-mass', type=_positive, metavar='KG',
+    p.add_argument('--total-mass', type=positive_float, metavar='KG',
                    help='weighed total mass M + m [kg]')
     p.add_argument('--params', metavar='FILE',
                    help='ROS 2 parameters YAML with the known constants and starting values '
@@ -74,7 +76,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument('--free', action='append', type=_free_arg, default=None,
                    metavar='NAME[=LO:HI]',
                    help='free parameter (repeat); default M, m, torque (or torque_gain), mu')
-    p.add_argument('--window', type=_positive, default=1.5, help='shooting window [s]')
+    p.add_argument('--window', type=positive_float, default=1.5, help='shooting window [s]')
     p.add_argument('--train-fraction', type=float, default=0.7,
                    help='fraction of the experiment fitted; the rest is held out')
     p.add_argument('--namespace', default='/kf_board', help='namespace of the plant topics')
