@@ -45,6 +45,7 @@ from kf_board_ros.doctor.shooting import (Linearization, Priors, WindowSet, line
 from kf_board_ros.ident.data import FitData, noise_estimate, prepare
 from kf_board_ros.ident.errors import IdentError
 from kf_board_ros.ident.fit import default_free, fit, score
+from kf_board_ros.ident.report import encoder_resolution
 from kf_board_ros.model.errors import ModelError
 from kf_board_ros.model.params import BoardParams
 
@@ -240,10 +241,16 @@ def _report_params(p: BoardParams, result, effect: str | None) -> dict[str, floa
 
 
 def _sigma(data: FitData) -> dict[str, float]:
+    """Measurement noise per channel, estimated from the data.
+
+    A quantised encoder is smooth between its steps, so its high-frequency estimate can be far
+    below what it can resolve; its noise is at least the quantisation's, step / sqrt(12).
+    """
+    quantum = encoder_resolution(data.theta) / math.sqrt(12.0)
     return {'x1': noise_estimate(data.tb, data.x1, 2e-5),
             'slider_x': noise_estimate(data.ts, data.sx, 2e-5),
             'slider_z': noise_estimate(data.ts, data.sz, 2e-5),
-            'theta': noise_estimate(data.te, data.theta, 1e-4)}
+            'theta': max(noise_estimate(data.te, data.theta, 1e-4), quantum)}
 
 
 def _with_latency(result) -> BoardParams:
