@@ -71,6 +71,9 @@ class DoctorConfig:
     z_max, lb_alpha, prior_max: thresholds of the misfit test (diagnostics.Diagnostics);
     restart_ratio: a base fit whose RSS exceeds this many times the number of residuals is
     redone with the identification fit's warm-up pass (robust start).
+    hopeless_ratio: a base fit whose RSS still exceeds this many times the number of residuals
+    (residuals ~30 sd on average) cannot follow the recording at all: no effect is screened.
+    A strong hidden effect alone gives RSS/n of tens, so this is far above restart_ratio.
     """
 
     holdout: float = 0.3
@@ -89,6 +92,7 @@ class DoctorConfig:
     contender_fraction: float = 0.05
     heldout_decides: float = 0.1
     restart_ratio: float = 25.0
+    hopeless_ratio: float = 1000.0
     bic_min: float = 10.0
     gain_min: float = 0.02
     z_max: float = 5.0
@@ -426,7 +430,7 @@ def diagnose(experiment, params0: BoardParams, *, calibration=None,
                 base = again
     except (IdentError, ModelError) as err:
         raise DiagnosisError(f'base fit failed: {err}') from err
-    hopeless = 2.0 * base.cost > cfg.restart_ratio * base.n_residuals
+    hopeless = 2.0 * base.cost > cfg.hopeless_ratio * base.n_residuals
     timings['base_fit'] = time.perf_counter() - t0
     base_params = _with_latency(base)
     base_rss = 2.0 * base.cost
