@@ -207,9 +207,8 @@ def test_whole_lab_run_produces_every_stage(lab_run):
 
 
 @pytest.mark.xfail(strict=False, reason='issue 6 open: on recordings made through the lab '
-                   '(emulators, drivers, loopback) identify and doctor do not yet recover the '
-                   'hidden cause reliably, and the identified twin often tracks worse than the '
-                   'prior one; synthetic recordings pass (test_doctor_*, test_ident_*)')
+                   '(emulators, drivers, loopback) the doctor does not yet name the hidden '
+                   'cause reliably; synthetic recordings pass (test_doctor_*)')
 def test_whole_lab_run_names_the_hidden_cause_and_improves_the_twin(lab_run):
     run, effect = lab_run['run'], lab_run['effect']
     if not lab_run['doctor_ready'] or lab_run['proc'].returncode != 0:
