@@ -177,3 +177,15 @@ def test_parameters_and_lifecycle(ros_context):
         node.destroy_node()
     assert parse_rigid_bodies(['board:board/pose', ' slider : slider/pose ']) == \
         {'board': 'board/pose', 'slider': 'slider/pose'}
+
+
+@pytest.mark.ros
+def test_wrongly_typed_parameter_is_refused_clearly(spawn):
+    # a bare y is YAML's bool true: the node says so and exits 1, no traceback
+    proc = spawn('kf_board_ros.ros.mocap_node', '--ros-args', '-p', 'up_axis:=y',
+                 '-p', 'autostart:=false')
+    out, _ = proc.communicate(timeout=60)
+    text = out.decode()
+    assert proc.returncode == 1, text
+    assert "refusing to start" in text and 'up_axis' in text
+    assert 'Traceback' not in text

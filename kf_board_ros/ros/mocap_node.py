@@ -16,6 +16,7 @@ or use '=' (``-p rigid_bodies:=[board=board/pose]``).
 from __future__ import annotations
 
 import ipaddress
+import sys
 import threading
 import time
 from typing import Any, NamedTuple
@@ -25,7 +26,8 @@ from geometry_msgs.msg import PoseStamped
 from rcl_interfaces.msg import (IntegerRange, ParameterDescriptor, ParameterType,
                                 SetParametersResult)
 import rclpy
-from rclpy.exceptions import InvalidTopicNameException
+from rclpy.exceptions import (InvalidParameterTypeException, InvalidParameterValueException,
+                              InvalidTopicNameException)
 from rclpy.executors import ExternalShutdownException
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from rclpy.qos import qos_profile_sensor_data
@@ -323,10 +325,17 @@ class MocapNode(LifecycleNode):
         self._diag_pub.publish(array)
 
 
-def main(args: list[str] | None = None) -> None:
-    """Run mocap_node."""
+def main(args: list[str] | None = None) -> int:
+    """Run mocap_node; a parameter of the wrong type or range is refused with exit status 1."""
     rclpy.init(args=args)
-    node = MocapNode()
+    try:
+        node = MocapNode()
+    except (InvalidParameterTypeException, InvalidParameterValueException) as err:
+        # e.g. `-p up_axis:=y`: YAML reads a bare y as the bool true; quote it: up_axis:="'y'"
+        print(f'mocap_node: refusing to start: {err} (string values that YAML reads as '
+              "bool or number need quotes, e.g. -p \"up_axis:='y'\")", file=sys.stderr)
+        rclpy.try_shutdown()
+        return 1
     try:
         rclpy.spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
@@ -334,7 +343,8 @@ def main(args: list[str] | None = None) -> None:
     finally:
         node.destroy_node()
         rclpy.try_shutdown()
+    return 0
 
 
 if __name__ == '__main__':
-    main()
+    sys.exit(main())
