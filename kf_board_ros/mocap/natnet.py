@@ -587,7 +587,15 @@ def _unpack_frame_41(buf: bytes) -> FrameOfData:
         off += _SUFFIX_41.size
     except struct.error as err:
         raise NatNetError(f'truncated frame: {err}') from err
-    rest = end - off
+    return _checked_frame(end - off, frame_number, bodies, timecode, timecode_sub, timestamp,
+                          mid, received, transmit, p_sec, p_frac, params)
+
+
+def _checked_frame(rest: int, frame_number: int, bodies, timecode: int, timecode_sub: int,
+                   timestamp: float, mid: int, received: int, transmit: int, p_sec: int,
+                   p_frac: int, params: int) -> FrameOfData:
+    """The parsed frame, after the checks common to every layout: at most the 4-byte
+    end-of-data marker after the suffix, a finite timestamp."""
     if rest not in (0, 4):
         raise NatNetError(f'{rest} unexpected bytes after the frame suffix')
     if not math.isfinite(timestamp):
@@ -649,13 +657,8 @@ def _unpack_frame_30(buf: bytes) -> FrameOfData:
         off += _SUFFIX_30.size
     except struct.error as err:
         raise NatNetError(f'truncated frame: {err}') from err
-    rest = end - off
-    if rest not in (0, 4):
-        raise NatNetError(f'{rest} unexpected bytes after the frame suffix')
-    if not math.isfinite(timestamp):
-        raise NatNetError(f'frame {frame_number}: non-finite timestamp {timestamp}')
-    return FrameOfData(frame_number, tuple(bodies), timecode, timecode_sub, timestamp, mid,
-                       received, transmit, 0, 0, params)
+    return _checked_frame(end - off, frame_number, bodies, timecode, timecode_sub, timestamp,
+                          mid, received, transmit, 0, 0, params)
 
 
 def valid_bodies(frame: FrameOfData) -> Iterable[RigidBodyData]:
