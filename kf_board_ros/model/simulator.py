@@ -229,18 +229,9 @@ def _probe_positive(which, mode, t0, y0, f0, t1, y1, f1, u, pv, ytmp):
 
 
 @njit(nogil=True)
-def _locate(which, mode, t0, y0, f0, g0, t1, y1, f1, g1, u, pv, ytmp):
-    """Illinois root of guard ``which`` (0: g_a, 1: g_b) on the Hermite interpolant.
-
-    The bracket is [t0, t1] with g(t0) = g0 > 0 >= g1 = g(t1), unless the caller moved its
-    start (see _probe_positive) by passing g0 for a later point through ``_locate_from``.
-    """
-    return _locate_from(which, mode, t0, y0, f0, t1, y1, f1, t0, g0, t1, g1, u, pv, ytmp)
-
-
-@njit(nogil=True)
 def _locate_from(which, mode, t0, y0, f0, t1, y1, f1, a, fa, b, fb, u, pv, ytmp):
-    """Illinois root in the bracket [a, b] of guard ``which`` on the step's interpolant."""
+    """Illinois root of guard ``which`` on the step's interpolant, in the bracket [a, b] with
+    g(a) = fa > 0 >= g(b) = fb (a is the step start, or a later point from _probe_positive)."""
     side = 0
     tm = b
     for _ in range(100):
@@ -375,7 +366,8 @@ def _integrate(y0, mode0, t0, t_end, pv, tu, uu, interp, t_out, rtol, h_init, ou
                                                  t_new, ga_new, u, pv, ytmp)
             cross_a = True
         elif cross_a:
-            ta = _locate(0, mode, t, y, k1, ga, t_new, ynew, k7, ga_new, u, pv, ytmp)
+            ta = _locate_from(0, mode, t, y, k1, t_new, ynew, k7, t, ga, t_new, ga_new, u, pv,
+                              ytmp)
         # (under 'literal' the contact guard only reports: N < 0 is integrated through)
         if not arm_b and gb_new < 0.0 and gb_new < gb and pv[P_CONTACT] != CONTACT_LITERAL:
             tp, gp = _probe_positive(1, mode, t, y, k1, t_new, ynew, k7, u, pv, ytmp)
@@ -383,7 +375,8 @@ def _integrate(y0, mode0, t0, t_end, pv, tu, uu, interp, t_out, rtol, h_init, ou
                                                  t_new, gb_new, u, pv, ytmp)
             cross_b = True
         elif cross_b:
-            tb = _locate(1, mode, t, y, k1, gb, t_new, ynew, k7, gb_new, u, pv, ytmp)
+            tb = _locate_from(1, mode, t, y, k1, t_new, ynew, k7, t, gb, t_new, gb_new, u, pv,
+                              ytmp)
         kind = -1
         if cross_a or cross_b:
             which_a = cross_a and (not cross_b or ta <= tb)
