@@ -83,7 +83,8 @@ def test_stop_all_reaches_every_child_and_grandchild(tmp_path):
         codes = sup.stop_all(grace=1.0)
     assert codes['a'] == 0 and codes['b'] == 0
     assert codes['stubborn'] == -signal.SIGKILL          # escalated past SIGINT and SIGTERM
-    assert 'got SIGINT' in sup.children['a'].last_lines(200)   # (the grandchild shares the pipe)
+    # the grandchild shares the pipe, so its line may be glued to the child's traceback
+    assert 'got SIGINT' in '\n'.join(sup.children['a'].last_lines(200))
     for pid in pids + [grandchild]:
         assert _wait_gone(pid), f'pid {pid} left behind'
 

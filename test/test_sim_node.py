@@ -166,13 +166,17 @@ def test_params_file_changes_the_crank_speed(ros_context, spawn):
     executor.add_node(probe_a.node)
     executor.add_node(probe_b.node)
 
-    def settled_window(msgs):
-        # the twin may run far ahead of discovery: take 2 s of data after it settled (t > 2 s)
-        return max(2.0, stamp_s(msgs[0])) if msgs else math.inf
+    def settled(msgs):
+        # the twin may run far ahead of discovery and the probe may drop messages: take the
+        # messages after it settled (t >= 2 s) once they span at least 2 s of simulated time
+        return [m for m in msgs if stamp_s(m) >= 2.0]
 
     def done():
-        return all(p.msgs['joint_states'] and stamp_s(p.msgs['joint_states'][-1])
-                   > settled_window(p.msgs['joint_states']) + 2.0 for p in (probe_a, probe_b))
+        for p in (probe_a, probe_b):
+            window = settled(p.msgs['joint_states'])
+            if len(window) < 2 or stamp_s(window[-1]) - stamp_s(window[0]) < 2.0:
+                return False
+        return True
     try:
         ok = spin_until(executor, done, STARTUP_TIMEOUT)
     finally:
@@ -183,8 +187,8 @@ def test_params_file_changes_the_crank_speed(ros_context, spawn):
     assert ok
     speeds = []
     for p in (probe_a, probe_b):
-        t0 = settled_window(p.msgs['joint_states'])
-        speeds.append(mean_speed(p.msgs['joint_states'], t0, t0 + 2.0))
+        window = settled(p.msgs['joint_states'])
+        speeds.append(mean_speed(window, stamp_s(window[0]), stamp_s(window[-1])))
     assert speeds[0] == pytest.approx(29.0, rel=0.03)
     assert speeds[1] == pytest.approx(18.1, rel=0.03)
     assert probe_b.msgs['joint_states'][-1].effort[0] == pytest.approx(0.182)
