@@ -12,7 +12,7 @@ from kf_board_ros.ev3.emulator import bench_plant, Faults, PtyEndpoint, TcpEndpo
 from kf_board_ros.ev3.errors import (
     CounterMismatchError, Ev3Error, LinkError, ProtocolError, ReplyStatusError, TransportError,
     TransportTimeoutError, TransportUnavailableError)
-from kf_board_ros.ev3.link import Backoff, Ev3Link
+from kf_board_ros.ev3.link import Backoff, BrickClock, Ev3Link
 from kf_board_ros.ev3.motor import DcMotorModel
 from kf_board_ros.ev3.transport import (
     Beacon, HidTransport, SerialTransport, TcpTransport, hid_available, listen_for_beacon)
@@ -228,9 +228,11 @@ def test_socket_closed_mid_reply_is_a_transport_error():
         calls.append(frame)
         counter = frame[2:4]
         if len(calls) == 1:                                             # the connect probe
-            conn.sendall(P.build_reply(int.from_bytes(counter, 'little'), bytes(8)))
+            conn.sendall(P.build_reply(int.from_bytes(counter, 'little'),
+                                       bytes(P.TICK_GLOBAL_SIZE)))
             return False
-        conn.sendall(P.build_reply(int.from_bytes(counter, 'little'), bytes(8))[:6])
+        conn.sendall(P.build_reply(int.from_bytes(counter, 'little'),
+                                bytes(P.TICK_GLOBAL_SIZE))[:6])
         return True                                                      # close mid-reply
     server, thread = _one_shot_server(behaviour)
     try:
@@ -422,3 +424,97 @@ def test_emulator_board_plant_from_params_file():
     now[0] = 0.5
     assert brick.crank_angle() == plant.theta
     assert brick.plant_error is None and plant.theta > 0.5 and plant.omega > 0
+
+
+# --- brick clock: the count's time from the brick's timer, not from the reply's arrival --------
+def _exchanges(n, offset, rng, start=10.0, period=0.01, stall=0.3):
+    """(t_send, t_recv, raw_us, t_brick_host) of n exchanges: one-way delays of 0.1-0.4 ms and,
+    with probability ``stall``, a reply held up 2-15 ms (scheduler, radio) after the reading."""
+    out = []
+    for k in range(n):
+        t_send = start + k * period + rng.uniform(0.0, 0.002)
+        t_read = t_send + rng.uniform(1e-4, 4e-4)
+        t_recv = t_read + rng.uniform(1e-4, 4e-4)
+        if rng.random() < stall:
+            t_recv += rng.uniform(0.002, 0.015)
+        raw = int(round((t_read - offset) * 1e6)) % (1 << 32)
+        out.append((t_send, t_recv, raw, t_read))
+    return out
+
+
+def test_brick_clock_stamps_survive_held_up_replies():
+    import random
+    rng = random.Random(3)
+    clock = BrickClock()
+    errors, mid_errors = [], []
+    # the brick booted 4294.9 s before: its 32-bit microsecond timer wraps during the run
+    for t_send, t_recv, raw, t_read in _exchanges(600, 10.0 - 4294.9, rng):
+        errors.append(clock.update(t_send, t_recv, raw) - t_read)
+        mid_errors.append(0.5 * (t_send + t_recv) - t_read)
+    late = [abs(e) for e in errors[20:]]
+    assert max(late) < 3e-4, max(late)                  # within the fastest exchanges' spread
+    assert max(abs(e) for e in mid_errors) > 5e-3       # what mid-RTT stamping would have given
+    assert clock.resets == 0 and 0 < clock.bound < 3e-4
+
+
+def test_brick_clock_restarts_after_a_reboot_and_rejects_bad_times():
+    import random
+    rng = random.Random(4)
+    clock = BrickClock()
+    for t_send, t_recv, raw, _ in _exchanges(50, 5.0, rng, start=10.0):
+        clock.update(t_send, t_recv, raw)
+    # rebooted: the timer restarts near zero (runs backwards), host time goes on
+    for t_send, t_recv, raw, t_read in _exchanges(50, 10.6, rng, start=10.7):
+        t = clock.update(t_send, t_recv, raw)
+        assert t_send <= t <= t_recv
+    assert clock.resets == 1
+    assert abs(t - t_read) < 3e-4
+    with pytest.raises(ValueError, match='ordered'):
+        clock.update(2.0, 1.0, 0)
+    with pytest.raises(ValueError, match='ordered'):
+        clock.update(math.nan, 1.0, 0)
+
+
+def test_emulated_brick_timer_counts_microseconds_since_boot():
+    now = [100.0]
+    brick = VirtualBrick(bench_plant(MOTOR), MOTOR, lambda: now[0], uptime=4294.967)
+    frame = P.build_tick_command(1, 'A', None)
+    first = P.parse_tick_reply(brick.handle_frame(frame), 1).brick_us
+    now[0] += 0.25
+    second = P.parse_tick_reply(brick.handle_frame(P.build_tick_command(2, 'A', None)), 2).brick_us
+    assert first == 4294967000 and second == (first + 250000) % (1 << 32)   # wrapped
+
+
+def test_link_stamps_are_the_bricks_reading_times_over_a_slow_link(endpoints):
+    reads = []
+
+    class LoggingBrick(VirtualBrick):
+        def handle_frame(self, frame):
+            reply = super().handle_frame(frame)
+            reads.append(self.time)
+            return reply
+    brick = LoggingBrick(bench_plant(MOTOR), MOTOR, time.monotonic)
+    endpoint = endpoints(TcpEndpoint(brick, faults=Faults(latency=0.001, jitter=0.008, seed=2)))
+    link = tcp_link(endpoint, reply_timeout=0.5)
+    samples = [link.exchange(20) for _ in range(60)]
+    errors = [abs(s.time - t) for s, t in zip(samples, reads[-60:])]
+    # the replies wait 1-9 ms after the reading: mid-RTT stamps would be 0.5-4.5 ms late
+    assert max(errors[10:]) < 1e-3, max(errors[10:])
+
+
+@pytest.mark.parametrize('dither', [True, False])
+def test_whole_percent_power_averages_to_the_command_with_dither(dither):
+    watchdog = CommandWatchdog(10.0)
+    driver = Ev3Driver(link=None, motor=MOTOR, max_torque=0.3, watchdog=watchdog, dither=dither)
+    torque = 0.1234                                      # 30.85 % of the 0.4 N m stall torque
+    watchdog.update(torque, 0.0)
+    powers = [driver.power_for(0.001 * k, drive=True) for k in range(200)]
+    exact = 100.0 * torque / MOTOR.stall_torque
+    assert set(powers) <= {30, 31}
+    mean_torque = MOTOR.stall_torque * sum(powers) / len(powers) / 100.0
+    if dither:
+        assert mean_torque == pytest.approx(torque, abs=MOTOR.stall_torque * 0.01 / 100)
+    else:       # plain rounding: 31 % every tick, 0.6 mN m (0.5 %) too much on average
+        assert powers == [round(exact)] * 200 and mean_torque - torque > 5e-4
+    assert driver.power_for(1.0, drive=False) is None    # a stop clears the carried error:
+    assert [driver.power_for(1.0, drive=True) for _ in range(10)] == powers[:10]   # starts afresh

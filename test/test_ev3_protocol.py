@@ -83,11 +83,13 @@ def test_no_reply_command_gets_no_reply():
 
 def test_tick_command_layout():
     frame = P.build_tick_command(1, 'A', 50)
-    assert frame == hx('14 00 01 00 00 08 00 A4 00 01 81 32 A6 00 01 B3 00 00 60 81 01 64')
+    # 12 bytes of globals: count at 0, battery at 4, TIMER_READ_US (0x8F, GV8 = 0x68) at 8
+    assert frame == hx('16 00 01 00 00 0C 00 A4 00 01 81 32 A6 00 01 B3 00 00 60 8F 68 81 01 64')
     stop = P.build_tick_command(2, 'D', None)
-    assert stop == hx('10 00 02 00 00 08 00 A3 00 08 00 B3 00 03 60 81 01 64')
+    assert stop == hx('12 00 02 00 00 0C 00 A3 00 08 00 B3 00 03 60 8F 68 81 01 64')
     names = [i.name for i in P.decode_ops(P.parse_command(frame).ops)]
-    assert names == ['opOUTPUT_POWER', 'opOUTPUT_START', 'opOUTPUT_GET_COUNT', 'opUI_READ.GET_VBATT']
+    assert names == ['opOUTPUT_POWER', 'opOUTPUT_START', 'opOUTPUT_GET_COUNT', 'opTIMER_READ_US',
+                     'opUI_READ.GET_VBATT']
 
 
 # --- parameter encodings -------------------------------------------------------------------------
@@ -147,11 +149,13 @@ def test_reply_checks():
         P.parse_reply(good[:4] + b'\x77' + good[5:], 5)
 
 
-def test_tick_reply_parses_count_and_battery():
-    reply = P.build_reply(3, struct.pack('<if', -1234567, 7.25))
-    assert P.parse_tick_reply(reply, 3) == P.TickSample(-1234567, 7.25)
-    assert math.isnan(P.parse_tick_reply(P.build_reply(3, struct.pack('<if', 1, math.inf)), 3)
+def test_tick_reply_parses_count_battery_and_timer():
+    reply = P.build_reply(3, struct.pack('<ifI', -1234567, 7.25, 0xFFFFFFF0))
+    assert P.parse_tick_reply(reply, 3) == P.TickSample(-1234567, 7.25, 0xFFFFFFF0)
+    assert math.isnan(P.parse_tick_reply(P.build_reply(3, struct.pack('<ifI', 1, math.inf, 0)), 3)
                       .battery_voltage)
+    with pytest.raises(ProtocolError, match='expected 12'):      # an 8-byte (timer-less) reply
+        P.parse_tick_reply(P.build_reply(3, struct.pack('<if', 1, 7.0)), 3)
 
 
 def test_splitter_cuts_stream_and_detects_garbage():
@@ -179,7 +183,7 @@ def test_fuzz_parse_reply(data, counter, size):
 
 
 @settings(max_examples=300, deadline=None)
-@given(st.integers(0, 0xFFFF), st.binary(min_size=8, max_size=8), st.integers(0, 13),
+@given(st.integers(0, 0xFFFF), st.binary(min_size=12, max_size=12), st.integers(0, 17),
        st.binary(max_size=4))
 def test_fuzz_truncated_and_extended_tick_replies(counter, payload, cut, tail):
     frame = P.build_reply(counter, payload)

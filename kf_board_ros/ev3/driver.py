@@ -74,7 +74,8 @@ class SimActuator:
 class VelocityFilter:
     """Crank speed from successive angles: finite difference through a first-order low pass.
 
-    ``time_constant`` [s]; 0 gives the raw difference.
+    ``time_constant`` [s]; 0 gives the raw difference. ``value`` is the filtered speed,
+    ``raw`` the last tick's difference (half a tick of lag, no more).
     """
 
     def __init__(self, time_constant: float) -> None:
@@ -85,15 +86,16 @@ class VelocityFilter:
         """Forget the history (after a reconnect, whose count may jump)."""
         self._last: tuple[float, float] | None = None
         self.value = 0.0
+        self.raw = 0.0
 
     def update(self, t: float, angle: float) -> float:
         """Feed the angle [rad] sampled at ``t`` [s]; return the filtered speed [rad/s]."""
         if self._last is not None:
             dt = t - self._last[0]
             if dt > 0:
-                raw = (angle - self._last[1]) / dt
+                self.raw = (angle - self._last[1]) / dt
                 alpha = dt / (self.time_constant + dt)
-                self.value += alpha * (raw - self.value)
+                self.value += alpha * (self.raw - self.value)
         self._last = (t, angle)
         return self.value
 
@@ -115,23 +117,44 @@ class Ev3Driver:
 
     def __init__(self, link: Ev3Link, motor: DcMotorModel, max_torque: float,
                  watchdog: CommandWatchdog, velocity_filter: float = 0.02,
-                 compensate_back_emf: bool = True) -> None:
+                 compensate_back_emf: bool = True, dither: bool = True) -> None:
         self.link = link
         self.motor = motor
         self.max_torque = max_torque
         self.watchdog = watchdog
         self.velocity = VelocityFilter(velocity_filter)
         self.compensate_back_emf = compensate_back_emf
+        self.dither = dither
+        self._carry = 0.0          # rounding error carried to the next tick [%]
         self._connects_seen = 0
 
     def power_for(self, now: float, drive: bool) -> int | None:
-        """Power [%] for the current command, None (stop) when not driving or stale."""
+        """Power [%] for the current command, None (stop) when not driving or stale.
+
+        The brick takes whole percents: 1 % of a 0.3-0.4 N m stall torque is 3-4 mN m, a few
+        percent of a typical crank torque. Plain rounding leaves a torque error that follows the
+        speed ripple and does not average out (the crank phase drifts by centiradians over a
+        second). So the rounding error is fed back (first-order sigma-delta): the power of
+        successive ticks averages to the exact power, the torque error stays within one tick.
+        """
         command = self.watchdog.current(now) if drive else None
         if command is None:
+            self._carry = 0.0
             return None
         torque = clamp(command, min(self.max_torque, self.motor.max_crank_torque))
-        return int(round(self.motor.power_for_crank_torque(
-            torque, self.velocity.value, self.compensate_back_emf)))
+        # the back-EMF term uses the last tick's raw speed: the filtered one lags by its time
+        # constant, and from rest (the crank reaches speed in a few ms) the missing term is a
+        # torque deficit of k_w * omega for that long; the raw speed's count quantisation
+        # telescopes (successive errors cancel) instead of accumulating in the crank angle
+        exact = self.motor.power_for_crank_torque(torque, self.velocity.raw,
+                                                  self.compensate_back_emf)
+        if not self.dither or abs(exact) >= 100.0:
+            self._carry = 0.0
+            return int(round(exact))
+        wanted = exact + self._carry
+        power = int(max(-100, min(100, round(wanted))))
+        self._carry = max(-1.0, min(1.0, wanted - power))
+        return power
 
     def tick(self, now: float, drive: bool) -> JointSample:
         """One control tick at ``now`` [s]; ``drive`` False sends stops but still measures.
@@ -145,7 +168,7 @@ class Ev3Driver:
             self.velocity.reset()
         angle = self.motor.count_to_crank_angle(sample.count)
         velocity = self.velocity.update(sample.time, angle)
-        effort = 0.0 if power is None else self.motor.crank_torque(power, velocity)
+        effort = 0.0 if power is None else self.motor.crank_torque(power, self.velocity.raw)
         return JointSample(sample.time, angle, velocity, effort, power, sample.rtt)
 
     def stop(self) -> None:

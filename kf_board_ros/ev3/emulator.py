@@ -150,11 +150,13 @@ class VirtualBrick:
     stopped (coasting, open circuit) the emulator cancels that damping with an explicit +b w.
         substep: plant integration step [s].
         battery_voltage: reported by GET_VBATT [V].
+        uptime: how long the brick has been on [s] at construction: TIMER_READ_US counts
+            microseconds since its boot, on its own clock (wraps at 2**32 us, 71.6 min).
     """
 
     def __init__(self, plant: Plant, motor: DcMotorModel, clock: Clock, motor_port: str = 'A',
                  substep: float = 1e-3,
-                 battery_voltage: float = 7.8) -> None:
+                 battery_voltage: float = 7.8, uptime: float = 37.0) -> None:
         if motor_port not in protocol.PORT_INDEX:
             raise ValueError(f'motor port must be A..D, got {motor_port!r}')
         self.plant = plant
@@ -166,6 +168,7 @@ class VirtualBrick:
         self.outputs = [_Output() for _ in range(4)]
         self.lock = threading.RLock()
         self.time = clock()
+        self.boot_time = self.time - uptime
         self.commands = 0
         self.errors = 0
         self.applied_torque = 0.0
@@ -310,6 +313,11 @@ class VirtualBrick:
         elif op == protocol.opOUTPUT_TEST:
             outs = self._outputs_of(values[0], values[1])
             self._store('out8', ins.outputs[0][1], int(any(o.running for o in outs)), memory, local)
+        elif op == protocol.opTIMER_READ_US:
+            # free running since the brick booted; DATA32, so it wraps (stored as its bits)
+            us = int(round((self.time - self.boot_time) * 1e6)) & 0xFFFFFFFF
+            self._store('out32', ins.outputs[0][1], us - (1 << 32) if us >= 1 << 31 else us,
+                        memory, local)
         elif op == protocol.opUI_READ:
             value = {protocol.GET_VBATT: self.battery_voltage, protocol.GET_IBATT: 0.15,
                      protocol.GET_LBATT: 80}[ins.subcode]

@@ -1,7 +1,9 @@
 """The EV3 link: one combined direct command per control tick, with health statistics.
 
 Per tick: ``opOUTPUT_POWER + opOUTPUT_START`` (or ``opOUTPUT_STOP``) ``+ opOUTPUT_GET_COUNT +
-opUI_READ GET_VBATT`` in ONE direct command, then wait for its reply. Any bad input from the wire
+opTIMER_READ_US + opUI_READ GET_VBATT`` in ONE direct command, then wait for its reply. The count
+is stamped on the brick's timer, mapped to the host clock by :class:`BrickClock` (a reply held
+up by the scheduler or the radio does not move the stamp). Any bad input from the wire
 (wrong length, foreign counter, error status, garbage, closed socket, timeout) is counted as a
 drop, followed by a best-effort motor stop, and re-raised as an :class:`Ev3Error`; the transport
 is closed after a link failure or repeated errors and re-opened with exponential backoff.
@@ -82,12 +84,86 @@ class LinkStats:
 
 @dataclass(frozen=True)
 class LinkSample:
-    """One good exchange: tacho count [deg], battery [V], sample time [s] (mid-RTT), RTT [s]."""
+    """One good exchange: tacho count [deg], battery [V], sample time [s] (the count's time on
+    the host clock, from the brick's timer: see BrickClock), RTT [s]."""
 
     count: int
     battery_voltage: float
     time: float
     rtt: float
+
+
+class BrickClock:
+    """Host time of the brick's timer readings (so of the tacho count read next to them).
+
+    A reading b [s on the brick, unwrapped] answers a command sent at ``t_send`` and received at
+    ``t_recv`` [s on the host], so the offset host - brick lies in [t_send - b, t_recv - b].
+    Over a sliding ``window`` [s] the offset is the middle of the intersection of these
+    intervals (NTP's minimum-delay idea, with both bounds): a reply held back by the scheduler
+    or the network widens its own interval only and does not move the estimate. Crystal drift
+    (tens of ppm) stays far below the bound over a window of seconds. When the intervals stop
+    intersecting (brick rebooted, timer jumped) or the timer runs backwards, the estimate
+    restarts from the newest exchange (counted in ``resets``).
+
+    The 32-bit microsecond timer wraps every 71.6 min; consecutive readings are unwrapped (the
+    link reads it every tick, far more often than that).
+    """
+
+    WRAP = 1 << 32
+
+    def __init__(self, window: float = 2.0) -> None:
+        if not window > 0:
+            raise ValueError(f'window must be > 0 s, got {window}')
+        self.window = window
+        self.resets = 0
+        self.bound = math.nan          # half-width of the offset interval [s] (time uncertainty)
+        self._raw: int | None = None
+        self._brick = 0.0
+        self._host = 0.0
+        self._lower: collections.deque[tuple[float, float]] = collections.deque()  # (t, bound)
+        self._upper: collections.deque[tuple[float, float]] = collections.deque()
+
+    def reset(self) -> None:
+        """Forget the offset (a new connection may be another boot of the brick)."""
+        self._raw = None
+        self._lower.clear()
+        self._upper.clear()
+        self.bound = math.nan
+
+    def update(self, t_send: float, t_recv: float, raw_us: int) -> float:
+        """Host time [s] of the brick reading ``raw_us`` (unsigned 32 bits) of one exchange."""
+        if not (math.isfinite(t_send) and math.isfinite(t_recv) and t_recv >= t_send):
+            raise ValueError(f'exchange times must be finite and ordered, got {t_send}, {t_recv}')
+        raw = int(raw_us) % self.WRAP
+        if self._raw is not None:
+            step = (raw - self._raw) % self.WRAP
+            # a step of more than half the range is the timer running backwards: a reboot; a
+            # step far beyond the host time that passed is a jump
+            if step >= self.WRAP // 2 or step * 1e-6 > (t_recv - self._host) + 1.0:
+                self.resets += 1
+                self.reset()
+        if self._raw is None:
+            self._brick = raw * 1e-6
+        else:
+            self._brick += ((raw - self._raw) % self.WRAP) * 1e-6
+        self._raw, self._host = raw, t_recv
+        low, high = t_send - self._brick, t_recv - self._brick
+        if self._lower and (low > self._upper[0][1] or high < self._lower[0][1]):
+            self.resets += 1                       # no offset agrees with every interval
+            self._lower.clear()
+            self._upper.clear()
+        while self._lower and self._lower[-1][1] <= low:     # running max of the lower bounds
+            self._lower.pop()
+        self._lower.append((t_recv, low))
+        while self._upper and self._upper[-1][1] >= high:    # running min of the upper bounds
+            self._upper.pop()
+        self._upper.append((t_recv, high))
+        for queue in (self._lower, self._upper):
+            while queue[0][0] < t_recv - self.window:
+                queue.popleft()
+        lo, hi = self._lower[0][1], self._upper[0][1]
+        self.bound = 0.5 * (hi - lo)
+        return self._brick + 0.5 * (lo + hi)
 
 
 class Ev3Link:
@@ -116,6 +192,7 @@ class Ev3Link:
         self.backoff = backoff or Backoff()
         self.max_consecutive_errors = max_consecutive_errors
         self.stats = LinkStats()
+        self.brick_clock = BrickClock()
         self._counter = 0
         self._abandoned: collections.deque[int] = collections.deque(maxlen=16)
         self._consecutive_errors = 0
@@ -144,6 +221,7 @@ class Ev3Link:
             return False
         try:
             self.transport.open()
+            self.brick_clock.reset()
             self._abandoned.clear()
             self._consecutive_errors = 0
             self._exchange_once(None)
@@ -223,7 +301,8 @@ class Ev3Link:
         self.stats.replies += 1
         self.stats.add_rtt(rtt)
         self.stats.battery_voltage = tick.battery_voltage
-        return LinkSample(tick.count, tick.battery_voltage, t_send + 0.5 * rtt, rtt)
+        return LinkSample(tick.count, tick.battery_voltage,
+                          self.brick_clock.update(t_send, t_recv, tick.brick_us), rtt)
 
     def stop(self) -> bool:
         """Best effort: send opOUTPUT_STOP without reply. Never raises; True if it was sent."""

@@ -42,6 +42,7 @@ MAX_LOCAL_SIZE = 63      # 6 bits of the header
 opNOP = 0x01
 opMOVE32_32 = 0x3A
 opUI_READ = 0x81
+opTIMER_READ_US = 0x8F    # the brick's free-running microsecond timer (DATA32)
 opINPUT_DEVICE = 0x99
 opOUTPUT_RESET = 0xA2
 opOUTPUT_STOP = 0xA3
@@ -239,6 +240,11 @@ def op_input_ready_si(port_no: int, address: int, type_: int = 0, mode: int = 0,
             + lc(1) + gv(address))
 
 
+def op_timer_read_us(address: int) -> bytes:
+    """opTIMER_READ_US: the brick's free-running timer [us] as 32 bits at global ``address``."""
+    return bytes([opTIMER_READ_US]) + gv(address)
+
+
 def op_ui_read_vbatt(address: int) -> bytes:
     """opUI_READ GET_VBATT: battery voltage [V] as float32 at global ``address``."""
     return bytes([opUI_READ]) + lc(GET_VBATT) + gv(address)
@@ -385,6 +391,7 @@ OPCODES: dict[int, tuple[str, tuple[str, ...]]] = {
     opNOP: ('opNOP', ()),
     opMOVE32_32: ('opMOVE32_32', (IN, OUT32)),
     opUI_READ: ('opUI_READ', (SUB,)),
+    opTIMER_READ_US: ('opTIMER_READ_US', (OUT32,)),
     opINPUT_DEVICE: ('opINPUT_DEVICE', (SUB,)),
     opOUTPUT_RESET: ('opOUTPUT_RESET', (IN, IN)),
     opOUTPUT_STOP: ('opOUTPUT_STOP', (IN, IN, IN)),
@@ -472,18 +479,22 @@ def decode_ops(ops: bytes) -> list[Instruction]:
 # ---------------------------------------------------------------------------------------------
 # the per-tick command of the motor driver
 
-#: Global memory layout of the tick command: tacho count int32 at 0, battery voltage float32 at 4.
-TICK_GLOBAL_SIZE = 8
+#: Global memory layout of the tick command: tacho count int32 at 0, battery voltage float32 at 4,
+#: the brick's microsecond timer (32 bits, wraps every 71.6 min) at 8, read right after the count.
+TICK_GLOBAL_SIZE = 12
 
 
 def build_tick_command(counter: int, port: str, power: int | None) -> bytes:
-    """One combined command: set power + start (or stop when ``power`` is None) + read count + battery.
+    """One combined command: set power + start (or stop when ``power`` is None) + read count +
+    brick timer + battery.
 
-    The reply carries 8 bytes of global memory, see :func:`parse_tick_reply`.
+    The reply carries 12 bytes of global memory, see :func:`parse_tick_reply`. The timer is
+    read next to the count, so the count's time is known on the brick's clock, whatever the
+    link's delays (see kf_board_ros.ev3.link.BrickClock).
     """
     drive = (op_output_stop(port) if power is None
              else op_output_power(port, power) + op_output_start(port))
-    ops = drive + op_output_get_count(port, 0) + op_ui_read_vbatt(4)
+    ops = drive + op_output_get_count(port, 0) + op_timer_read_us(8) + op_ui_read_vbatt(4)
     return build_command(counter, ops, global_size=TICK_GLOBAL_SIZE)
 
 
@@ -494,19 +505,21 @@ def build_stop_command(counter: int, port: str, reply: bool = False) -> bytes:
 
 @dataclass(frozen=True)
 class TickSample:
-    """What one tick reply says: tacho count [deg] and battery voltage [V] (NaN if implausible)."""
+    """What one tick reply says: tacho count [deg], battery voltage [V] (NaN if implausible) and
+    the brick's timer at the count [us] (unsigned 32 bits)."""
 
     count: int
     battery_voltage: float
+    brick_us: int
 
 
 def parse_tick_reply(frame: bytes, expected_counter: int) -> TickSample:
     """Decode and check the reply of :func:`build_tick_command`."""
     reply = parse_reply(frame, expected_counter, TICK_GLOBAL_SIZE)
-    count, volts = struct.unpack('<if', reply.data)
+    count, volts, brick_us = struct.unpack('<ifI', reply.data)
     if not math.isfinite(volts) or not 0.0 <= volts <= 20.0:
         volts = math.nan
-    return TickSample(count, volts)
+    return TickSample(count, volts, brick_us)
 
 
 def hexdump(data: Sequence[int]) -> str:

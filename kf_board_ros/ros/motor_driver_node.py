@@ -66,8 +66,11 @@ PARAMETERS: dict[str, tuple[Any, str, tuple[float, float] | None]] = {
     'connect_timeout': (2.0, 'ev3: connect / unlock timeout [s]', (0.05, 30.0)),
     'reconnect_max_delay': (2.0, 'ev3: longest reconnect backoff [s]', (0.05, 60.0)),
     'compensate_back_emf': (True, 'ev3: add the back-EMF term to the power so torque ~ command', None),
+    'power_dither': (True, 'ev3: carry the whole-percent rounding error of the power to the next '
+                     'tick so the mean torque equals the command', None),
     'torque_speed_curve': (False, 'sim: limit the applied torque to the DC motor torque-speed band', None),
-    'velocity_filter': (0.02, 'ev3: low-pass time constant of the crank speed [s]', (0.0, 1.0)),
+    'velocity_filter': (0.02, 'ev3: low-pass time constant of the published crank speed [s] (the '
+                        'back-EMF term uses the raw tick speed)', (0.0, 1.0)),
     'diagnostics_period': (1.0, 'period of /diagnostics messages [s]', (0.05, 60.0)),
     'autostart': (True, 'configure and activate at start-up', None),
 }
@@ -179,7 +182,8 @@ class MotorDriverNode(LifecycleNode):
                            Backoff(maximum=self._param('reconnect_max_delay')))
             self._driver = Ev3Driver(link, motor, self._param('max_torque'), self._watchdog,
                                      self._param('velocity_filter'),
-                                     self._param('compensate_back_emf'))
+                                     self._param('compensate_back_emf'),
+                                     self._param('power_dither'))
             self._pubs['joints'] = self.create_publisher(JointState, 'joint_states', 10)
             if link.connect():
                 self.get_logger().info(f'connected to {transport.describe()}')
