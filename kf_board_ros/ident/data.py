@@ -10,6 +10,12 @@ Channels (all SI):
     theta    encoder crank angle [rad] at the encoder stamps (joint_states, joint crank)
 and the torque command as a zero-order-hold table. Times are seconds relative to ``t_ref``
 (the first stamp of any stream), so epoch stamps keep their precision.
+
+A command takes effect later than its stamp: the driver applies it at its next control tick
+(up to one period, 10 ms at 100 Hz, plus the middleware's delivery). From rest, 8 ms of that at
+0.16 N m are 0.1 rad of crank angle. Where joint_states carries the applied torque (effort, as
+the EV3 back end and the simulator publish it, stamped at the tick that applied it), every clear
+command step is moved to the first sample whose effort shows it (:func:`applied_times`).
 """
 from __future__ import annotations
 
@@ -106,8 +112,9 @@ def _clean(name: str, source: str, stamp: np.ndarray, *values: np.ndarray) -> No
         raise DataError(f'{source}: {name} has {int(np.sum(d == 0))} duplicate stamps')
 
 
-def prepare(experiment, *, min_samples: int = 50) -> FitData:
-    """Align an Experiment's plant streams for fitting (relative time, command change points).
+def prepare(experiment, *, min_samples: int = 50, align_commands: bool = True) -> FitData:
+    """Align an Experiment's plant streams for fitting (relative time, command change points;
+    with ``align_commands`` each clear step moved to when the effort shows it applied).
 
     Raises DataError naming the stream for empty streams, NaN stamps/values, unsorted or
     duplicate stamps, too few samples.
@@ -131,6 +138,8 @@ def prepare(experiment, *, min_samples: int = 50) -> FitData:
         uc = command.value
         change = np.concatenate([[True], np.diff(uc) != 0])
         tu, uu = tc[change], uc[change]
+        if align_commands:
+            tu = applied_times(tu, uu, crank.stamp - t_ref, crank.effort)
     else:
         tu = uu = np.zeros(0)
     return FitData(tb=board.stamp - t_ref, x1=board.position[:, 0].copy(),
@@ -138,6 +147,50 @@ def prepare(experiment, *, min_samples: int = 50) -> FitData:
                    sz=slider.position[:, 2].copy(), te=crank.stamp - t_ref,
                    theta=crank.position.copy(), tu=tu, uu=uu.astype(float), t_ref=t_ref,
                    source=source)
+
+
+def applied_times(tu: np.ndarray, uu: np.ndarray, te: np.ndarray, effort: np.ndarray,
+                  max_lag: float = 0.1, lead: float = 0.02) -> np.ndarray:
+    """Command change times [s] moved to when the applied torque (joint effort) shows them.
+
+    For each change of the command table (tu, uu) from u_prev to u: the effort level before
+    (median over the 0.1 s before tu) and after (median over 0.05-0.15 s after) it; a clear step
+    (the levels differ by more than half the command step and by 6 robust sd of the effort's
+    tick-to-tick noise) moves to the stamp of the first sample in [tu - lead, tu + max_lag]
+    past the midpoint of the two levels. Other changes, and all of them when the effort is
+    absent (NaN), keep their command stamps; the result stays strictly increasing.
+
+    Args: tu, uu (k,) command table [s], [N m]; te, effort (n,) joint stamps [s] (same time
+    base) and applied torque [N m].
+    """
+    tu = np.asarray(tu, dtype=float).copy()
+    te = np.asarray(te, dtype=float)
+    effort = np.asarray(effort, dtype=float)
+    ok = np.isfinite(effort)
+    if tu.size < 2 or ok.sum() < 10:
+        return tu
+    te, effort = te[ok], effort[ok]
+    noise = 1.4826 * float(np.median(np.abs(np.diff(effort) - np.median(np.diff(effort)))))
+    out = tu.copy()
+    for i in range(1, tu.size):
+        t_c, step = tu[i], float(uu[i] - uu[i - 1])
+        end = tu[i + 1] if i + 1 < tu.size else np.inf
+        before = effort[(te >= max(t_c - 0.1, tu[i - 1])) & (te < t_c - lead)]
+        after = effort[(te >= t_c + 0.05) & (te < min(t_c + 0.15, end))]
+        if before.size < 2 or after.size < 2:
+            continue
+        e0, e1 = float(np.median(before)), float(np.median(after))
+        if abs(e1 - e0) < max(0.5 * abs(step), 6.0 * noise) or (e1 - e0) * step <= 0:
+            continue
+        window = (te >= t_c - lead) & (te <= t_c + max_lag)
+        crossed = np.nonzero(window & ((effort - 0.5 * (e0 + e1)) * np.sign(e1 - e0) > 0))[0]
+        if crossed.size:
+            t_new = float(te[crossed[0]])
+            low = out[i - 1]
+            high = tu[i + 1] if i + 1 < tu.size else np.inf
+            if low < t_new < high:
+                out[i] = t_new
+    return out
 
 
 def noise_estimate(t: np.ndarray, y: np.ndarray, floor: float) -> float:
