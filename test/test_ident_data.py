@@ -49,3 +49,21 @@ def test_steps_faster_than_the_lag_stay_ordered():
     te, effort, _ = _ticks(tu, uu, 0.02, rng)
     moved = applied_times(tu, uu, te, effort)
     assert np.all(np.diff(moved) > 0)
+
+
+def test_a_long_rest_before_the_motor_starts_is_cut_to_the_lead_in():
+    from kf_board_ros.ident.data import prepare
+    from kf_board_ros.ident.synthetic import synthesize
+    from kf_board_ros.model.params import load_params
+    from pathlib import Path
+    params = load_params(Path(__file__).resolve().parents[1] / 'config' / 'paper_experiment.yaml')
+    run = synthesize(params, 5.0, np.random.default_rng(5), torque=([0.0, 3.0], [0.0, 0.18]))
+    whole = prepare(run.experiment, lead_in=None)
+    cut = prepare(run.experiment)
+    t_move = whole.first_motion()
+    assert 3.0 < t_move < 3.1                           # the crank leaves rest right after 3 s
+    assert cut.t_start == pytest.approx(t_move - 0.5, abs=0.02) and whole.t_start < 0.02
+    assert cut.t_end == whole.t_end and cut.te.size < whole.te.size
+    assert np.array_equal(cut.tu, whole.tu)             # the command table stays whole
+    resting = synthesize(params, 2.0, np.random.default_rng(6), torque=0.0)
+    assert prepare(resting.experiment).t_start == prepare(resting.experiment, lead_in=None).t_start

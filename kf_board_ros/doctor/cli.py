@@ -53,6 +53,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help='a pulley calibration take (bag) and its hanging mass [kg]; repeat')
     ap.add_argument('--total-mass', type=positive_float, default=None, metavar='KG',
                     help='weighed total mass M + m [kg]')
+    ap.add_argument('--command-at-effort', action='store_true',
+                    help='a command took effect at the joint_states sample whose effort first '
+                         'shows it (motor_driver_node ev3 back end: effort stamped at the tick that '
+                         'applied it); moves each command step there')
     ap.add_argument('--params', default=None, metavar='FILE',
                     help=f'known constants and starting values (default {DEFAULT_PARAMS})')
     ap.add_argument('--out', default='doctor_out', metavar='DIR', help='output directory')
@@ -83,7 +87,7 @@ def run(args: argparse.Namespace) -> dict:
         log(f'calibration: inertial mass {calibration.inertial_mass:.4f} kg, friction '
             f'{calibration.friction_force:.4f} N')
     diag = diagnose(experiment, params0, calibration=calibration, total_mass=args.total_mass,
-                    config=DoctorConfig(), log=log)
+                    config=DoctorConfig(), log=log, align_commands=args.command_at_effort)
     rep = write(diag, args.out, plots=not args.no_plots)
     cause = rep['cause'] if rep['discrepancy_detected'] else 'none (model explains the data)'
     gain = f', held-out gain {rep["gain"]:.2f}' if rep.get('gain') is not None else ''

@@ -381,7 +381,8 @@ def _start_for(e: Effect, base, value: float, mu: float) -> dict[str, float]:
 
 def diagnose(experiment, params0: BoardParams, *, calibration=None,
              total_mass: float | None = None, config: DoctorConfig | None = None,
-             effects: Sequence[str] | None = None, log=None) -> Diagnosis:
+             effects: Sequence[str] | None = None, log=None,
+             align_commands: bool = False) -> Diagnosis:
     """Run the doctor on one recording.
 
     Args:
@@ -391,6 +392,8 @@ def diagnose(experiment, params0: BoardParams, *, calibration=None,
         total_mass: weighed M + m [kg] (or None).
         config: DoctorConfig; effects: the candidate ids (default: all of effects.EFFECTS).
         log: callable(str) for progress lines (or None).
+        align_commands: move command steps to the joint samples whose effort shows them
+            (kf_board_ros.ident.data.prepare; right for motor_driver_node's ev3 back end).
     """
     cfg = config or DoctorConfig()
     say = log or (lambda _msg: None)
@@ -400,7 +403,7 @@ def diagnose(experiment, params0: BoardParams, *, calibration=None,
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
     try:
-        data = experiment if isinstance(experiment, FitData) else prepare(experiment)
+        data = experiment if isinstance(experiment, FitData) else prepare(experiment, align_commands=align_commands)
     except IdentError as err:
         raise DiagnosisError(f'cannot use the recording: {err}') from err
     cands = {k: EFFECTS[k] for k in (effects or EFFECTS)}

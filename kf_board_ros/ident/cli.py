@@ -69,6 +69,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help='pulley take (board/pose only) and its hanging mass; two or more')
     p.add_argument('--total-mass', type=positive_float, metavar='KG',
                    help='weighed total mass M + m [kg]')
+    p.add_argument('--command-at-effort', action='store_true',
+                   help='a command took effect at the joint_states sample whose effort first '
+                        'shows it (motor_driver_node ev3 back end: effort stamped at the tick that '
+                        'applied it); moves each command step there')
     p.add_argument('--params', metavar='FILE',
                    help='ROS 2 parameters YAML with the known constants and starting values '
                         '(default: the paper Sec. 3.2 values, config/paper_experiment.yaml)')
@@ -134,7 +138,7 @@ def run(args: argparse.Namespace) -> dict:
         ident = identify(experiment, params0, calibration=calibration,
                          total_mass=args.total_mass, free=free,
                          train_fraction=args.train_fraction, window=args.window,
-                         workers=args.workers)
+                         workers=args.workers, align_commands=args.command_at_effort)
     except ModelError as err:
         raise IdentError(f'{args.bag}: {err}') from err
     return write(ident, args.out, plots=not args.no_plots)

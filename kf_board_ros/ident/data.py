@@ -14,8 +14,8 @@ and the torque command as a zero-order-hold table. Times are seconds relative to
 A command takes effect later than its stamp: the driver applies it at its next control tick
 (up to one period, 10 ms at 100 Hz, plus the middleware's delivery). From rest, 8 ms of that at
 0.16 N m are 0.1 rad of crank angle. Where joint_states carries the applied torque (effort, as
-the EV3 back end and the simulator publish it, stamped at the tick that applied it), every clear
-command step is moved to the first sample whose effort shows it (:func:`applied_times`).
+the EV3 back end stamps it at the tick that applied it), every clear command step can be moved
+to the first sample whose effort shows it (:func:`applied_times`, ``prepare(align_commands=True)``).
 """
 from __future__ import annotations
 
@@ -88,6 +88,16 @@ class FitData:
                                    sx=self.sx[s], sz=self.sz[s], te=self.te[e],
                                    theta=self.theta[e])
 
+    def first_motion(self, threshold: float = 0.05) -> float | None:
+        """Time [s] the crank first moves by more than ``threshold`` [rad] (and three encoder
+        steps) from its first reading; None if it never does."""
+        if self.theta.size < 2:
+            return None
+        steps = np.diff(np.unique(np.round(self.theta, 9)))
+        quantum = float(steps.min()) if steps.size else 0.0
+        moved = np.abs(self.theta - self.theta[0]) > max(threshold, 3.0 * quantum)
+        return float(self.te[np.argmax(moved)]) if moved.any() else None
+
     def channel(self, name: str) -> tuple[np.ndarray, np.ndarray]:
         """(times, values) of one channel (CHANNELS)."""
         return {'x1': (self.tb, self.x1), 'slider_x': (self.ts, self.sx),
@@ -112,9 +122,18 @@ def _clean(name: str, source: str, stamp: np.ndarray, *values: np.ndarray) -> No
         raise DataError(f'{source}: {name} has {int(np.sum(d == 0))} duplicate stamps')
 
 
-def prepare(experiment, *, min_samples: int = 50, align_commands: bool = True) -> FitData:
+def prepare(experiment, *, min_samples: int = 50, align_commands: bool = False,
+            lead_in: float | None = 0.5) -> FitData:
     """Align an Experiment's plant streams for fitting (relative time, command change points;
-    with ``align_commands`` each clear step moved to when the effort shows it applied).
+    with ``align_commands`` each clear step moved to when the effort shows it applied: right for
+    a source that stamps the effort at the instant it applied it, as motor_driver_node's ev3
+    back end does; a source that samples a continuous effort would move steps late by up to
+    one sample period, so it is off by default).
+
+    A recording that starts with the board at rest (a recorder started well before the motor)
+    keeps only ``lead_in`` [s] of that rest before the crank first moves (None: keep it all):
+    seconds of rest tell nothing about the masses and friction, and would fill the fit's
+    warm-up span (its first seconds) and the doctor's training span.
 
     Raises DataError naming the stream for empty streams, NaN stamps/values, unsorted or
     duplicate stamps, too few samples.
@@ -142,11 +161,19 @@ def prepare(experiment, *, min_samples: int = 50, align_commands: bool = True) -
             tu = applied_times(tu, uu, crank.stamp - t_ref, crank.effort)
     else:
         tu = uu = np.zeros(0)
-    return FitData(tb=board.stamp - t_ref, x1=board.position[:, 0].copy(),
+    data = FitData(tb=board.stamp - t_ref, x1=board.position[:, 0].copy(),
                    ts=slider.stamp - t_ref, sx=slider.position[:, 0].copy(),
                    sz=slider.position[:, 2].copy(), te=crank.stamp - t_ref,
                    theta=crank.position.copy(), tu=tu, uu=uu.astype(float), t_ref=t_ref,
                    source=source)
+    if lead_in is not None:
+        t_move = data.first_motion()
+        if t_move is not None and t_move - lead_in > data.t_start:
+            try:
+                data = data.segment(t_move - lead_in, data.t_end + 1.0)
+            except DataError:
+                pass            # too little left after the rest: keep the whole recording
+    return data
 
 
 def applied_times(tu: np.ndarray, uu: np.ndarray, te: np.ndarray, effort: np.ndarray,

@@ -63,7 +63,7 @@ def identify(experiment, params0: BoardParams, *,
              total_mass: float | tuple[float, float] | None = None,
              free: Mapping[str, tuple[float, float] | None] | None = None,
              train_fraction: float = 0.7, offsets: Sequence[str] | None = None,
-             **fit_kwargs) -> Identification:
+             align_commands: bool = False, **fit_kwargs) -> Identification:
     """Check an experiment, fit on its first ``train_fraction`` and score the rest.
 
     Args:
@@ -73,12 +73,14 @@ def identify(experiment, params0: BoardParams, *,
         total_mass: weighed M + m [kg] (or (value, se)), or None.
         free: free parameters (see :func:`kf_board_ros.ident.fit.fit`).
         train_fraction: fraction of the time span fitted (0.3..1); the rest is held out.
+        align_commands: move command steps to the joint samples whose effort shows them
+            (kf_board_ros.ident.data.prepare; right for motor_driver_node's ev3 back end).
         offsets, fit_kwargs: passed to :func:`kf_board_ros.ident.fit.fit`.
     """
     if not (0.3 <= train_fraction <= 1.0):
         raise FitError(f'train_fraction must be in [0.3, 1], got {train_fraction!r}')
     checks = check(experiment)
-    data = prepare(experiment)
+    data = prepare(experiment, align_commands=align_commands)
     span = data.t_end - data.t_start
     if span < 1.0:
         raise DataError(f'{data.source}: the experiment lasts {span:.3f} s (need >= 1 s)')

@@ -314,7 +314,7 @@ class LabPipeline:
         bag = self.result.bags['identification']
         self._run_tool('identify', 'kf_board_ros.ident.cli', [
             bag, '--total-mass', repr(self._weighed_mass()), '--params', self.known_params(),
-            '--out', out], self.o.identify_timeout)
+            '--command-at-effort', '--out', out], self.o.identify_timeout)
         self.result.identified_yaml = self._need(out / 'identified.yaml', 'identify')
         report = self._need(out / 'report.json', 'identify')
         self.result.identify_report = json.loads(report.read_text())
@@ -330,7 +330,7 @@ class LabPipeline:
         bag = self.result.bags['identification']
         self._run_tool('doctor', 'kf_board_ros.doctor.cli', [
             bag, '--total-mass', repr(self._weighed_mass()), '--params', self.known_params(),
-            '--out', out], self.o.doctor_timeout)
+            '--command-at-effort', '--out', out], self.o.doctor_timeout)
         report = json.loads(self._need(out / 'report.json', 'doctor').read_text())
         self.result.doctor_report = report
         self.result.extended_yaml = self._write_extended(report)
