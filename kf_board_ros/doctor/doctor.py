@@ -68,6 +68,9 @@ class DoctorConfig:
     do show the part the base parameters cannot absorb); tie_bic: BIC difference within which
     two refitted effects explain the data equally (reported as such);
     bic_min: BIC improvement needed to name a cause; gain_min: held-out gain needed;
+    contender_fraction: refits whose BIC is within this fraction of the best BIC's gain compete
+    on the held-out error (1.0: every refit that passes bic_min and gain_min), and one that
+    predicts the held-out span better by ``heldout_decides`` (relative RMSE) wins;
     z_max, lb_alpha, prior_max: thresholds of the misfit test (diagnostics.Diagnostics);
     restart_ratio: a base fit whose RSS exceeds this many times the number of residuals is
     redone with the identification fit's warm-up pass (robust start).
@@ -89,7 +92,7 @@ class DoctorConfig:
     lm_strong: float = 150.0
     tie_bic: float = 10.0
     always_refit: tuple[str, ...] = ('static_friction',)
-    contender_fraction: float = 0.05
+    contender_fraction: float = 1.0
     heldout_decides: float = 0.1
     restart_ratio: float = 25.0
     hopeless_ratio: float = 1000.0
