@@ -522,8 +522,8 @@ def diagnose(experiment, params0: BoardParams, *, calibration=None,
         contenders = [rf for rf in good if rf.delta_bic - best.delta_bic < margin]
         sharpest = min(contenders, key=lambda x: x.heldout_rmse_m)
         if sharpest.heldout_rmse_m < (1.0 - cfg.heldout_decides) * best.heldout_rmse_m:
-            say(f'{sharpest.effect} and {best.effect} fit the training span alike; the held-out '
-                f'error decides for {sharpest.effect}')
+            say(f'{best.effect} fits the training span best (delta BIC {best.delta_bic:.0f} vs '
+                f'{sharpest.delta_bic:.0f}); the held-out error decides for {sharpest.effect}')
             best = sharpest
     description = None if best is not None else describe_unexplained(diag)
     ties = []
