@@ -1,5 +1,6 @@
 """The hidden truth: truth files, seeded effect draws, the truth board's plant and pose source,
 and the truth_board process over real loopback sockets (EV3 protocol + NatNet)."""
+import dataclasses
 import math
 import random
 import re
@@ -7,6 +8,7 @@ import socket
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import pytest
 from hypothesis import given, settings, strategies as st
@@ -17,6 +19,7 @@ from kf_board_ros.lab.truth import (
     truth_yaml)
 from kf_board_ros.model.params import BoardParams, load_params
 
+ROOT = Path(__file__).resolve().parents[1]
 INTERFACE_IDS = {'static_friction', 'viscous_friction', 'direction_dependent_friction',
                  'floor_slope', 'sensor_latency', 'wheel_inertia', 'rod_mass',
                  'slider_guide_friction', 'motor_torque_speed'}
@@ -269,3 +272,15 @@ def test_a_runaway_truth_is_a_plant_error_not_data():
     brick.advance_to(now[0])
     assert brick.plant_error is not None and 'runs away' in brick.plant_error
     assert plant.stepper.v <= 2.1
+
+
+def test_a_drawn_truth_is_measured_with_the_truth_files_instruments(tmp_path):
+    from kf_board_ros.lab.pipeline import LabOptions, LabPipeline
+    options = LabOptions(run_dir=tmp_path, truth_file=ROOT / 'config' / 'lab_truth.yaml',
+                         effect='floor_slope', seed=3,
+                         twin_params=ROOT / 'config' / 'paper_experiment.yaml')
+    truth = LabPipeline(options, supervisor=None, say=lambda _line: None).stage_truth()
+    shipped = load_truth(ROOT / 'config' / 'lab_truth.yaml')
+    assert truth.effects == ['floor_slope']
+    assert truth.hardware == dataclasses.replace(shipped.hardware, noise_seed=3)
+    assert load_truth(tmp_path / 'truth' / 'truth.yaml').hardware == truth.hardware

@@ -148,7 +148,10 @@ class LabPipeline:
         if self.o.effect is not None:
             base = load_params(self.o.twin_params) if self.o.twin_params else \
                 BoardParams.paper_experiment()
-            truth = draw_truth(self.o.effect, self.o.seed, base)
+            # the lab's instruments (motor, mocap) stay those of the truth file: only the hidden
+            # board is drawn
+            hardware = load_truth(self.o.truth_file).hardware if self.o.truth_file else None
+            truth = draw_truth(self.o.effect, self.o.seed, base, hardware)
             origin = f'drawn: effect {self.o.effect!r}, seed {self.o.seed}'
         else:
             assert self.o.truth_file is not None
