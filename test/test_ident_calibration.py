@@ -163,3 +163,24 @@ def test_take_end_found_when_the_mass_lands():
     assert fit.acceleration == pytest.approx(a, rel=0.02)
     with pytest.raises(CalibrationError, match='not a uniformly accelerated pull|parabola'):
         fit_take((t + 10.0, x), 0.05, end=1.4)
+
+
+def test_calibration_priors_see_the_takes_as_the_parabola_fit_does():
+    """Viscous friction bends a pull: Eq. 21 on parabola fits then reports a biased M_c and F.
+    The priors compare the recording with the same estimator applied to the model's pulls."""
+    rng = np.random.default_rng(12)
+    still = TRUTH.replace(wheel_inertia=0.02)
+    cal = calibrate([(pulley_take(still, w, rng), w) for w in (0.05, 0.08)], still.g)
+    m_c, force = cal.model_estimate(still)               # no viscous friction: exactly Eq. 20
+    assert m_c == pytest.approx(still.M + still.m + 0.02, rel=1e-9)
+    assert force == pytest.approx(still.mu * (still.M + still.m) * still.g, rel=1e-9)
+    sticky = TRUTH.replace(viscous_friction=0.45)
+    cal = calibrate([(pulley_take(sticky, w, rng, duration=0.6), w) for w in (0.05, 0.08)],
+                    sticky.g)
+    naive = sticky.M + sticky.m
+    assert abs(cal.inertial_mass - naive) > 10 * cal.inertial_mass_se   # biased by the drag
+    m_c, force = cal.model_estimate(sticky)
+    assert abs(m_c - cal.inertial_mass) < 4 * cal.inertial_mass_se
+    assert abs(force - cal.friction_force) < 4 * cal.friction_force_se
+    # a take the board cannot make in the model (static friction too high) gives no pull
+    assert cal.takes[0].model_acceleration(sticky.replace(mu_s=2.0)) == 0.0

@@ -49,13 +49,14 @@ class Priors:
     friction_force_se: float = 0.0
     total_mass: float | None = None
     total_mass_se: float = 0.0
+    calibration: object = None      # the ident CalibrationResult (its model_estimate)
 
     @classmethod
     def from_inputs(cls, calibration, total_mass: float | None) -> Priors:
         """From an ident CalibrationResult (or None) and a weighed mass [kg] (or None)."""
         kw: dict = {}
         if calibration is not None:
-            kw.update(inertial_mass=calibration.inertial_mass,
+            kw.update(calibration=calibration, inertial_mass=calibration.inertial_mass,
                       inertial_mass_se=max(calibration.inertial_mass_se, 1e-9),
                       friction_force=calibration.friction_force,
                       friction_force_se=max(calibration.friction_force_se, 1e-9))
@@ -67,10 +68,14 @@ class Priors:
         """Prior residuals (model - measured) / se, in the fit's order."""
         out = []
         if self.inertial_mass is not None:
-            out.append((p.M + p.m + p.wheel_inertia - self.inertial_mass) / self.inertial_mass_se)
-            out.append(((p.M + p.m) * p.g * (p.mu * math.cos(p.floor_slope)
+            if self.calibration is not None:    # as Eq. 21 would see takes of the model board
+                m_c, force = self.calibration.model_estimate(p)
+            else:
+                m_c = p.M + p.m + p.wheel_inertia
+                force = (p.M + p.m) * p.g * (p.mu * math.cos(p.floor_slope)
                                              + math.sin(p.floor_slope))
-                        - self.friction_force) / self.friction_force_se)
+            out.append((m_c - self.inertial_mass) / self.inertial_mass_se)
+            out.append((force - self.friction_force) / self.friction_force_se)
         if self.total_mass is not None:
             out.append((p.M + p.m - self.total_mass) / self.total_mass_se)
         return np.array(out, dtype=float)

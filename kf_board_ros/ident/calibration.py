@@ -33,7 +33,8 @@ from kf_board_ros.model.params import BoardParams
 @dataclasses.dataclass(frozen=True)
 class TakeFit:
     """One take: hanging_mass W [kg], acceleration a [m/s^2] and its standard error,
-    t_release [s] (relative to the first stamp), rms residual [m], n samples used, source."""
+    t_release [s] (relative to the first stamp), rms residual [m], n samples used, source,
+    t_end [s]: the last sample used (relative to the first stamp; NaN if unknown)."""
 
     hanging_mass: float
     acceleration: float
@@ -42,6 +43,29 @@ class TakeFit:
     rms: float
     n: int
     source: str = ''
+    t_end: float = math.nan
+
+    def model_acceleration(self, params: BoardParams) -> float:
+        """The acceleration this take's parabola fit would report for the board ``params``
+        [m/s^2]: the same fit applied to the model's noise-free pull (pulley_motion) over the
+        same span. Without viscous friction the pull is a parabola and this is exactly
+        (W g - F) / (M + m + wheel_inertia + W); with it, the speed-dependent friction bends
+        the pull and the fit sees a smaller mean acceleration -- what the recording shows too.
+        0 when W cannot break the static friction in ``params``."""
+        w, g = self.hanging_mass, params.g
+        mg = params.M + params.m
+        force = w * g - mg * g * (params.mu * math.cos(params.floor_slope)
+                                  + math.sin(params.floor_slope))
+        if w * g <= params.mu_static * mg * g * math.cos(params.floor_slope) + \
+                mg * g * math.sin(params.floor_slope):
+            return 0.0
+        exact = force / (mg + params.wheel_inertia + w)
+        if params.viscous_friction == 0.0 or not math.isfinite(self.t_end):
+            return exact
+        t = np.linspace(0.0, self.t_end, max(self.n, 10))
+        x = pulley_motion(params, w, t - self.t_release)
+        a, _ = _parabola(t, x, exact, self.t_release)
+        return a
 
 
 @dataclasses.dataclass(frozen=True)
@@ -61,6 +85,20 @@ class CalibrationResult:
     g: float
     takes: tuple[TakeFit, ...]
     chi2: float = 0.0
+
+    def model_estimate(self, params: BoardParams) -> tuple[float, float]:
+        """(M_c [kg], F [N]) that Eq. 21 would give from takes of the board ``params``: each
+        take's acceleration as its parabola fit would see the model's pull
+        (TakeFit.model_acceleration), combined with the same weights as the recording. Equal to
+        (M + m + wheel_inertia, mu (M + m) g cos(slope) + (M + m) g sin(slope)) without viscous
+        friction; the calibration priors compare this with the recording's estimate."""
+        w = np.array([t.hanging_mass for t in self.takes])
+        a = np.array([t.model_acceleration(params) for t in self.takes])
+        sa = np.array([max(t.acceleration_se, 1e-12) for t in self.takes])
+        sig = (w + max(self.inertial_mass, 0.0)) * sa
+        A = np.column_stack([a, np.ones_like(a)]) / sig[:, None]
+        coef = np.linalg.lstsq(A, w * (params.g - a) / sig, rcond=None)[0]
+        return float(coef[0]), float(coef[1])
 
     def friction_coefficient(self, gravitational_mass: float) -> float:
         """Equivalent mu = F / (m_grav g) for a weighed (gravitational) mass [kg]."""
@@ -171,6 +209,17 @@ def _acceleration_end(t: np.ndarray, x: np.ndarray) -> float:
     return float(ts[i])
 
 
+def _parabola(t: np.ndarray, x: np.ndarray, a0: float, tr0: float, x0: float | None = None):
+    """Least squares of x(t) = x0 + a/2 max(0, t - t_r)^2 from a start (a0, tr0): (a, result)."""
+    def resid(z: np.ndarray) -> np.ndarray:
+        return z[0] + 0.5 * z[1] * np.maximum(0.0, t - z[2]) ** 2 - x
+
+    z0 = np.array([x[0] if x0 is None else x0, a0, tr0])
+    sol = least_squares(resid, z0, method='lm',
+                        x_scale=np.array([1e-3, max(abs(a0), 1e-6), 0.05]))
+    return float(sol.x[1]), sol
+
+
 def fit_take(take: Experiment | tuple[np.ndarray, np.ndarray], hanging_mass: float, *,
              end: float | None = None, label: str = '', max_rms: float = 1e-3) -> TakeFit:
     """Acceleration of one take by least squares of x(t) = x0 + a/2 max(0, t - t_r)^2.
@@ -216,13 +265,9 @@ def fit_take(take: Experiment | tuple[np.ndarray, np.ndarray], hanging_mass: flo
     a0 = 2.0 * span / max((t[-1] - tr0) ** 2, 1e-6)
     sign = 1.0 if x[-1] >= x[0] else -1.0
 
-    def resid(z: np.ndarray) -> np.ndarray:
-        x0, a, tr = z
-        return x0 + 0.5 * a * np.maximum(0.0, t - tr) ** 2 - x
-
-    z0 = np.array([float(np.median(x[~late])) if np.any(~late) else x[0], sign * a0, tr0])
+    x0_guess = float(np.median(x[~late])) if np.any(~late) else x[0]
     try:
-        sol = least_squares(resid, z0, method='lm', x_scale=np.array([1e-3, abs(a0), 0.05]))
+        _, sol = _parabola(t, x, sign * a0, tr0, x0_guess)
     except ValueError as err:
         raise CalibrationError(f'calibration take {label}: parabola fit failed: {err}') from err
     if not sol.success or not np.all(np.isfinite(sol.x)):
@@ -243,7 +288,8 @@ def fit_take(take: Experiment | tuple[np.ndarray, np.ndarray], hanging_mass: flo
         raise CalibrationError(f'calibration take {label}: no acceleration found')
     return TakeFit(hanging_mass=float(hanging_mass), acceleration=abs(a),
                    acceleration_se=float(math.sqrt(max(cov[1, 1], 0.0))),
-                   t_release=float(sol.x[2]), rms=float(math.sqrt(s2)), n=n, source=label)
+                   t_release=float(sol.x[2]), rms=float(math.sqrt(s2)), n=n, source=label,
+                   t_end=float(t[-1]))
 
 
 def estimate(takes: Sequence[TakeFit], g: float = 9.81) -> CalibrationResult:

@@ -541,14 +541,15 @@ def _priors(calibration: CalibrationResult | None, fixed_total_mass, use_frictio
             ) -> list[tuple[str, Callable, float, float]]:
     out: list[tuple[str, Callable, float, float]] = []
     if calibration is not None:
+        # what Eq. 21 would report for takes of the model board: M + m + wheel_inertia and
+        # mu (M + m) g cos(slope) + (M + m) g sin(slope), bent by viscous friction if any
         out.append(('calibration inertial mass M + m + wheel_inertia',
-                    lambda p: p.M + p.m + p.wheel_inertia, calibration.inertial_mass,
+                    lambda p: calibration.model_estimate(p)[0], calibration.inertial_mass,
                     max(calibration.inertial_mass_se, 1e-9)))
         if use_friction:
             out.append(('calibration friction force mu (M + m) g cos(slope) + (M + m) g '
                         'sin(slope)',
-                        lambda p: (p.M + p.m) * p.g * (p.mu * math.cos(p.floor_slope)
-                                                       + math.sin(p.floor_slope)),
+                        lambda p: calibration.model_estimate(p)[1],
                         calibration.friction_force, max(calibration.friction_force_se, 1e-9)))
     if fixed_total_mass is not None:
         if isinstance(fixed_total_mass, (tuple, list)):
