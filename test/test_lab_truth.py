@@ -284,3 +284,31 @@ def test_a_drawn_truth_is_measured_with_the_truth_files_instruments(tmp_path):
     assert truth.effects == ['floor_slope']
     assert truth.hardware == dataclasses.replace(shipped.hardware, noise_seed=3)
     assert load_truth(tmp_path / 'truth' / 'truth.yaml').hardware == truth.hardware
+
+
+def test_pulley_take_is_the_point_mass_pull_then_a_coast_to_rest():
+    from kf_board_ros.ident.calibration import pulley_motion
+    from kf_board_ros.lab.truth_board import PulleyTake
+    for viscous in (0.0, 0.45):
+        p = BoardParams.paper_experiment().replace(viscous_friction=viscous, floor_slope=0.005)
+        take = PulleyTake(p, 0.06, release=10.0, pull=0.4)
+        assert take.displacement(9.0) == 0.0 and take.displacement(10.0) == 0.0
+        assert take.displacement(10.3) == pytest.approx(float(pulley_motion(p, 0.06, [0.3])[0]))
+        # continuous at the landing, then slower and slower, at rest after the coast
+        x = [take.displacement(10.4 + d) for d in (-1e-6, 1e-6, 0.5 * take.coast, take.coast,
+                                                   take.coast + 1.0)]
+        assert x[1] - x[0] == pytest.approx(take.v_land * 2e-6, rel=1e-3)
+        assert x[0] < x[2] < x[3] == pytest.approx(x[4])
+        h = 1e-4
+        v_end = (take.displacement(take.end) - take.displacement(take.end - h)) / h
+        assert abs(v_end) < 0.01 * take.v_land
+    with pytest.raises(TruthError, match='static'):
+        PulleyTake(BoardParams.paper_experiment().replace(mu_s=0.5), 0.01, 0.0, 0.4)
+
+
+def test_truth_board_refuses_bad_pulley_masses():
+    for masses in ('abc', '-0.1', '0.05,nan'):
+        r = subprocess.run([sys.executable, '-m', 'kf_board_ros.lab.truth_board', '--truth',
+                            'config/lab_truth.yaml', '--pulley-masses', masses],
+                           capture_output=True, text=True, timeout=60)
+        assert r.returncode == 2 and 'pulley' in r.stderr, (masses, r.stderr)

@@ -24,6 +24,7 @@ import dataclasses
 import json
 import math
 import re
+import signal
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -56,9 +57,10 @@ class LabOptions:
     doctor_timeout: float = 900.0
     settle: float = 1.5                   # [s] board at rest before each experiment
     until: str = 'report'                 # stop after this stage (STAGES)
+    pulley_masses: tuple[float, ...] = (0.05, 0.08)   # [kg] calibration takes (() : none)
 
 
-STAGES = ('truth', 'lab', 'experiments', 'identify', 'doctor', 'score', 'replay', 'report')
+STAGES = ('truth', 'lab', 'experiments', 'calibration', 'identify', 'doctor', 'score', 'replay', 'report')
 
 
 @dataclasses.dataclass
@@ -71,6 +73,7 @@ class LabResult:
     bags: dict[str, Path] = dataclasses.field(default_factory=dict)
     identified_yaml: Path | None = None
     identify_report: dict[str, Any] | None = None
+    takes: list[tuple[Path, float]] = dataclasses.field(default_factory=list)
     doctor_report: dict[str, Any] | None = None
     extended_yaml: Path | None = None
     scores: dict[str, float] = dataclasses.field(default_factory=dict)
@@ -118,7 +121,8 @@ class LabPipeline:
         self.o.run_dir.mkdir(parents=True, exist_ok=True)
         last = STAGES.index(self.o.until)
         steps = [('truth', self.stage_truth), ('lab', self.stage_lab),
-                 ('experiments', self.stage_experiments), ('identify', self.stage_identify),
+                 ('experiments', self.stage_experiments),
+                 ('calibration', self.stage_calibration), ('identify', self.stage_identify),
                  ('doctor', self.stage_doctor), ('score', self.stage_score),
                  ('replay', self.stage_replay), ('report', self.stage_report)]
         for index, (name, stage) in enumerate(steps):
@@ -180,7 +184,8 @@ class LabPipeline:
         self.sup.start('truth_board', 'kf_board_ros.lab.truth_board', [
             '--truth', self.o.run_dir / 'truth' / 'truth.yaml', '--ev3-port', '0',
             '--natnet-command-port', '0', '--data-port', str(data_port),
-            '--multicast-group', group, '--truth-log', self.o.run_dir / 'truth' / 'state.csv'],
+            '--multicast-group', group, '--truth-log', self.o.run_dir / 'truth' / 'state.csv',
+            '--pulley-masses', ','.join(repr(w) for w in self.o.pulley_masses)],
             role=ROLE_TRUTH)
         ev3 = self.sup.wait_for_line('truth_board', r'^ev3 tcp ([0-9.]+):(\d+)', 120,
                                      'starting the truth board')
@@ -280,6 +285,44 @@ class LabPipeline:
         self.run_experiment('validation', self.o.validation)
         self._end('experiments', t)
 
+    def stage_calibration(self) -> None:
+        """Stage 4: pulley calibration takes (paper Eq. 20-21): the crank locked, each hanging
+        mass pulls the board along +x while the recorder takes board/pose. They fix the inertial
+        mass M + m + wheels, which the weighed mass alone does not (wheel inertia)."""
+        t = self._begin('calibration: pulley takes (crank locked, a hanging mass pulls the board)')
+        for i, mass in enumerate(self.o.pulley_masses, start=1):
+            name = f'pulley_{i}'
+            bag = self.o.run_dir / 'bags' / name
+            recorder = f'recorder_{name}'
+            self.sup.start(recorder, 'kf_board_ros.ros.recorder_node', [
+                '--ros-args', '-r', '__node:=' + recorder, '-p', f'output:={bag}',
+                '-p', f'plant_namespace:={NAMESPACE}'], role=f'the recorder of pulley take {i}')
+            self.sup.wait_for_line(recorder, r'recording to', 60, f'starting the {name} recorder')
+            # rest first, and time for the new recorder's subscriptions to match (discovery)
+            self.sup.watch(2.0, f'recording the rest before pulley take {i}')
+            self.sup.children['truth_board'].signal_group(signal.SIGUSR1)
+            self.sup.wait_for_line('truth_board', rf'^pulley take {i} done$', 30,
+                                   f'pulley take {i} ({mass:g} kg)')
+            self.sup.watch(0.3, f'recording the end of pulley take {i}')
+            code = self.sup.stop(recorder)
+            if code not in (0, None):
+                raise StageError(f'the {name} recorder exited with {code}; last output:\n' +
+                                 '\n'.join(self.sup.children[recorder].last_lines()))
+            self._need(bag / 'metadata.yaml', f'pulley take {i}')
+            from kf_board_ros.bag.reader import read_experiment
+            n = len(read_experiment(bag, NAMESPACE).series('board/pose'))
+            if n < 50:
+                raise StageError(f'pulley take {i} ({bag}) holds {n} board poses (need >= 50)')
+            self.result.takes.append((bag, mass))
+            self._progress(f'  pulley take {i}: {mass * 1e3:.0f} g, {bag} ({n} board poses)')
+        self._end('calibration', t)
+
+    def _calibration_args(self) -> list[Any]:
+        out: list[Any] = []
+        for bag, mass in self.result.takes:
+            out += ['--calibration', f'{bag}:{mass!r}']
+        return out
+
     def stop_lab(self) -> None:
         """The hardware is no longer needed: stop the nodes, then the truth board."""
         self.sup.check('finishing the experiments')
@@ -317,7 +360,8 @@ class LabPipeline:
         bag = self.result.bags['identification']
         self._run_tool('identify', 'kf_board_ros.ident.cli', [
             bag, '--total-mass', repr(self._weighed_mass()), '--params', self.known_params(),
-            '--command-at-effort', '--out', out], self.o.identify_timeout)
+            *self._calibration_args(), '--command-at-effort', '--out', out],
+            self.o.identify_timeout)
         self.result.identified_yaml = self._need(out / 'identified.yaml', 'identify')
         report = self._need(out / 'report.json', 'identify')
         self.result.identify_report = json.loads(report.read_text())
@@ -333,7 +377,8 @@ class LabPipeline:
         bag = self.result.bags['identification']
         self._run_tool('doctor', 'kf_board_ros.doctor.cli', [
             bag, '--total-mass', repr(self._weighed_mass()), '--params', self.known_params(),
-            '--command-at-effort', '--out', out], self.o.doctor_timeout)
+            *self._calibration_args(), '--command-at-effort', '--out', out],
+            self.o.doctor_timeout)
         report = json.loads(self._need(out / 'report.json', 'doctor').read_text())
         self.result.doctor_report = report
         self.result.extended_yaml = self._write_extended(report)

@@ -15,6 +15,10 @@ both servers around one ``BoardStepper`` (wrapped by :class:`TruthPlant`, which 
 history so the mocap can report the pose at its capture time, with the truth's
 ``sensor_latency`` and marker offsets and noise), using the emulators' library classes.
 
+Pulley calibration takes (paper Eq. 20-21, ``--pulley-masses``): each SIGUSR1 locks the crank
+and lets the next hanging mass pull the board along +x (:class:`PulleyTake`); the mocap then
+shows the pulled board, ``pulley take N: W kg`` and ``pulley take N done`` are printed.
+
 Output lines (for the lab supervisor): ``ev3 tcp HOST:PORT``, ``natnet command port N data
 port P group G``, then ``ready``. Runs until SIGINT/SIGTERM.
 """
@@ -23,6 +27,7 @@ from __future__ import annotations
 import argparse
 import bisect
 import collections
+import math
 import random
 import signal
 import sys
@@ -105,6 +110,59 @@ class TruthPlant:
         return (a[0] + w * (b[0] - a[0]), a[1] + w * (b[1] - a[1]), a[2] + w * (b[2] - a[2]))
 
 
+class PulleyTake:
+    """A calibration take (paper Eq. 20-21) on the truth board, at clock times [s].
+
+    The crank is locked; a mass ``hanging_mass`` [kg] on a string over a pulley pulls the board
+    along +x from ``release`` for ``pull`` seconds (the exact motion of the truth's point mass:
+    Coulomb and viscous friction, floor slope, wheel inertia, static friction to break away,
+    kf_board_ros.ident.calibration.pulley_motion); then the mass lands, the string goes slack
+    and the board coasts to rest under friction. Raises TruthError if the mass cannot break the
+    static friction.
+    """
+
+    def __init__(self, params: Any, hanging_mass: float, release: float, pull: float) -> None:
+        from kf_board_ros.ident.calibration import pulley_motion
+        from kf_board_ros.ident.errors import CalibrationError
+        if not pull > 0:
+            raise TruthError(f'pulley take: pull must be > 0 s, got {pull!r}')
+        self.params, self.hanging_mass, self.release, self.pull = params, hanging_mass, release, pull
+        self._motion = pulley_motion
+        try:
+            x_land = float(pulley_motion(params, hanging_mass, [pull])[0])
+        except CalibrationError as err:
+            raise TruthError(f'pulley take: {err}') from err
+        h = 1e-5
+        ends = pulley_motion(params, hanging_mass, [pull - h, pull + h])
+        self.x_land, self.v_land = x_land, float(ends[1] - ends[0]) / (2 * h)
+        inertial = params.M + params.m + params.wheel_inertia
+        weight = (params.M + params.m) * params.g
+        slope = params.floor_slope
+        self.decel = max((params.mu * weight * math.cos(slope) + weight * math.sin(slope))
+                         / inertial, 1e-3)
+        self.tau = inertial / params.viscous_friction if params.viscous_friction > 0 else math.inf
+        if math.isinf(self.tau):
+            self.coast = self.v_land / self.decel
+        else:
+            self.coast = self.tau * math.log(1.0 + self.v_land / (self.decel * self.tau))
+
+    @property
+    def end(self) -> float:
+        """Clock time [s] the board is at rest again."""
+        return self.release + self.pull + self.coast
+
+    def displacement(self, t: float) -> float:
+        """Board displacement [m] at clock time ``t`` [s] since the take began (0 before)."""
+        s = t - self.release
+        if s <= self.pull:
+            return float(self._motion(self.params, self.hanging_mass, [s])[0])
+        c = min(s - self.pull, self.coast)
+        if math.isinf(self.tau):
+            return self.x_land + self.v_land * c - 0.5 * self.decel * c * c
+        a, tau = self.decel, self.tau
+        return self.x_land + (self.v_land + a * tau) * tau * (1.0 - math.exp(-c / tau)) - a * tau * c
+
+
 class TruthPoseSource:
     """NatNet pose source: the truth's marker poses at a capture time.
 
@@ -124,12 +182,25 @@ class TruthPoseSource:
         self.rng = rng
         self.origin = origin
         self.calls = 0
+        self.take: PulleyTake | None = None
+        self.take_start = (0.0, 0.0, 0.0)
+
+    def start_take(self, take: PulleyTake, pose: tuple[float, float, float]) -> None:
+        """From now on report the pulley take ``take`` starting from ``pose`` (x1, x2, z2)."""
+        self.take_start = pose
+        self.take = take
 
     def __call__(self, t: float) -> Mapping[str, Any]:
         from kf_board_ros.mocap.emulator import BodyPose
         capture = self.origin + t
         self.advance(capture)
-        x1, x2, z2 = self.plant.pose_at(capture - self.latency)
+        take = self.take
+        if take is None:
+            x1, x2, z2 = self.plant.pose_at(capture - self.latency)
+        else:   # crank locked, the board pulled: board and slider move together
+            x1, x2, z2 = self.take_start
+            dx = take.displacement(capture - self.latency)
+            x1, x2 = x1 + dx, x2 + dx
         self.calls += 1
         n = self.hw.mocap_noise
         bo, so = self.hw.board_marker_offset, self.hw.slider_marker_offset
@@ -210,6 +281,23 @@ class TruthBoard:
         self.natnet.close()
         self.ev3.stop()
 
+    def start_pulley(self, hanging_mass: float, release: float = 0.3,
+                     pull: float = 0.4) -> PulleyTake:
+        """Begin a pulley calibration take ``release`` [s] from now (TruthError if the mass
+        cannot break the static friction); the board's pose stays the take's from then on."""
+        with self.brick.lock:
+            now = self.clock()
+            self.brick.advance_to(now)
+            pose = self.source.take_start if self.source.take is not None else \
+                self.plant.pose_at(now)
+            if self.source.take is not None:    # continue from where the last take left it
+                last = self.source.take
+                pose = (pose[0] + last.displacement(now), pose[1] + last.displacement(now),
+                        pose[2])
+            take = PulleyTake(self.truth.params, hanging_mass, now + release, pull)
+            self.source.start_take(take, pose)
+        return take
+
     def status(self) -> str:
         """One line of what the truth board is doing."""
         s = self.plant.stepper
@@ -267,6 +355,11 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument('--multicast-group', default='239.255.42.99')
     ap.add_argument('--truth-log', help='write the true state (t, x1, v, theta, omega, applied '
                     'torque) at 100 Hz to this CSV (for the report; never read by the pipeline)')
+    ap.add_argument('--pulley-masses', default='',
+                    help='hanging masses [kg], comma separated: each SIGUSR1 starts the next '
+                         'pulley calibration take (crank locked, board pulled along +x)')
+    ap.add_argument('--pulley-pull', type=float, default=0.4,
+                    help='seconds the hanging mass pulls before it lands')
     ap.add_argument('--status-period', type=float, default=2.0,
                     help='print a status line every S seconds (0: never)')
     return ap
@@ -277,6 +370,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.host not in ('127.0.0.1', 'localhost', '::1'):
         print(f'truth_board: refusing to serve on {args.host}: the virtual lab is loopback only',
+              file=sys.stderr)
+        return 2
+    try:
+        masses = [float(v) for v in args.pulley_masses.split(',') if v.strip()]
+    except ValueError:
+        print(f'truth_board: --pulley-masses: expected kg values separated by commas, got '
+              f'{args.pulley_masses!r}', file=sys.stderr)
+        return 2
+    if any(not (math.isfinite(w) and 0 < w < 5) for w in masses) or not 0 < args.pulley_pull < 5:
+        print('truth_board: pulley masses must be in (0, 5) kg and the pull in (0, 5) s',
               file=sys.stderr)
         return 2
     try:
@@ -292,8 +395,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f'truth_board: cannot open the emulators: {err}', file=sys.stderr)
         return 1
     done = threading.Event()
+    take_requests: collections.deque[int] = collections.deque()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: done.set())
+    signal.signal(signal.SIGUSR1, lambda *_: take_requests.append(1))
     board.start()
     logger = None
     if args.truth_log:
@@ -312,9 +417,28 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         period = args.status_period if args.status_period > 0 else 3600.0
         last = time.monotonic()
-        while not done.wait(0.2):
+        takes_done = 0
+        running: PulleyTake | None = None
+        while not done.wait(0.05):
             with board.brick.lock:
                 board.brick.advance_to(board.clock())
+            if running is not None and board.clock() >= running.end:
+                print(f'pulley take {takes_done} done', flush=True)
+                running = None
+            if take_requests and running is None:
+                take_requests.popleft()
+                if takes_done >= len(masses):
+                    print(f'truth_board: no pulley mass left for take {takes_done + 1} '
+                          f'(--pulley-masses {args.pulley_masses!r})', file=sys.stderr, flush=True)
+                else:
+                    try:
+                        running = board.start_pulley(masses[takes_done], pull=args.pulley_pull)
+                    except TruthError as err:
+                        print(f'truth_board: {err}', file=sys.stderr, flush=True)
+                        code = 1
+                        break
+                    takes_done += 1
+                    print(f'pulley take {takes_done}: {masses[takes_done - 1]:g} kg', flush=True)
             if board.brick.plant_error:
                 print(f'truth_board: {board.brick.plant_error}', file=sys.stderr, flush=True)
                 code = 1
