@@ -298,8 +298,11 @@ class LabPipeline:
                 '--ros-args', '-r', '__node:=' + recorder, '-p', f'output:={bag}',
                 '-p', f'plant_namespace:={NAMESPACE}'], role=f'the recorder of pulley take {i}')
             self.sup.wait_for_line(recorder, r'recording to', 60, f'starting the {name} recorder')
-            # rest first, and time for the new recorder's subscriptions to match (discovery)
-            self.sup.watch(2.0, f'recording the rest before pulley take {i}')
+            # the new recorder's subscriptions match after discovery (seconds under load):
+            # wait until it records the board, then some rest before the pull
+            self.sup.wait_for_line(recorder, rf'first message on {NAMESPACE}/board/pose', 30,
+                                   f'the {name} recorder receiving the board pose')
+            self.sup.watch(0.5, f'recording the rest before pulley take {i}')
             self.sup.children['truth_board'].signal_group(signal.SIGUSR1)
             self.sup.wait_for_line('truth_board', rf'^pulley take {i} done$', 30,
                                    f'pulley take {i} ({mass:g} kg)')

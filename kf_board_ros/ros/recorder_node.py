@@ -96,6 +96,7 @@ class RecorderNode(Node):
                             fsync=bool(gp('fsync').value))
         self.get_logger().info(f'recording to {self.sink.path} ({storage})')
         self._topic_subs = []
+        self._seen: set[str] = set()     # topics with a message recorded (logged once each)
         namespace = gp('plant_namespace').value
         for rel, msgtype in TOPIC_TYPES.items():
             sensor = rel in SENSOR_DATA_TOPICS
@@ -135,6 +136,9 @@ class RecorderNode(Node):
             if stamp <= 0 or clock.ros_time_is_active:
                 stamp = clock.now().nanoseconds
             self.sink.write(topic, stamp, raw)
+            if topic not in self._seen:
+                self._seen.add(topic)
+                self.get_logger().info(f'first message on {topic}')
         return message_callback
 
     def discovery_callback(self) -> None:
