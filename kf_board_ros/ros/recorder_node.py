@@ -26,12 +26,14 @@ import datetime
 import importlib
 import signal
 import sys
+import threading
 
 import rclpy
 from rcl_interfaces.msg import (
     FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult)
-from rclpy.executors import ExternalShutdownException
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
+from rclpy.signals import SignalHandlerOptions
 from rclpy.qos import (
     DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy)
 
@@ -182,13 +184,22 @@ class RecorderNode(Node):
 def main(args=None) -> None:
     # a file size limit (RLIMIT_FSIZE) must give EFBIG errors, not kill the process
     signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
-    rclpy.init(args=args)
+    # SIGINT/SIGTERM only set a flag, checked between callbacks: rclpy's own handlers raise
+    # KeyboardInterrupt wherever the main thread is, and one raised inside a write left a
+    # half-written MCAP chunk that close() then sealed (a corrupt bag, seen once in the lab)
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
     logger = rclpy.logging.get_logger('recorder')
     node = None
     code = 0
     try:
         node = RecorderNode()
-        rclpy.spin(node)
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        while not stop.is_set() and rclpy.ok():
+            executor.spin_once(timeout_sec=0.1)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except BagWriteError as err:
