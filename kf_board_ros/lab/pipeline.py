@@ -263,9 +263,8 @@ class LabPipeline:
             raise StageError(f'the {name} recorder exited with {code}; last output:\n' +
                              '\n'.join(self.sup.children[recorder].last_lines()))
         self._need(bag / 'metadata.yaml', f'experiment {name}')
-        from kf_board_ros.bag.reader import read_experiment
         from kf_board_ros.lab.compare import run_data
-        exp = read_experiment(bag, NAMESPACE)
+        exp = self._read_bag(bag, f'the {name} recording')
         counts = {k: len(exp.series(k)) for k in ('board/pose', 'slider/pose', 'joint_states',
                                                     'motor/torque_command')}
         empty = [k for k, n in counts.items() if n == 0]
@@ -312,13 +311,20 @@ class LabPipeline:
                 raise StageError(f'the {name} recorder exited with {code}; last output:\n' +
                                  '\n'.join(self.sup.children[recorder].last_lines()))
             self._need(bag / 'metadata.yaml', f'pulley take {i}')
-            from kf_board_ros.bag.reader import read_experiment
-            n = len(read_experiment(bag, NAMESPACE).series('board/pose'))
+            n = len(self._read_bag(bag, f'pulley take {i}').series('board/pose'))
             if n < 50:
                 raise StageError(f'pulley take {i} ({bag}) holds {n} board poses (need >= 50)')
             self.result.takes.append((bag, mass))
             self._progress(f'  pulley take {i}: {mass * 1e3:.0f} g, {bag} ({n} board poses)')
         self._end('calibration', t)
+
+    def _read_bag(self, bag: Path, what: str):
+        from kf_board_ros.bag.errors import BagError
+        from kf_board_ros.bag.reader import read_experiment
+        try:
+            return read_experiment(bag, NAMESPACE)
+        except BagError as err:
+            raise StageError(f'{what} ({bag}) cannot be read: {err}') from err
 
     def _calibration_args(self) -> list[Any]:
         out: list[Any] = []
@@ -446,9 +452,9 @@ class LabPipeline:
     def stage_score(self) -> None:
         """Held-out score: each twin's open-loop prediction of the validation run."""
         t = self._begin('held-out score: the twins predict the validation run (offline)')
-        from kf_board_ros.bag.reader import read_experiment
         from kf_board_ros.lab.compare import predict, run_data
-        data = run_data(read_experiment(self.result.bags['validation'], NAMESPACE), 'validation')
+        data = run_data(self._read_bag(self.result.bags['validation'], 'the validation recording'),
+                        'validation')
         self.predictions = {}
         for name, params in self.twin_params().items():
             pred = predict(params, data)
