@@ -68,6 +68,10 @@ class DoctorConfig:
     do show the part the base parameters cannot absorb); tie_bic: BIC difference within which
     two refitted effects explain the data equally (reported as such);
     bic_min: BIC improvement needed to name a cause; gain_min: held-out gain needed;
+    explains_min, heldout_tolerance: a refit that explains at least ``explains_min`` of the
+    base fit's chi-square excess in-sample may be named although its held-out board RMSE does
+    not improve, if it is at most ``heldout_tolerance`` worse (a measurement effect such as
+    sensor_latency hardly changes the board's free-run prediction);
     contender_fraction: refits whose BIC is within this fraction of the best BIC's gain compete
     on the held-out error (1.0: every refit that passes bic_min and gain_min), and one that
     predicts the held-out span better by ``heldout_decides`` (relative RMSE) wins;
@@ -94,6 +98,8 @@ class DoctorConfig:
     always_refit: tuple[str, ...] = ('static_friction',)
     contender_fraction: float = 1.0
     heldout_decides: float = 0.1
+    explains_min: float = 0.5
+    heldout_tolerance: float = 0.25
     restart_ratio: float = 25.0
     hopeless_ratio: float = 1000.0
     bic_min: float = 10.0
@@ -512,9 +518,16 @@ def diagnose(experiment, params0: BoardParams, *, calibration=None,
         say(f'  delta BIC {-lr + math.log(n):.1f}, held-out RMSE {ho * 1e3:.3f} mm')
     timings['refits'] = time.perf_counter() - t2
     best = None
-    good = [rf for rf in sorted(refits, key=lambda x: x.delta_bic)
-            if rf.delta_bic < -cfg.bic_min
-            and (1.0 - rf.heldout_rmse_m / base_ho if base_ho > 0 else 0.0) > cfg.gain_min]
+    excess = max(base_rss - n, 1.0)      # the base fit's chi-square beyond the noise
+
+    def credible(rf: Refit) -> bool:
+        if not rf.delta_bic < -cfg.bic_min:
+            return False
+        gain = 1.0 - rf.heldout_rmse_m / base_ho if base_ho > 0 else 0.0
+        if gain > cfg.gain_min:
+            return True
+        return rf.lr >= cfg.explains_min * excess and gain > -cfg.heldout_tolerance
+    good = [rf for rf in sorted(refits, key=lambda x: x.delta_bic) if credible(rf)]
     if good:
         best = good[0]
         # near-equivalent in-sample: the held-out error (data no fit saw) decides
