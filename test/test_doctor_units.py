@@ -145,3 +145,24 @@ def test_misfit_verdict_and_unexplained_description():
     text = D.describe_unexplained(D.Diagnostics(**bad))
     assert text.index('sgn_v') < text.index('omega')
     assert '6.20 Hz' in text and '2.00 x the crank' in text
+
+
+def test_an_effect_probe_the_simulator_cannot_integrate_does_not_stop_the_diagnosis(monkeypatch):
+    """A probe that fails (e.g. a step size underflow) costs that effect its column only."""
+    import numpy as np
+    from kf_board_ros.doctor import shooting
+    from kf_board_ros.doctor.doctor import diagnose
+    from kf_board_ros.doctor.errors import DiagnosisError
+    from kf_board_ros.doctor.trials import START, make_trial
+    real = shooting.predict_windows
+
+    def fragile(data, params, *args, **kwargs):
+        if params.rod_mass_fraction != 0.0:
+            raise DiagnosisError('window 0: simulation failed: step size underflow')
+        return real(data, params, *args, **kwargs)
+    monkeypatch.setattr(shooting, 'predict_windows', fragile)
+    trial = make_trial(np.random.default_rng(7), {'viscous_friction': 0.4}, duration=6.0)
+    diag = diagnose(trial.experiment, START, effects=['viscous_friction', 'rod_mass'])
+    rod = next(s for s in diag.screens if s.effect == 'rod_mass')
+    assert rod.lm == 0.0 and not rod.eligible
+    assert diag.discrepancy_detected and diag.cause == 'viscous_friction'

@@ -279,11 +279,20 @@ def linearize(data, params: BoardParams, wset: WindowSet, priors: Priors,
             p2 = params
             col = (res(p2, meas=m)[0] - r0) / h
         else:
-            if field == 'mu_s':
-                p2 = params.replace(mu_s=params.mu_static + h)
-            else:
-                p2 = params.replace(**{field: float(getattr(params, field)) + h})
-            col = (res(p2)[0] - r0) / h
+            col = None
+            # a probe the simulator cannot integrate (e.g. a step size underflow in a chattering
+            # stick-slip) is tried the other way; failing both, the effect gets no column
+            # (screened as not identifiable here) instead of stopping the whole diagnosis
+            for step in (h, -h):
+                base = params.mu_static if field == 'mu_s' else float(getattr(params, field))
+                try:
+                    p2 = params.replace(**{field: base + step})
+                    col = (res(p2)[0] - r0) / step
+                    break
+                except (ModelError, DiagnosisError):
+                    continue
+            if col is None:
+                col = np.zeros_like(r0)
         eff_cols[eid] = col
         eff_steps[eid] = h
     channel = np.concatenate([np.full(pred0.t[c].size, i) for i, c in enumerate(CHANNELS)]
