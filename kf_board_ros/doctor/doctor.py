@@ -65,8 +65,9 @@ class DoctorConfig:
     detect_min: chi-square change a plausible instance must cause to be identifiable here;
     explained_min: fraction of an effect's Jacobian column outside the span of the base
     columns below which it is confounded, unless its score exceeds lm_strong (the data then
-    do show the part the base parameters cannot absorb); tie_bic: BIC difference within which
-    two refitted effects explain the data equally (reported as such);
+    do show the part the base parameters cannot absorb); tie_bic, tie_fraction: two refitted
+    effects whose BIC differ by less than max(tie_bic, tie_fraction x the cause's BIC gain)
+    explain the data equally (reported as such);
     bic_min: BIC improvement needed to name a cause; gain_min: held-out gain needed;
     explains_min, heldout_tolerance: a refit that explains at least ``explains_min`` of the
     base fit's chi-square excess in-sample may be named although its held-out board RMSE does
@@ -95,6 +96,7 @@ class DoctorConfig:
     explained_min: float = 0.03
     lm_strong: float = 150.0
     tie_bic: float = 10.0
+    tie_fraction: float = 0.01
     always_refit: tuple[str, ...] = ('static_friction',)
     contender_fraction: float = 1.0
     heldout_decides: float = 0.1
@@ -139,7 +141,8 @@ class Screen:
 
 @dataclasses.dataclass
 class Refit:
-    """One candidate refitted: its FitResult, parameters, BIC change, held-out RMSE."""
+    """One candidate refitted: its FitResult, parameters, BIC change, held-out RMSE of the
+    board's free run, and the held-out chi-square with the windows' states re-estimated."""
 
     effect: str
     result: object
@@ -148,6 +151,7 @@ class Refit:
     delta_bic: float
     lr: float
     heldout_rmse_m: float
+    heldout_windowed: float = math.nan
 
 
 @dataclasses.dataclass
@@ -198,6 +202,7 @@ class Diagnosis:
                     'params': _report_params(rf.params, rf.result, rf.effect),
                     'delta_bic': rf.delta_bic, 'heldout_rmse_m': rf.heldout_rmse_m,
                     'likelihood_ratio': rf.lr,
+                    'heldout_windowed_chi2': rf.heldout_windowed,
                     'heldout_gain': (1.0 - rf.heldout_rmse_m / self.base_heldout_rmse_m
                                      if self.base_heldout_rmse_m > 0 else None)}
                    for rf in sorted(self.refits, key=lambda x: x.delta_bic)]
@@ -277,6 +282,21 @@ def _heldout(result, data: FitData) -> float:
         return float(score(result, data)['rmse']['x1'])
     except (IdentError, ModelError) as err:
         raise DiagnosisError(f'held-out prediction failed: {err}') from err
+
+
+def _heldout_windowed(params: BoardParams, data: FitData, t_split: float,
+                      sigma: Mapping[str, float], cfg: DoctorConfig) -> float:
+    """Chi-square of the held-out tail with the model fixed at ``params`` and only each
+    shooting window's initial state (and the marker/encoder offsets) fitted: how well the
+    model's dynamics follow data no fit saw, without the free run's drift (a crank phase or
+    board speed error that grows over seconds). inf when it cannot be computed."""
+    try:
+        tail = data.segment(t_split, data.t_end + 1.0)
+        res = fit(tail, params, free={}, sigma=dict(sigma), window=cfg.window,
+                  warmup_window=None, rtol=cfg.rtol, max_nfev=cfg.refit_nfev, workers=cfg.workers)
+    except (IdentError, ModelError):
+        return math.inf
+    return 2.0 * float(res.cost)
 
 
 def _absorbed(lin: Linearization, j: np.ndarray, base_names: Sequence[str], step: float,
@@ -495,6 +515,8 @@ def diagnose(experiment, params0: BoardParams, *, calibration=None,
     ranked += [s for s in screens if s.effect in cfg.always_refit and s not in ranked
                and s.eligible]
     n = lin.n
+    base_hw = _heldout_windowed(base_params, data, t_split, sigma, cfg)
+    inputs['heldout_windowed_base_chi2'] = base_hw
     refits: list[Refit] = []
     t2 = time.perf_counter()
     for s in ranked:
@@ -514,17 +536,23 @@ def diagnose(experiment, params0: BoardParams, *, calibration=None,
         rss = 2.0 * res.cost
         lr = base_rss - rss
         p_ext = _with_latency(res)
-        refits.append(Refit(s.effect, res, p_ext, e.value(p_ext), -lr + math.log(n), lr, ho))
-        say(f'  delta BIC {-lr + math.log(n):.1f}, held-out RMSE {ho * 1e3:.3f} mm')
+        hw = _heldout_windowed(p_ext, data, t_split, sigma, cfg)
+        refits.append(Refit(s.effect, res, p_ext, e.value(p_ext), -lr + math.log(n), lr, ho,
+                            hw))
+        say(f'  delta BIC {-lr + math.log(n):.1f}, held-out RMSE {ho * 1e3:.3f} mm, held-out '
+            f'chi-square (windows refitted) {hw:.0f} (base {base_hw:.0f})')
     timings['refits'] = time.perf_counter() - t2
     best = None
     excess = max(base_rss - n, 1.0)      # the base fit's chi-square beyond the noise
+
+    def windowed_gain(rf: Refit) -> float:
+        return 1.0 - rf.heldout_windowed / base_hw if 0 < base_hw < math.inf else -math.inf
 
     def credible(rf: Refit) -> bool:
         if not rf.delta_bic < -cfg.bic_min:
             return False
         gain = 1.0 - rf.heldout_rmse_m / base_ho if base_ho > 0 else 0.0
-        if gain > cfg.gain_min:
+        if gain > cfg.gain_min or windowed_gain(rf) > cfg.gain_min:
             return True
         return rf.lr >= cfg.explains_min * excess and gain > -cfg.heldout_tolerance
     good = [rf for rf in sorted(refits, key=lambda x: x.delta_bic) if credible(rf)]
@@ -533,8 +561,16 @@ def diagnose(experiment, params0: BoardParams, *, calibration=None,
         # near-equivalent in-sample: the held-out error (data no fit saw) decides
         margin = max(cfg.tie_bic, cfg.contender_fraction * abs(best.delta_bic))
         contenders = [rf for rf in good if rf.delta_bic - best.delta_bic < margin]
+        # first the held-out chi-square with the windows refitted (the dynamics on data no fit
+        # saw), then the free run's board RMSE (the twin's long-horizon prediction)
+        closest = min(contenders, key=lambda x: x.heldout_windowed)
         sharpest = min(contenders, key=lambda x: x.heldout_rmse_m)
-        if sharpest.heldout_rmse_m < (1.0 - cfg.heldout_decides) * best.heldout_rmse_m:
+        if closest.heldout_windowed < (1.0 - cfg.heldout_decides) * best.heldout_windowed:
+            say(f'{best.effect} fits the training span best (delta BIC {best.delta_bic:.0f} vs '
+                f'{closest.delta_bic:.0f}); the held-out chi-square decides for '
+                f'{closest.effect}')
+            best = closest
+        elif sharpest.heldout_rmse_m < (1.0 - cfg.heldout_decides) * best.heldout_rmse_m:
             say(f'{best.effect} fits the training span best (delta BIC {best.delta_bic:.0f} vs '
                 f'{sharpest.delta_bic:.0f}); the held-out error decides for {sharpest.effect}')
             best = sharpest
@@ -543,12 +579,13 @@ def diagnose(experiment, params0: BoardParams, *, calibration=None,
     if best is None:
         reasons.append('no candidate effect gives a significant BIC and held-out gain')
     else:
+        tie = max(cfg.tie_bic, cfg.tie_fraction * abs(best.delta_bic))
         ties = [rf.effect for rf in refits if rf is not best
-                and abs(rf.delta_bic - best.delta_bic) < cfg.tie_bic
+                and abs(rf.delta_bic - best.delta_bic) < tie
                 and rf.delta_bic < -cfg.bic_min]
         if ties:
             reasons.append(f'{", ".join(ties)} explain(s) the data almost as well as '
-                           f'{best.effect} (BIC within {cfg.tie_bic:g}): confounded in this '
+                           f'{best.effect} (BIC within {tie:.0f}): confounded in this '
                            'recording')
             recommendations.append({'effect': best.effect, 'experiment': _STAIRCASE_TEXT,
                                     'why': f'{best.effect} and {", ".join(ties)} are nearly '
