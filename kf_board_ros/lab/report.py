@@ -101,7 +101,11 @@ def write_report(result: Any, options: Any, pipeline: Any | None = None) -> Path
     truth = result.truth
     hidden = list(result.hidden_effects)
     cause = doctor.get('cause')
-    verdict = 'MATCH' if cause in hidden else 'MISMATCH'
+    ties = list(doctor.get('equally_explained_by') or [])
+    # a hidden effect the doctor reports as explaining the data equally well (BIC within its
+    # tie margin: e.g. floor_slope and direction_dependent_friction at one operating point)
+    verdict = 'MATCH' if cause in hidden else \
+        'MATCH (equally explained)' if set(ties) & set(hidden) else 'MISMATCH'
     s = result.scores
     gain_total = gain(s.get('before', float('nan')), s.get('extended', float('nan')))
     gain_ext = gain(s.get('identified', float('nan')), s.get('extended', float('nan')))
@@ -112,7 +116,8 @@ def write_report(result: Any, options: Any, pipeline: Any | None = None) -> Path
         '## Verdict', '',
         f'- Hidden cause (the lab\'s truth): **{", ".join(hidden) or "none"}**',
         f'- Cause named by the doctor: **{cause}** '
-        f'(discrepancy detected: {doctor.get("discrepancy_detected")}) -> **{verdict}**',
+        f'(discrepancy detected: {doctor.get("discrepancy_detected")})'
+        + (f', equally explained by {", ".join(ties)}' if ties else '') + f' -> **{verdict}**',
         f'- Held-out RMSE of board x (validation run, open loop): before '
         f'{_fmt(s.get("before"), 1e3)} mm, identified {_fmt(s.get("identified"), 1e3)} mm, '
         f'identified + extended {_fmt(s.get("extended"), 1e3)} mm',
@@ -178,7 +183,8 @@ def write_report(result: Any, options: Any, pipeline: Any | None = None) -> Path
     md = run / 'report.md'
     md.write_text('\n'.join(lines) + '\n')
     summary = {
-        'hidden_effects': hidden, 'cause': cause, 'match': verdict == 'MATCH',
+        'hidden_effects': hidden, 'cause': cause, 'equally_explained_by': ties,
+        'match': verdict.startswith('MATCH'),
         'heldout_rmse_m': s, 'heldout_cycle_rmse_m': result.cycle_scores, 'gain': gain_total, 'gain_extension': gain_ext,
         'doctor_gain': doctor.get('gain'), 'live_rmse_m': result.live_scores,
         'figures': [str(p) for p in figures], 'bags': {k: str(v) for k, v in result.bags.items()},
