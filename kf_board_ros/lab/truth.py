@@ -48,7 +48,9 @@ EFFECT_RANGES: dict[str, tuple[float, float]] = {
     'wheel_inertia': (0.04, 0.08),           # kg
     'rod_mass': (0.3, 0.5),                  # fraction of m
     'slider_guide_friction': (0.2, 0.4),
-    'motor_torque_speed': (0.001, 0.003),    # N m s/rad beyond the driver's motor model
+    'motor_torque_speed': (0.002, 0.004),    # N m s/rad beyond the driver's motor model (the
+                                             # doctor's plausible range: a weaker one is all
+                                             # absorbed by the torque gain, speed ~ torque)
 }
 
 # Relative spread of the identified parameters between the truth and the twin's values.
