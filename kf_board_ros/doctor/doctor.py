@@ -561,19 +561,21 @@ def diagnose(experiment, params0: BoardParams, *, calibration=None,
         # near-equivalent in-sample: the held-out error (data no fit saw) decides
         margin = max(cfg.tie_bic, cfg.contender_fraction * abs(best.delta_bic))
         contenders = [rf for rf in good if rf.delta_bic - best.delta_bic < margin]
-        # first the held-out chi-square with the windows refitted (the dynamics on data no fit
-        # saw), then the free run's board RMSE (the twin's long-horizon prediction)
-        closest = min(contenders, key=lambda x: x.heldout_windowed)
-        sharpest = min(contenders, key=lambda x: x.heldout_rmse_m)
-        if closest.heldout_windowed < (1.0 - cfg.heldout_decides) * best.heldout_windowed:
+        # two held-out tests: the chi-square with the windows refitted (the dynamics on data
+        # no fit saw) and the free run's board RMSE (the twin's long-horizon prediction). A
+        # contender displaces the best in-sample fit only where both agree: clearly better on
+        # one (by heldout_decides), not worse on the other
+        def beats(rf: Refit) -> bool:
+            k = 1.0 - cfg.heldout_decides
+            w_rf, w_best = rf.heldout_windowed, best.heldout_windowed
+            f_rf, f_best = rf.heldout_rmse_m, best.heldout_rmse_m
+            return (w_rf < k * w_best and f_rf <= f_best) or (f_rf < k * f_best and w_rf <= w_best)
+        better = [rf for rf in contenders if rf is not best and beats(rf)]
+        if better:
+            winner = min(better, key=lambda x: (x.heldout_windowed, x.heldout_rmse_m))
             say(f'{best.effect} fits the training span best (delta BIC {best.delta_bic:.0f} vs '
-                f'{closest.delta_bic:.0f}); the held-out chi-square decides for '
-                f'{closest.effect}')
-            best = closest
-        elif sharpest.heldout_rmse_m < (1.0 - cfg.heldout_decides) * best.heldout_rmse_m:
-            say(f'{best.effect} fits the training span best (delta BIC {best.delta_bic:.0f} vs '
-                f'{sharpest.delta_bic:.0f}); the held-out error decides for {sharpest.effect}')
-            best = sharpest
+                f'{winner.delta_bic:.0f}); both held-out tests favour {winner.effect}')
+            best = winner
     description = None if best is not None else describe_unexplained(diag)
     ties = []
     if best is None:
