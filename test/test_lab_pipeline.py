@@ -219,10 +219,9 @@ def test_whole_lab_run_improves_the_twin(lab_run):
 
 
 @pytest.mark.xfail(strict=False, reason='issue 6 open: on lab recordings the doctor names the '
-                   'hidden cause (or reports it as equally explained) in about 85 % of runs '
-                   '(surveys of all nine ids); rod_mass sometimes takes slider_guide_friction '
-                   'or motor_torque_speed, and a weak motor_torque_speed is all absorbed by the '
-                   'torque gain (reported as confounded)')
+                   'hidden cause, or reports it as equally explained, in 25 of 27 survey runs '
+                   '(all nine ids, three seeds); rod_mass took slider_guide_friction and a '
+                   'weak motor_torque_speed (absorbed by the torque gain) once each')
 def test_whole_lab_run_names_the_hidden_cause(lab_run):
     """The doctor names the effect the lab hid, or reports it as explaining the recording
     equally well (BIC within its tie margin, listed in the report)."""
