@@ -19,12 +19,12 @@ freely, which is the conservative choice for the score test.)
 from __future__ import annotations
 
 import dataclasses
-import math
 from collections.abc import Mapping, Sequence
 
 import numpy as np
 
 from kf_board_ros.doctor.errors import DiagnosisError
+from kf_board_ros.ident.calibration import pull_friction
 from kf_board_ros.model.errors import ModelError
 from kf_board_ros.model.params import BoardParams
 from kf_board_ros.model.simulator import simulate
@@ -71,9 +71,7 @@ class Priors:
             if self.calibration is not None:    # as Eq. 21 would see takes of the model board
                 m_c, force = self.calibration.model_estimate(p)
             else:
-                m_c = p.M + p.m + p.wheel_inertia
-                force = (p.M + p.m) * p.g * (p.mu * math.cos(p.floor_slope)
-                                             + math.sin(p.floor_slope))
+                m_c, force = p.M + p.m + p.wheel_inertia, pull_friction(p)
             out.append((m_c - self.inertial_mass) / self.inertial_mass_se)
             out.append((force - self.friction_force) / self.friction_force_se)
         if self.total_mass is not None:

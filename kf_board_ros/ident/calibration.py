@@ -53,13 +53,9 @@ class TakeFit:
         the pull and the fit sees a smaller mean acceleration -- what the recording shows too.
         0 when W cannot break the static friction in ``params``."""
         w, g = self.hanging_mass, params.g
-        mg = params.M + params.m
-        force = w * g - mg * g * (params.mu * math.cos(params.floor_slope)
-                                  + math.sin(params.floor_slope))
-        if w * g <= params.mu_static * mg * g * math.cos(params.floor_slope) + \
-                mg * g * math.sin(params.floor_slope):
+        if w * g <= pull_friction(params, static=True):
             return 0.0
-        exact = force / (mg + params.wheel_inertia + w)
+        exact = (w * g - pull_friction(params)) / (params.M + params.m + params.wheel_inertia + w)
         if params.viscous_friction == 0.0 or not math.isfinite(self.t_end):
             return exact
         t = np.linspace(0.0, self.t_end, max(self.n, 10))
@@ -113,6 +109,15 @@ class CalibrationResult:
 
 
 # --------------------------------------------------------------------------- generation
+def pull_friction(params: BoardParams, static: bool = False) -> float:
+    """The force a pull along +x must overcome [N] (Eq. 20's F): the board's Coulomb friction
+    mu (M + m) g cos(slope) plus the slope's weight component (M + m) g sin(slope); with
+    ``static`` the breakaway value, mu_s instead of mu."""
+    weight = (params.M + params.m) * params.g
+    mu = params.mu_static if static else params.mu
+    return weight * (mu * math.cos(params.floor_slope) + math.sin(params.floor_slope))
+
+
 def pulley_motion(params: BoardParams, hanging_mass: float, t: np.ndarray) -> np.ndarray:
     """Board displacement [m] at times t [s] after release from rest (t < 0: at rest).
 
@@ -121,17 +126,14 @@ def pulley_motion(params: BoardParams, hanging_mass: float, t: np.ndarray) -> np
     """
     if not (math.isfinite(hanging_mass) and hanging_mass > 0):
         raise CalibrationError(f'hanging mass must be > 0 kg, got {hanging_mass!r}')
-    mg = params.M + params.m
     g = params.g
     c = params.viscous_friction
-    slope = params.floor_slope
-    load = mg * g * math.sin(slope)
-    need = params.mu_static * mg * g * math.cos(slope) + load
+    need = pull_friction(params, static=True)
     if hanging_mass * g <= need:
         raise CalibrationError(f'hanging mass {hanging_mass} kg does not overcome the static '
                                f'friction ({need / g:.4g} kg needed)')
-    m_tot = mg + params.wheel_inertia + hanging_mass
-    f0 = hanging_mass * g - params.mu * mg * g * math.cos(slope) - load
+    m_tot = params.M + params.m + params.wheel_inertia + hanging_mass
+    f0 = hanging_mass * g - pull_friction(params)
     tt = np.maximum(np.asarray(t, dtype=float), 0.0)
     if c == 0.0:
         return 0.5 * f0 / m_tot * tt * tt

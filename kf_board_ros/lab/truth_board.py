@@ -122,7 +122,7 @@ class PulleyTake:
     """
 
     def __init__(self, params: Any, hanging_mass: float, release: float, pull: float) -> None:
-        from kf_board_ros.ident.calibration import pulley_motion
+        from kf_board_ros.ident.calibration import pull_friction, pulley_motion
         from kf_board_ros.ident.errors import CalibrationError
         if not pull > 0:
             raise TruthError(f'pulley take: pull must be > 0 s, got {pull!r}')
@@ -136,10 +136,7 @@ class PulleyTake:
         ends = pulley_motion(params, hanging_mass, [pull - h, pull + h])
         self.x_land, self.v_land = x_land, float(ends[1] - ends[0]) / (2 * h)
         inertial = params.M + params.m + params.wheel_inertia
-        weight = (params.M + params.m) * params.g
-        slope = params.floor_slope
-        self.decel = max((params.mu * weight * math.cos(slope) + weight * math.sin(slope))
-                         / inertial, 1e-3)
+        self.decel = max(pull_friction(params) / inertial, 1e-3)
         self.tau = inertial / params.viscous_friction if params.viscous_friction > 0 else math.inf
         if math.isinf(self.tau):
             self.coast = self.v_land / self.decel
