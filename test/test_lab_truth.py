@@ -312,3 +312,28 @@ def test_truth_board_refuses_bad_pulley_masses():
                             'config/lab_truth.yaml', '--pulley-masses', masses],
                            capture_output=True, text=True, timeout=60)
         assert r.returncode == 2 and 'pulley' in r.stderr, (masses, r.stderr)
+
+
+def test_pulley_takes_on_the_truth_board_continue_from_where_the_board_is():
+    pytest.importorskip('kf_board_ros.ev3.emulator')
+    pytest.importorskip('kf_board_ros.mocap.emulator')
+    from kf_board_ros.lab.truth_board import TruthBoard
+    truth = draw_truth('wheel_inertia', 3, BoardParams.paper_experiment())
+    now = [50.0]
+    board = TruthBoard(truth, clock=lambda: now[0], ev3_port=0, natnet_command_port=0,
+                       data_port=0, multicast=False)
+    try:
+        at_rest = board.plant.pose_at(now[0])
+        first = board.start_pulley(0.06)
+        assert board.source.pose_at(now[0]) == pytest.approx(at_rest)
+        now[0] = first.end + 0.5
+        moved = board.source.pose_at(now[0])
+        assert moved[0] - at_rest[0] == pytest.approx(first.displacement(now[0]))
+        assert moved[1] - at_rest[1] == pytest.approx(moved[0] - at_rest[0])   # slider rides along
+        assert moved[2] == pytest.approx(at_rest[2])
+        second = board.start_pulley(0.08)
+        assert board.source.pose_at(now[0]) == pytest.approx(moved)      # no jump at the start
+        now[0] = second.end + 0.5
+        assert board.source.pose_at(now[0])[0] > moved[0] + 0.05
+    finally:
+        board.close()

@@ -179,25 +179,29 @@ class TruthPoseSource:
         self.rng = rng
         self.origin = origin
         self.calls = 0
-        self.take: PulleyTake | None = None
-        self.take_start = (0.0, 0.0, 0.0)
+        # (the pulley take, the pose it started from), one object so a reader in the mocap
+        # thread never sees a new take with an old start
+        self._take: tuple[PulleyTake, tuple[float, float, float]] | None = None
 
     def start_take(self, take: PulleyTake, pose: tuple[float, float, float]) -> None:
         """From now on report the pulley take ``take`` starting from ``pose`` (x1, x2, z2)."""
-        self.take_start = pose
-        self.take = take
+        self._take = (take, pose)
+
+    def pose_at(self, t: float) -> tuple[float, float, float]:
+        """True (x1, x2, z2) [m] at clock time ``t`` [s]: the plant's, or once a pulley take
+        has begun the take's (crank locked: board and slider move together)."""
+        current = self._take
+        if current is None:
+            return self.plant.pose_at(t)
+        take, (x1, x2, z2) = current
+        dx = take.displacement(t)
+        return x1 + dx, x2 + dx, z2
 
     def __call__(self, t: float) -> Mapping[str, Any]:
         from kf_board_ros.mocap.emulator import BodyPose
         capture = self.origin + t
         self.advance(capture)
-        take = self.take
-        if take is None:
-            x1, x2, z2 = self.plant.pose_at(capture - self.latency)
-        else:   # crank locked, the board pulled: board and slider move together
-            x1, x2, z2 = self.take_start
-            dx = take.displacement(capture - self.latency)
-            x1, x2 = x1 + dx, x2 + dx
+        x1, x2, z2 = self.pose_at(capture - self.latency)
         self.calls += 1
         n = self.hw.mocap_noise
         bo, so = self.hw.board_marker_offset, self.hw.slider_marker_offset
@@ -285,14 +289,9 @@ class TruthBoard:
         with self.brick.lock:
             now = self.clock()
             self.brick.advance_to(now)
-            pose = self.source.take_start if self.source.take is not None else \
-                self.plant.pose_at(now)
-            if self.source.take is not None:    # continue from where the last take left it
-                last = self.source.take
-                pose = (pose[0] + last.displacement(now), pose[1] + last.displacement(now),
-                        pose[2])
             take = PulleyTake(self.truth.params, hanging_mass, now + release, pull)
-            self.source.start_take(take, pose)
+            # from where the board is now (after an earlier take: where that one left it)
+            self.source.start_take(take, self.source.pose_at(now))
         return take
 
     def status(self) -> str:
