@@ -60,7 +60,8 @@ class LabOptions:
     pulley_masses: tuple[float, ...] = (0.05, 0.08)   # [kg] calibration takes (() : none)
 
 
-STAGES = ('truth', 'lab', 'experiments', 'calibration', 'identify', 'doctor', 'score', 'replay', 'report')
+STAGES = ('truth', 'lab', 'experiments', 'calibration', 'identify', 'doctor', 'score', 'replay',
+          'report')
 
 
 @dataclasses.dataclass
@@ -232,13 +233,7 @@ class LabPipeline:
     def run_experiment(self, name: str, source: Path) -> Path:
         """Record one experiment: recorder, then the profile; returns the closed bag."""
         params_file, profile = self._profile_file(name, source)
-        bag = self.o.run_dir / 'bags' / name
-        bag.parent.mkdir(parents=True, exist_ok=True)
-        recorder = f'recorder_{name}'
-        self.sup.start(recorder, 'kf_board_ros.ros.recorder_node', [
-            '--ros-args', '-r', '__node:=' + recorder, '-p', f'output:={bag}',
-            '-p', f'plant_namespace:={NAMESPACE}'], role=f'the recorder of the {name} run')
-        self.sup.wait_for_line(recorder, r'recording to', 60, f'starting the {name} recorder')
+        bag, recorder = self._start_recorder(name, f'the recorder of the {name} run')
         started: dict[str, float] = {}
         last = [0.0]
 
@@ -258,11 +253,7 @@ class LabPipeline:
             context=f'running the {name} experiment', on_wait=show,
             role=f'the torque profile of the {name} run')
         self.sup.watch(0.5, f'recording the end of the {name} run')
-        code = self.sup.stop(recorder)
-        if code not in (0, None):
-            raise StageError(f'the {name} recorder exited with {code}; last output:\n' +
-                             '\n'.join(self.sup.children[recorder].last_lines()))
-        self._need(bag / 'metadata.yaml', f'experiment {name}')
+        self._stop_recorder(recorder, name, bag, f'experiment {name}')
         from kf_board_ros.lab.compare import run_data
         exp = self._read_bag(bag, f'the {name} recording')
         counts = {k: len(exp.series(k)) for k in ('board/pose', 'slider/pose', 'joint_states',
@@ -291,12 +282,7 @@ class LabPipeline:
         t = self._begin('calibration: pulley takes (crank locked, a hanging mass pulls the board)')
         for i, mass in enumerate(self.o.pulley_masses, start=1):
             name = f'pulley_{i}'
-            bag = self.o.run_dir / 'bags' / name
-            recorder = f'recorder_{name}'
-            self.sup.start(recorder, 'kf_board_ros.ros.recorder_node', [
-                '--ros-args', '-r', '__node:=' + recorder, '-p', f'output:={bag}',
-                '-p', f'plant_namespace:={NAMESPACE}'], role=f'the recorder of pulley take {i}')
-            self.sup.wait_for_line(recorder, r'recording to', 60, f'starting the {name} recorder')
+            bag, recorder = self._start_recorder(name, f'the recorder of pulley take {i}')
             # the new recorder's subscriptions match after discovery (seconds under load):
             # wait until it records the board, then some rest before the pull
             self.sup.wait_for_line(recorder, rf'first message on {NAMESPACE}/board/pose', 30,
@@ -306,17 +292,35 @@ class LabPipeline:
             self.sup.wait_for_line('truth_board', rf'^pulley take {i} done$', 30,
                                    f'pulley take {i} ({mass:g} kg)')
             self.sup.watch(0.3, f'recording the end of pulley take {i}')
-            code = self.sup.stop(recorder)
-            if code not in (0, None):
-                raise StageError(f'the {name} recorder exited with {code}; last output:\n' +
-                                 '\n'.join(self.sup.children[recorder].last_lines()))
-            self._need(bag / 'metadata.yaml', f'pulley take {i}')
+            self._stop_recorder(recorder, name, bag, f'pulley take {i}')
             n = len(self._read_bag(bag, f'pulley take {i}').series('board/pose'))
             if n < 50:
                 raise StageError(f'pulley take {i} ({bag}) holds {n} board poses (need >= 50)')
             self.result.takes.append((bag, mass))
             self._progress(f'  pulley take {i}: {mass * 1e3:.0f} g, {bag} ({n} board poses)')
         self._end('calibration', t)
+
+    def _start_recorder(self, name: str, role: str, topics: str | None = None
+                        ) -> tuple[Path, str]:
+        """Start a recorder of the plant topics (and ``topics``, a ROS list literal) into
+        RUN/bags/NAME; returns (bag, child name) once it records."""
+        bag = self.o.run_dir / 'bags' / name
+        bag.parent.mkdir(parents=True, exist_ok=True)
+        recorder = f'recorder_{name}'
+        extra = ['-p', f'topics:={topics}'] if topics else []
+        self.sup.start(recorder, 'kf_board_ros.ros.recorder_node', [
+            '--ros-args', '-r', '__node:=' + recorder, '-p', f'output:={bag}',
+            '-p', f'plant_namespace:={NAMESPACE}', *extra], role=role)
+        self.sup.wait_for_line(recorder, r'recording to', 60, f'starting the {name} recorder')
+        return bag, recorder
+
+    def _stop_recorder(self, recorder: str, name: str, bag: Path, stage: str) -> None:
+        """Stop a recorder; StageError unless it exited cleanly and closed its bag."""
+        code = self.sup.stop(recorder)
+        if code not in (0, None):
+            raise StageError(f'the {name} recorder exited with {code}; last output:\n' +
+                             '\n'.join(self.sup.children[recorder].last_lines()))
+        self._need(bag / 'metadata.yaml', stage)
 
     def _read_bag(self, bag: Path, what: str):
         from kf_board_ros.bag.errors import BagError
@@ -474,7 +478,6 @@ class LabPipeline:
                         'validation run')
         import numpy as np
         bag = self.result.bags['validation']
-        out = self.o.run_dir / 'bags' / 'replay'
         theta0 = float(np.interp(0.0, self.validation_data.t_crank, self.validation_data.theta))
         files = {'before': self.o.twin_params, 'identified': self.result.identified_yaml,
                  'extended': self.result.extended_yaml}
@@ -486,11 +489,7 @@ class LabPipeline:
                 '-p', 'torque:=0.0', '-p', f'theta_0:={theta0!r}', '-p', 'rate:=120.0'],
                 role=f'the {name} twin')
         topics = '[' + ', '.join(f'/twin/{n}/board/pose' for n in TWINS) + ']'
-        self.sup.start('recorder_replay', 'kf_board_ros.ros.recorder_node', [
-            '--ros-args', '-r', '__node:=recorder_replay', '-p', f'output:={out}',
-            '-p', f'plant_namespace:={NAMESPACE}', '-p', f'topics:={topics}'],
-            role='the recorder of the replay')
-        self.sup.wait_for_line('recorder_replay', r'recording to', 60, 'starting the recorder')
+        out, _ = self._start_recorder('replay', 'the recorder of the replay', topics)
         for name in TWINS:
             self.sup.wait_for_line(f'twin_{name}', r'twin running', 60,
                                    f'starting the {name} twin')
