@@ -283,10 +283,6 @@ class LabPipeline:
         for i, mass in enumerate(self.o.pulley_masses, start=1):
             name = f'pulley_{i}'
             bag, recorder = self._start_recorder(name, f'the recorder of pulley take {i}')
-            # the new recorder's subscriptions match after discovery (seconds under load):
-            # wait until it records the board, then some rest before the pull
-            self.sup.wait_for_line(recorder, rf'first message on {NAMESPACE}/board/pose', 30,
-                                   f'the {name} recorder receiving the board pose')
             self.sup.watch(0.5, f'recording the rest before pulley take {i}')
             self.sup.children['truth_board'].signal_group(signal.SIGUSR1)
             self.sup.wait_for_line('truth_board', rf'^pulley take {i} done$', 30,
@@ -300,10 +296,16 @@ class LabPipeline:
             self._progress(f'  pulley take {i}: {mass * 1e3:.0f} g, {bag} ({n} board poses)')
         self._end('calibration', t)
 
-    def _start_recorder(self, name: str, role: str, topics: str | None = None
+    def _start_recorder(self, name: str, role: str, topics: str | None = None,
+                        wait_for: tuple[str, ...] = ('board/pose', 'joint_states')
                         ) -> tuple[Path, str]:
         """Start a recorder of the plant topics (and ``topics``, a ROS list literal) into
-        RUN/bags/NAME; returns (bag, child name) once it records."""
+        RUN/bags/NAME; returns (bag, child name) once it records each of ``wait_for``.
+
+        A new recorder's subscriptions match their publishers one by one after discovery
+        (seconds on a loaded machine): without the wait, a run could start before the board
+        pose was recorded (validation bags with 662 instead of ~1090 board poses, the first
+        3.5 s missing)."""
         bag = self.o.run_dir / 'bags' / name
         bag.parent.mkdir(parents=True, exist_ok=True)
         recorder = f'recorder_{name}'
@@ -312,6 +314,9 @@ class LabPipeline:
             '--ros-args', '-r', '__node:=' + recorder, '-p', f'output:={bag}',
             '-p', f'plant_namespace:={NAMESPACE}', *extra], role=role)
         self.sup.wait_for_line(recorder, r'recording to', 60, f'starting the {name} recorder')
+        for topic in wait_for:
+            self.sup.wait_for_line(recorder, rf'first message on {NAMESPACE}/{topic}$', 30,
+                                   f'the {name} recorder receiving {NAMESPACE}/{topic}')
         return bag, recorder
 
     def _stop_recorder(self, recorder: str, name: str, bag: Path, stage: str) -> None:
@@ -489,7 +494,8 @@ class LabPipeline:
                 '-p', 'torque:=0.0', '-p', f'theta_0:={theta0!r}', '-p', 'rate:=120.0'],
                 role=f'the {name} twin')
         topics = '[' + ', '.join(f'/twin/{n}/board/pose' for n in TWINS) + ']'
-        out, _ = self._start_recorder('replay', 'the recorder of the replay', topics)
+        # (the replayer publishes the plant topics only later: nothing to wait for yet)
+        out, _ = self._start_recorder('replay', 'the recorder of the replay', topics, ())
         for name in TWINS:
             self.sup.wait_for_line(f'twin_{name}', r'twin running', 60,
                                    f'starting the {name} twin')
