@@ -20,7 +20,7 @@ from kf_board_ros.doctor.doctor import DoctorConfig, diagnose
 from kf_board_ros.doctor.errors import DoctorError, ReportWriteError
 from kf_board_ros.doctor.report import write
 from kf_board_ros.ident.calibration import calibrate
-from kf_board_ros.ident.cli import calibration_arg, positive_float
+from kf_board_ros.ident.cli import COMMAND_AT_EFFORT_HELP, calibration_arg, positive_float
 from kf_board_ros.ident.errors import IdentError
 from kf_board_ros.model.errors import ModelError
 from kf_board_ros.model.params import BoardParams, load_params
@@ -53,10 +53,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help='a pulley calibration take (bag) and its hanging mass [kg]; repeat')
     ap.add_argument('--total-mass', type=positive_float, default=None, metavar='KG',
                     help='weighed total mass M + m [kg]')
-    ap.add_argument('--command-at-effort', action='store_true',
-                    help='a command took effect at the joint_states sample whose effort first '
-                         'shows it (motor_driver_node ev3 back end: effort stamped at the tick that '
-                         'applied it); moves each command step there')
+    ap.add_argument('--command-at-effort', action='store_true', help=COMMAND_AT_EFFORT_HELP)
     ap.add_argument('--params', default=None, metavar='FILE',
                     help=f'known constants and starting values (default {DEFAULT_PARAMS})')
     ap.add_argument('--out', default='doctor_out', metavar='DIR', help='output directory')

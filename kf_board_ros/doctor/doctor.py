@@ -432,7 +432,8 @@ def diagnose(experiment, params0: BoardParams, *, calibration=None,
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
     try:
-        data = experiment if isinstance(experiment, FitData) else prepare(experiment, align_commands=align_commands)
+        data = experiment if isinstance(experiment, FitData) else \
+            prepare(experiment, align_commands=align_commands)
     except IdentError as err:
         raise DiagnosisError(f'cannot use the recording: {err}') from err
     cands = {k: EFFECTS[k] for k in (effects or EFFECTS)}

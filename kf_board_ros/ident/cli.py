@@ -45,6 +45,12 @@ def positive_float(text: str) -> float:
     return value
 
 
+COMMAND_AT_EFFORT_HELP = (
+    'a command took effect at the joint_states sample whose effort first shows it '
+    '(motor_driver_node ev3 back end: effort stamped at the tick that applied it); moves each '
+    'command step there')
+
+
 def _free_arg(text: str) -> tuple[str, tuple[float, float] | None]:
     name, sep, bounds = text.partition('=')
     if not name:
@@ -69,10 +75,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help='pulley take (board/pose only) and its hanging mass; two or more')
     p.add_argument('--total-mass', type=positive_float, metavar='KG',
                    help='weighed total mass M + m [kg]')
-    p.add_argument('--command-at-effort', action='store_true',
-                   help='a command took effect at the joint_states sample whose effort first '
-                        'shows it (motor_driver_node ev3 back end: effort stamped at the tick that '
-                        'applied it); moves each command step there')
+    p.add_argument('--command-at-effort', action='store_true', help=COMMAND_AT_EFFORT_HELP)
     p.add_argument('--params', metavar='FILE',
                    help='ROS 2 parameters YAML with the known constants and starting values '
                         '(default: the paper Sec. 3.2 values, config/paper_experiment.yaml)')

@@ -213,9 +213,7 @@ def applied_times(tu: np.ndarray, uu: np.ndarray, te: np.ndarray, effort: np.nda
         crossed = np.nonzero(window & ((effort - 0.5 * (e0 + e1)) * np.sign(e1 - e0) > 0))[0]
         if crossed.size:
             t_new = float(te[crossed[0]])
-            low = out[i - 1]
-            high = tu[i + 1] if i + 1 < tu.size else np.inf
-            if low < t_new < high:
+            if out[i - 1] < t_new < end:
                 out[i] = t_new
     return out
 
