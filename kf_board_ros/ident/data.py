@@ -15,7 +15,8 @@ A command takes effect later than its stamp: the driver applies it at its next c
 (up to one period, 10 ms at 100 Hz, plus the middleware's delivery). From rest, 8 ms of that at
 0.16 N m are 0.1 rad of crank angle. Where joint_states carries the applied torque (effort, as
 the EV3 back end stamps it at the tick that applied it), every clear command step can be moved
-to the first sample whose effort shows it (:func:`applied_times`, ``prepare(align_commands=True)``).
+to the first sample whose effort shows it (:func:`applied_times`,
+``prepare(align_commands=True)``).
 """
 from __future__ import annotations
 

@@ -126,7 +126,8 @@ class PulleyTake:
         from kf_board_ros.ident.errors import CalibrationError
         if not pull > 0:
             raise TruthError(f'pulley take: pull must be > 0 s, got {pull!r}')
-        self.params, self.hanging_mass, self.release, self.pull = params, hanging_mass, release, pull
+        self.params, self.hanging_mass = params, hanging_mass
+        self.release, self.pull = release, pull
         self._motion = pulley_motion
         try:
             x_land = float(pulley_motion(params, hanging_mass, [pull])[0])
@@ -157,7 +158,8 @@ class PulleyTake:
         if math.isinf(self.tau):
             return self.x_land + self.v_land * c - 0.5 * self.decel * c * c
         a, tau = self.decel, self.tau
-        return self.x_land + (self.v_land + a * tau) * tau * (1.0 - math.exp(-c / tau)) - a * tau * c
+        return (self.x_land + (self.v_land + a * tau) * tau * (1.0 - math.exp(-c / tau))
+                - a * tau * c)
 
 
 class TruthPoseSource:
