@@ -204,3 +204,53 @@ def test_optional_time_offset_and_crank_damping():
     texts = ' '.join(d['combination'] for d in report['unidentifiable'])
     assert 'sensor_latency' in texts and 'encoder_offset' in texts
     assert ident.fit.bic() > ident.fit.rss
+
+
+def test_shooting_windows_begin_after_each_command_step():
+    from kf_board_ros.ident.fit import STEP_SETTLE, window_edges
+    tu, uu = np.array([0.0, 2.1, 4.0, 4.2, 7.0]), np.array([0.1, 0.2, 0.2, 0.15, 0.1])
+    edges = window_edges(0.0, 9.0, 1.5, tu, uu)
+    assert edges[0] == 0.0 and edges[-1] == 9.0 and np.all(np.diff(edges) > 0)
+    # a window begins STEP_SETTLE after every change (4.0 repeats the level: no change), except
+    # where that window would be shorter than a quarter window (4.2 is 0.1 s after 4.0: kept)
+    for t in (2.1, 4.2, 7.0):
+        assert np.min(np.abs(edges - (t + STEP_SETTLE))) < 1e-12
+    assert np.min(np.abs(edges - (4.0 + STEP_SETTLE))) > 0.1
+    assert np.all(np.diff(edges) < 1.5 * 1.5) and np.all(np.diff(edges) > 0.25 * 1.5)
+    # a constant command: uniform windows
+    np.testing.assert_allclose(window_edges(0.0, 6.0, 1.5, tu[:1], uu[:1]),
+                               np.linspace(0.0, 6.0, 5))
+
+
+def test_an_unmodelled_torque_transient_at_steps_costs_no_misfit(monkeypatch):
+    """The applied torque lags each command step (half the step for 20 ms, as a driver's
+    back-EMF compensation catching up); the command log shows clean steps. With the truth's
+    parameters held, windows that begin after each step fit the data to the noise; uniform
+    windows carry each step's crank phase offset to the window's end (a false misfit)."""
+    import kf_board_ros.ident.fit as fit_mod
+    from kf_board_ros.bag.experiment import ScalarSeries
+    truth = START.replace(M=0.11, m=0.06, mu=0.09, torque_gain=1.0)
+    tu, uu = staircase([0.16, 0.21, 0.13, 0.18], 2.5)
+    lag = 0.02
+    t_true = np.sort(np.concatenate([tu, tu[1:] + lag]))
+    u_true = np.concatenate([[uu[0]], *[[0.5 * (uu[i - 1] + uu[i]), uu[i]]
+                                        for i in range(1, uu.size)]])
+    run = synthesize(truth, 10.0, np.random.default_rng(8), torque=(t_true, u_true))
+    t_log = np.unique(np.round(np.concatenate([np.arange(0.0, 10.0, 0.02), tu]), 9))
+    clean = ScalarSeries.from_arrays(run.t0 + t_log,
+                                     uu[np.searchsorted(tu, t_log, side='right') - 1])
+    data = prepare(dataclasses.replace(run.experiment, torque_command=clean))
+    assert data.tu.size == uu.size      # the log shows the clean staircase only
+
+    noise = {'x1': 2e-4, 'slider_x': 2e-4, 'slider_z': 2e-4,
+             'theta': np.radians(1.0) / np.sqrt(12.0)}
+
+    def rss_per_sample():
+        res = fit(data, truth, free={}, warmup_window=None, rtol=1e-8, max_nfev=30,
+                  sigma=noise)     # the sensors' noise: held, not re-estimated
+        return 2.0 * res.cost / res.n_residuals
+
+    assert rss_per_sample() < 1.3
+    monkeypatch.setattr(fit_mod, 'window_edges', lambda lo, hi, w, *_: np.linspace(
+        lo, hi, max(1, int(round((hi - lo) / w))) + 1))
+    assert rss_per_sample() > 2.0

@@ -76,6 +76,7 @@ _STATE_SCALE = np.array([1e-3, 1e-2, 1e-2, 0.1])  # nuisance units: x1, theta, v
 _STATE_PRIOR_Z = np.array([5.0, 20.0, 10.0, 30.0])
 _FD_STEP = 1e-5
 _CENTRAL_STEP = 1e-4
+STEP_SETTLE = 0.02   # [s] a window begins this long after a command step (window_edges)
 STATS_RTOL = 1e-11  # integrator tolerance of the Jacobian used for the statistics
 _FAIL_RESIDUAL = 1e3
 
@@ -287,10 +288,36 @@ class _Window:
     y_data: np.ndarray  # (x1, theta_enc, v, omega) at ws from the data
 
 
-def _local_poly(t: np.ndarray, y: np.ndarray, t0: float, half: float) -> tuple[float, float]:
-    """Value and slope at t0 of a quadratic fitted to samples within t0 +- half (widened)."""
+def window_edges(t_lo: float, t_hi: float, window: float, tu: np.ndarray, uu: np.ndarray,
+                 settle: float = STEP_SETTLE) -> np.ndarray:
+    """Shooting window edges [s] over [t_lo, t_hi]: a window begins ``settle`` after each
+    command step (a change of the table tu, uu), and every span between steps is cut into
+    windows of about ``window``.
+
+    The torque transient of a step (the driver's back-EMF compensation catching up with the
+    speed jump, a motor's electrical lag) is not in the model; across a window it leaves a
+    crank phase offset for the rest of the window, while a window that starts after it
+    takes the offset in its fitted initial state.
+    """
+    cuts = [t_lo]
+    for i in range(1, len(tu)):
+        t = float(tu[i]) + settle
+        if uu[i] != uu[i - 1] and cuts[-1] + 0.25 * window < t < t_hi - 0.25 * window:
+            cuts.append(t)
+    cuts.append(t_hi)
+    edges = [t_lo]
+    for a, b in zip(cuts[:-1], cuts[1:]):
+        k = max(1, math.ceil((b - a) / window - 0.1))
+        edges.extend(np.linspace(a, b, k + 1)[1:])
+    return np.asarray(edges)
+
+
+def _local_poly(t: np.ndarray, y: np.ndarray, t0: float, half: float,
+                after: float = -math.inf) -> tuple[float, float]:
+    """Value and slope at t0 of a quadratic fitted to samples within t0 +- half (widened),
+    using only samples from ``after`` on (a command step just before t0: the speed jumped)."""
     for h in (half, 2 * half, 4 * half, 8 * half):
-        sel = np.abs(t - t0) <= h
+        sel = (np.abs(t - t0) <= h) & (t >= after)
         if sel.sum() >= 5:
             c = np.polyfit(t[sel] - t0, y[sel], 2)
             return float(c[2]), float(c[1])
@@ -317,8 +344,9 @@ class _Problem:
         self.failures = 0
         t_lo = min(data.tb[0], data.ts[0] if data.ts.size else data.tb[0], data.te[0])
         t_hi = max(data.tb[-1], data.te[-1]) + 1e-9
-        k = max(1, int(round((t_hi - t_lo) / window)))
-        edges = np.linspace(t_lo, t_hi, k + 1)
+        edges = window_edges(t_lo, t_hi, window, data.tu, data.uu)
+        steps = [float(data.tu[i]) for i in range(1, data.tu.size)
+                 if data.uu[i] != data.uu[i - 1]]
         self.windows: list[_Window] = []
         enc_half = 0.06
         for a, b in zip(edges[:-1], edges[1:]):
@@ -328,8 +356,10 @@ class _Problem:
             if ib.size < 3 or ie.size < 3:
                 continue
             ws, we = a - pad, b + pad
-            x0, v0 = _local_poly(data.tb, data.x1, ws, 0.05)
-            th0, w0 = _local_poly(data.te, data.theta, ws, enc_half)
+            # the state estimates from the data after the last step before ws only
+            after = max((t for t in steps if t <= ws), default=-math.inf)
+            x0, v0 = _local_poly(data.tb, data.x1, ws, 0.05, after)
+            th0, w0 = _local_poly(data.te, data.theta, ws, enc_half, after)
             self.windows.append(_Window(a, b, ws, we, ib, is_, ie,
                                         np.array([x0, th0, v0, w0])))
         if not self.windows:
