@@ -396,6 +396,25 @@ def _line_search(e: Effect, base, s: Screen, train: FitData, wset: WindowSet, pr
     return best
 
 
+def _starts(e: Effect, p: BoardParams, value: float, mu: float) -> list[tuple[float, float]]:
+    """Starting points (effect value, mu) of a refit: the line search's, and the middle of the
+    plausible range on the same side of the null value unless the line search is already
+    near it. The line search holds the base fit's window states, which suit the base model:
+    where the effect changes the motion qualitatively (static friction: stick phases the base
+    model has not) its best value there can lie far from the refit's basin."""
+    lo, hi = e.plausible
+    null = e.null_value(p)
+    if e.param == 'mu_s':
+        mid = p.mu * (1.0 + 0.5 * (lo + hi))
+    else:
+        sign = -1.0 if (not e.one_sided and value < null) else 1.0
+        mid = null + sign * 0.5 * (lo + hi)
+    starts = [(value, mu)]
+    if abs(mid - value) > 0.25 * (hi - lo) * (p.mu if e.param == 'mu_s' else 1.0):
+        starts.append((mid, p.mu))
+    return starts
+
+
 def _start_for(e: Effect, base, value: float, mu: float) -> dict[str, float]:
     start = dict(base.values)
     lo, hi = e.fit_bounds(base.params)
@@ -527,12 +546,22 @@ def diagnose(experiment, params0: BoardParams, *, calibration=None,
         free[name] = bounds
         v0, rss0, mu0 = _line_search(e, base, s, train, wset, priors, cfg.rtol)
         say(f'refit {s.effect} (LM {s.lm:.0f}; start {e.param} = {v0:.4g}, RSS {rss0:.0f})')
+        res = None
+        for v, mu in _starts(e, base.params, v0, mu0):
+            try:
+                trial = fit(train, params0, free=free, start=_start_for(e, base, v, mu),
+                            max_nfev=cfg.refit_nfev, **fit_kw)
+            except (IdentError, ModelError) as err:
+                say(f'  refit of {s.effect} from {e.param} = {v:.4g} failed: {err}')
+                continue
+            if res is None or trial.cost < res.cost:
+                res = trial
+        if res is None:
+            continue
         try:
-            res = fit(train, params0, free=free, start=_start_for(e, base, v0, mu0),
-                      max_nfev=cfg.refit_nfev, **fit_kw)
             ho = _heldout(res, data)
-        except (IdentError, ModelError, DiagnosisError) as err:
-            say(f'  refit of {s.effect} failed: {err}')
+        except DiagnosisError as err:
+            say(f'  refit of {s.effect}: {err}')
             continue
         rss = 2.0 * res.cost
         lr = base_rss - rss
