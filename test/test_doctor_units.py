@@ -166,3 +166,20 @@ def test_an_effect_probe_the_simulator_cannot_integrate_does_not_stop_the_diagno
     rod = next(s for s in diag.screens if s.effect == 'rod_mass')
     assert rod.lm == 0.0 and not rod.eligible
     assert diag.discrepancy_detected and diag.cause == 'viscous_friction'
+
+
+def test_refit_starts_add_mid_plausible_on_the_line_search_side():
+    from kf_board_ros.doctor.doctor import _starts
+    p = BoardParams.paper_experiment()
+    sf = EFFECTS['static_friction']           # relative excess 0.35-0.7: mid 0.525
+    starts = _starts(sf, p, p.mu * 1.175, p.mu * 0.9)
+    assert starts[0] == (p.mu * 1.175, p.mu * 0.9)
+    assert starts[1] == pytest.approx((p.mu * 1.525, p.mu))
+    assert len(_starts(sf, p, p.mu * 1.5, p.mu)) == 1      # already near the middle
+    fs = EFFECTS['floor_slope']               # two-sided: the middle on the side found
+    assert _starts(fs, p, -0.004, p.mu)[1] == pytest.approx((-0.02, p.mu))
+    assert _starts(fs, p, 0.004, p.mu)[1] == pytest.approx((0.02, p.mu))
+    for e in EFFECTS.values():                # every start is inside the refit's bounds
+        for v, _mu in _starts(e, p, e.null_value(p), p.mu):
+            lo, hi = e.fit_bounds(p)
+            assert (lo <= v - p.mu <= hi) if e.param == 'mu_s' else (lo <= v <= hi)
