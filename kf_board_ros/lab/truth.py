@@ -48,9 +48,10 @@ EFFECT_RANGES: dict[str, tuple[float, float]] = {
     'wheel_inertia': (0.04, 0.08),           # kg
     'rod_mass': (0.3, 0.5),                  # fraction of m
     'slider_guide_friction': (0.2, 0.4),
-    'motor_torque_speed': (0.002, 0.004),    # N m s/rad beyond the driver's motor model (the
-                                             # doctor's plausible range: a weaker one is all
-                                             # absorbed by the torque gain, speed ~ torque)
+    'motor_torque_speed': (0.003, 0.005),    # N m s/rad beyond the driver's motor model; the
+                                             # lab's staircase reveals it from ~0.003 on (0.003:
+                                             # chi2 excess 7 sd, named); at 0.0023 the torque
+                                             # gain absorbs it (speed ~ torque): no discrepancy
 }
 
 # Relative spread of the identified parameters between the truth and the twin's values.
