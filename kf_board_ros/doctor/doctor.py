@@ -62,6 +62,7 @@ class DoctorConfig:
     window: shooting window [s]; rtol: integrator tolerance of the fits; max_nfev /
     refit_nfev: iteration limits of the base fit / the refits; workers: threads.
     top_k: candidates refitted; lm_min: score statistic needed to refit a candidate;
+    always_refit: refitted whatever their screening says (threshold effects);
     detect_min: chi-square change a plausible instance must cause to be identifiable here;
     explained_min: fraction of an effect's Jacobian column outside the span of the base
     columns below which it is confounded, unless its score exceeds lm_strong (the data then
@@ -532,8 +533,9 @@ def diagnose(experiment, params0: BoardParams, *, calibration=None,
     # refit the strongest identifiable candidates
     ranked = sorted((s for s in screens if s.eligible and s.lm >= cfg.lm_min),
                     key=lambda s: -s.lm)[:cfg.top_k]
-    ranked += [s for s in screens if s.effect in cfg.always_refit and s not in ranked
-               and s.eligible]
+    # always refitted (static friction): its score and detectability come from a secant at
+    # the base fit's window states, where a threshold effect can look absent
+    ranked += [s for s in screens if s.effect in cfg.always_refit and s not in ranked]
     n = lin.n
     base_hw = _heldout_windowed(base_params, data, t_split, sigma, cfg)
     inputs['heldout_windowed_base_chi2'] = base_hw
