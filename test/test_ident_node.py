@@ -35,6 +35,35 @@ def test_live_buffer_is_bounded_and_refuses_bad_samples():
         LiveBuffer(window=0.0)
 
 
+def test_live_buffer_keeps_the_effort_that_times_command_steps():
+    """Live commands are stamped when received (here 15 ms late); the joint effort shows when
+    each step was applied, and prepare(align_commands=True) moves the steps there."""
+    from kf_board_ros.ident.data import prepare
+    from kf_board_ros.ident.synthetic import staircase
+    tu, uu = staircase([0.16, 0.2, 0.13], 2.0)
+    run = synthesize(TRUTH, 6.0, np.random.default_rng(5), torque=(tu, uu))
+    exp = run.experiment
+    buf = LiveBuffer(window=30.0)
+    for t, p in zip(exp.board.stamp, exp.board.position):
+        buf.add_board(t, *p)
+    for t, p in zip(exp.slider.stamp, exp.slider.position):
+        buf.add_slider(t, *p)
+    for t, th, e in zip(exp.crank.stamp, exp.crank.position, exp.crank.effort):
+        assert buf.add_joint(t, th, e)
+    for t, u in zip(exp.torque_command.stamp, exp.torque_command.value):
+        buf.add_command(t + 0.015, u)
+    assert buf.add_joint(exp.crank.stamp[-1] + 0.01, 0.0)          # effort not reported
+    assert not buf.add_joint(exp.crank.stamp[-1] + 0.02, 0.0, float('inf'))
+    live = buf.experiment()
+    assert np.isnan(live.crank.effort[-1])
+    late = prepare(live)
+    aligned = prepare(live, align_commands=True)
+    steps = run.t0 + tu[1:] - late.t_ref
+    assert np.all(np.abs(late.tu[1:] - steps - 0.015) < 1e-6)
+    lag = aligned.tu[1:] - steps     # the first encoder sample (100 Hz) at or after the step
+    assert np.all((lag >= 0) & (lag < 0.0101))
+
+
 def test_live_identification_with_a_calibration_mass_gives_json():
     from kf_board_ros.ident.live import calibration_prior, identify_buffer
     from kf_board_ros.ident.report import report_dict

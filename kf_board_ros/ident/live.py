@@ -24,7 +24,8 @@ class LiveBuffer:
 
     Samples older than ``window`` [s] before the newest stamp of their stream are dropped,
     and each stream holds at most ``max_samples``. Non-finite or zero stamps/values are
-    refused and counted in ``rejected`` (by stream name).
+    refused and counted in ``rejected`` (by stream name); a joint's effort may be NaN (not
+    reported), not infinite.
     """
 
     STREAMS = ('board/pose', 'slider/pose', 'joint_states', 'motor/torque_command')
@@ -37,8 +38,11 @@ class LiveBuffer:
         self._data = {s: collections.deque(maxlen=max_samples) for s in self.STREAMS}
         self.rejected = dict.fromkeys(self.STREAMS, 0)
 
-    def _add(self, stream: str, stamp: float, values: tuple[float, ...]) -> bool:
-        if not (math.isfinite(stamp) and stamp > 0 and all(math.isfinite(v) for v in values)):
+    def _add(self, stream: str, stamp: float, values: tuple[float, ...],
+             n_required: int | None = None) -> bool:
+        """Append one sample; values past the first ``n_required`` may be NaN (optional)."""
+        required = values if n_required is None else values[:n_required]
+        if not (math.isfinite(stamp) and stamp > 0 and all(math.isfinite(v) for v in required)):
             self.rejected[stream] += 1
             return False
         with self._lock:
@@ -59,9 +63,13 @@ class LiveBuffer:
         """Slider pose [s], [m]; False if refused."""
         return self._add('slider/pose', stamp, (x, y, z))
 
-    def add_joint(self, stamp: float, theta: float) -> bool:
-        """Crank angle [s], [rad]; False if refused."""
-        return self._add('joint_states', stamp, (theta,))
+    def add_joint(self, stamp: float, theta: float, effort: float = math.nan) -> bool:
+        """Crank angle [s], [rad] and the applied torque [N m] (NaN: not reported; used to
+        time command steps, see ``identify(align_commands=True)``); False if refused."""
+        if not math.isfinite(theta) or math.isinf(effort):
+            self.rejected['joint_states'] += 1
+            return False
+        return self._add('joint_states', stamp, (theta, effort), n_required=1)
 
     def add_command(self, stamp: float, torque: float) -> bool:
         """Torque command [s], [N m] (stamp = receive time); False if refused."""
@@ -91,7 +99,7 @@ class LiveBuffer:
                    else ScalarSeries.empty())
         return Experiment(board=PoseSeries.from_arrays(b[:, 0], b[:, 1:4]),
                           slider=PoseSeries.from_arrays(sl[:, 0], sl[:, 1:4]),
-                          crank=JointSeries.from_arrays(j[:, 0], j[:, 1]),
+                          crank=JointSeries.from_arrays(j[:, 0], j[:, 1], effort=j[:, 2]),
                           torque_command=command, source=source)
 
 

@@ -11,7 +11,9 @@ The scale (masses and torque together) needs ``total_mass`` (weighed M + m) or
 ``calibration_mass`` (pulley M_c with ``calibration_mass_se``); without either the result
 says that the scale is not determined. The model parameters (M, m, r, l, I, d_c, g, mu,
 slider_angle, torque, torque_gain) are the known constants and starting values, so the same
-``--params-file`` as the simulator's serves.
+``--params-file`` as the simulator's serves. ``command_at_effort`` (true for
+motor_driver_node's ev3 back end) times each command step by the effort that shows it applied:
+the command's own stamp is its receive time here.
 """
 from __future__ import annotations
 
@@ -75,6 +77,10 @@ class IdentificationNode(Node):
                             'pulley inertial mass M_c = M + m (+ wheels) [kg] (0: none)')
         self._declare_float('calibration_mass_se', 0.001,
                             'standard error of calibration_mass [kg]')
+        self.declare_parameter('command_at_effort', False, ParameterDescriptor(
+            description='time each command step by the first joint_states effort that shows '
+                        'it applied (motor_driver_node ev3 back end; see identify '
+                        '--command-at-effort)'))
         self.declare_parameter('params_out', '', ParameterDescriptor(
             description='write the identified parameters YAML here after each fit (empty: no)'))
         self.add_on_set_parameters_callback(self.parameters_callback)
@@ -152,7 +158,8 @@ class IdentificationNode(Node):
         if i >= len(msg.position):
             self._buffer.rejected['joint_states'] += 1
             return
-        self._buffer.add_joint(_stamp(msg), float(msg.position[i]))
+        effort = float(msg.effort[i]) if i < len(msg.effort) else math.nan
+        self._buffer.add_joint(_stamp(msg), float(msg.position[i]), effort)
 
     def command_callback(self, msg: Float64) -> None:
         self._buffer.add_command(self.get_clock().now().nanoseconds * 1e-9, float(msg.data))
@@ -168,8 +175,9 @@ class IdentificationNode(Node):
             mc = float(self.get_parameter('calibration_mass').value)
             calibration = (calibration_prior(mc, float(
                 self.get_parameter('calibration_mass_se').value)) if mc > 0 else None)
-            ident = identify_buffer(self._buffer, self.params0(), total_mass=total,
-                                    calibration=calibration)
+            ident = identify_buffer(
+                self._buffer, self.params0(), total_mass=total, calibration=calibration,
+                align_commands=bool(self.get_parameter('command_at_effort').value))
             report = report_dict(ident)
             out = str(self.get_parameter('params_out').value)
             if out:
