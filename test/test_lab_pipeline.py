@@ -218,10 +218,6 @@ def test_whole_lab_run_improves_the_twin(lab_run):
     assert rmse['extended'] < rmse['before']
 
 
-@pytest.mark.xfail(strict=False, reason='issue 6 open: on lab recordings the doctor names the '
-                   'hidden cause, or reports it as equally explained, in 25 of 27 survey runs '
-                   '(all nine ids, three seeds); rod_mass took slider_guide_friction and a '
-                   'weak motor_torque_speed (absorbed by the torque gain) once each')
 def test_whole_lab_run_names_the_hidden_cause(lab_run):
     """The doctor names the effect the lab hid, or reports it as explaining the recording
     equally well (BIC within its tie margin, listed in the report)."""
