@@ -288,11 +288,16 @@ class _Window:
     y_data: np.ndarray  # (x1, theta_enc, v, omega) at ws from the data
 
 
+def command_steps(tu: np.ndarray, uu: np.ndarray) -> list[float]:
+    """Times [s] at which the command table (tu, uu) changes its value."""
+    return [float(tu[i]) for i in range(1, len(tu)) if uu[i] != uu[i - 1]]
+
+
 def window_edges(t_lo: float, t_hi: float, window: float, tu: np.ndarray, uu: np.ndarray,
                  settle: float = STEP_SETTLE) -> np.ndarray:
     """Shooting window edges [s] over [t_lo, t_hi]: a window begins ``settle`` after each
-    command step (a change of the table tu, uu), and every span between steps is cut into
-    windows of about ``window``.
+    command step (:func:`command_steps`), and every span between steps is cut into equal
+    windows no longer than 1.1 ``window``.
 
     The torque transient of a step (the driver's back-EMF compensation catching up with the
     speed jump, a motor's electrical lag) is not in the model; across a window it leaves a
@@ -300,9 +305,9 @@ def window_edges(t_lo: float, t_hi: float, window: float, tu: np.ndarray, uu: np
     takes the offset in its fitted initial state.
     """
     cuts = [t_lo]
-    for i in range(1, len(tu)):
-        t = float(tu[i]) + settle
-        if uu[i] != uu[i - 1] and cuts[-1] + 0.25 * window < t < t_hi - 0.25 * window:
+    for step in command_steps(tu, uu):
+        t = step + settle
+        if cuts[-1] + 0.25 * window < t < t_hi - 0.25 * window:
             cuts.append(t)
     cuts.append(t_hi)
     edges = [t_lo]
@@ -345,8 +350,7 @@ class _Problem:
         t_lo = min(data.tb[0], data.ts[0] if data.ts.size else data.tb[0], data.te[0])
         t_hi = max(data.tb[-1], data.te[-1]) + 1e-9
         edges = window_edges(t_lo, t_hi, window, data.tu, data.uu)
-        steps = [float(data.tu[i]) for i in range(1, data.tu.size)
-                 if data.uu[i] != data.uu[i - 1]]
+        steps = command_steps(data.tu, data.uu)
         self.windows: list[_Window] = []
         enc_half = 0.06
         for a, b in zip(edges[:-1], edges[1:]):
