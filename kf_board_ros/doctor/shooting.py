@@ -278,11 +278,11 @@ def linearize(data, params: BoardParams, wset: WindowSet, priors: Priors,
             col = (res(p2, meas=m)[0] - r0) / h
         else:
             col = None
+            base = params.mu_static if field == 'mu_s' else float(getattr(params, field))
             # a probe the simulator cannot integrate (e.g. a step size underflow in a chattering
             # stick-slip) is tried the other way; failing both, the effect gets no column
             # (screened as not identifiable here) instead of stopping the whole diagnosis
             for step in (h, -h):
-                base = params.mu_static if field == 'mu_s' else float(getattr(params, field))
                 try:
                     p2 = params.replace(**{field: base + step})
                     col = (res(p2)[0] - r0) / step

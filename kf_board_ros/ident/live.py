@@ -66,7 +66,7 @@ class LiveBuffer:
     def add_joint(self, stamp: float, theta: float, effort: float = math.nan) -> bool:
         """Crank angle [s], [rad] and the applied torque [N m] (NaN: not reported; used to
         time command steps, see ``identify(align_commands=True)``); False if refused."""
-        if not math.isfinite(theta) or math.isinf(effort):
+        if math.isinf(effort):
             self.rejected['joint_states'] += 1
             return False
         return self._add('joint_states', stamp, (theta, effort), n_required=1)

@@ -129,13 +129,12 @@ class PulleyTake:
         self.params, self.hanging_mass = params, hanging_mass
         self.release, self.pull = release, pull
         self._motion = pulley_motion
+        h = 1e-5
         try:
-            x_land = float(pulley_motion(params, hanging_mass, [pull])[0])
+            before, x_land, after = pulley_motion(params, hanging_mass, [pull - h, pull, pull + h])
         except CalibrationError as err:
             raise TruthError(f'pulley take: {err}') from err
-        h = 1e-5
-        ends = pulley_motion(params, hanging_mass, [pull - h, pull + h])
-        self.x_land, self.v_land = x_land, float(ends[1] - ends[0]) / (2 * h)
+        self.x_land, self.v_land = float(x_land), float(after - before) / (2 * h)
         inertial = params.M + params.m + params.wheel_inertia
         self.decel = max(pull_friction(params) / inertial, 1e-3)
         self.tau = inertial / params.viscous_friction if params.viscous_friction > 0 else math.inf
