@@ -1,5 +1,6 @@
 """The hidden truth: truth files, seeded effect draws, the truth board's plant and pose source,
 and the truth_board process over real loopback sockets (EV3 protocol + NatNet)."""
+import contextlib
 import dataclasses
 import math
 import random
@@ -116,15 +117,25 @@ def test_lab_hardware_garbage_never_crashes(values):
     assert hw.motor_stall_torque > 0 and math.isfinite(hw.mocap_rate)
 
 
-def test_truth_plant_history_and_pose_source():
+@contextlib.contextmanager
+def _offline_truth_board(effect: str, seed: int, t0: float):
+    """(a TruthBoard of a drawn truth on a hand-driven clock, its clock cell now[0] = t0); the
+    servers on free ports, no multicast; closed on exit."""
     pytest.importorskip('kf_board_ros.ev3.emulator')
     pytest.importorskip('kf_board_ros.mocap.emulator')
     from kf_board_ros.lab.truth_board import TruthBoard
-    truth = draw_truth('sensor_latency', 2, BoardParams.paper_experiment())
-    now = [100.0]
-    board = TruthBoard(truth, clock=lambda: now[0], ev3_port=0, natnet_command_port=0,
-                       data_port=0, multicast=False)
+    now = [t0]
+    board = TruthBoard(draw_truth(effect, seed, BoardParams.paper_experiment()),
+                       clock=lambda: now[0], ev3_port=0, natnet_command_port=0, data_port=0,
+                       multicast=False)
     try:
+        yield board, now
+    finally:
+        board.close()
+
+
+def test_truth_plant_history_and_pose_source():
+    with _offline_truth_board('sensor_latency', 2, 100.0) as (board, now):
         brick = board.brick
         out = brick.outputs[0]
         out.running, out.power = True, 60
@@ -134,7 +145,7 @@ def test_truth_plant_history_and_pose_source():
         s = board.plant.stepper
         assert s.x1 > 0.01 and s.omega > 5.0
         # the pose of a capture is the truth's at capture - sensor_latency, plus marker offsets
-        latency = truth.params.sensor_latency
+        latency = board.truth.params.sensor_latency
         x_then = board.plant.pose_at(now[0] - latency)
         board.source.hw = LabHardware(mocap_noise=1e-12)
         poses = board.source(now[0] - board.source.origin)
@@ -143,8 +154,6 @@ def test_truth_plant_history_and_pose_source():
         assert poses['slider'].position[2] == pytest.approx(x_then[2] + 0.012, abs=1e-9)
         assert poses['board'].position[0] < s.x1 + 0.04     # lagging, the board moves forward
         assert board.plant.pose_at(-1e9) == board.plant.pose_at(0.0)   # held at the ends
-    finally:
-        board.close()
 
 
 def _read_until(proc, pattern, timeout=60.0):
@@ -315,14 +324,7 @@ def test_truth_board_refuses_bad_pulley_masses():
 
 
 def test_pulley_takes_on_the_truth_board_continue_from_where_the_board_is():
-    pytest.importorskip('kf_board_ros.ev3.emulator')
-    pytest.importorskip('kf_board_ros.mocap.emulator')
-    from kf_board_ros.lab.truth_board import TruthBoard
-    truth = draw_truth('wheel_inertia', 3, BoardParams.paper_experiment())
-    now = [50.0]
-    board = TruthBoard(truth, clock=lambda: now[0], ev3_port=0, natnet_command_port=0,
-                       data_port=0, multicast=False)
-    try:
+    with _offline_truth_board('wheel_inertia', 3, 50.0) as (board, now):
         at_rest = board.plant.pose_at(now[0])
         first = board.start_pulley(0.06)
         assert board.source.pose_at(now[0]) == pytest.approx(at_rest)
@@ -335,5 +337,3 @@ def test_pulley_takes_on_the_truth_board_continue_from_where_the_board_is():
         assert board.source.pose_at(now[0]) == pytest.approx(moved)      # no jump at the start
         now[0] = second.end + 0.5
         assert board.source.pose_at(now[0])[0] > moved[0] + 0.05
-    finally:
-        board.close()
