@@ -140,3 +140,23 @@ def test_mode_always_agrees_with_the_velocity_under_a_rippled_staircase(seed, ch
     assert np.all(traj.v[traj.mode == STICK] == 0.0)
     assert np.max(np.abs(traj.v)) < 0.4                 # no runaway (walking is ~0.1 m/s)
 
+
+
+def test_a_torque_step_breaks_a_stuck_stepper_away_at_once():
+    """A board stuck at rest whose next torque needs more friction than mu N at once must slip
+    from that instant: the stepper resuming in its stick mode agrees with a fresh run from the
+    same state (which chooses its mode), and the board moves backward first (the crank's
+    spin-up pushes it back). A stale stick mode held it for 0.12 s (lab truth board)."""
+    p = BoardParams.paper_experiment().replace(mu=0.075, theta_0=3.26, torque=0.0)
+    st = BoardStepper(p)
+    for _ in range(1000):                     # 1 s at rest: the crank settles, the board sticks
+        st.advance(1e-3, 0.0)
+    assert st.mode == 'stick' and st.v == 0.0
+    y = st.state()
+    x = []
+    for _ in range(200):
+        st.advance(1e-3, 0.2)
+        x.append(st.x1 - y[0])
+    ref = simulate(p, 0.2, t_out=np.arange(1, 201) * 1e-3, y0=y, torque=0.2, rtol=1e-10)
+    assert min(x[:50]) < -1e-3                # it slipped backward within 50 ms
+    np.testing.assert_allclose(x, ref.x1 - y[0], atol=2e-5)

@@ -256,6 +256,38 @@ def _locate_from(which, mode, t0, y0, f0, t1, y1, f1, a, fa, b, fb, u, pv, ytmp)
     return b
 
 
+_STOP = -2      # _mode_after_jump: the contact is lost under CONTACT_STOP
+
+
+@njit(nogil=True)
+def _mode_after_jump(mode, y, u, pv):
+    """The mode after a jump of the input to ``u`` at state y, valid in ``mode`` before it:
+    ``mode`` while its guards stay positive; a stick whose friction limit is exceeded slips
+    the way the needed friction pushes; a flight re-checks contact; a lost contact is FLIGHT
+    (or _STOP under CONTACT_STOP; CONTACT_LITERAL integrates through)."""
+    ga, gb = _guards(mode, y, u, pv)
+    if ga > 0.0 and gb > 0.0:
+        return mode
+    if mode == STICK and ga <= 0.0:
+        vdot, wdot, nn, ff, freq, pin, pdis = accelerations(STICK, y, u, pv)
+        return SLIP_NEG if freq > 0.0 else SLIP_POS
+    if mode == FLIGHT:
+        return _contact_mode(y, u, pv)
+    if gb <= 0.0 and pv[P_CONTACT] == CONTACT_STOP:
+        return _STOP
+    if gb <= 0.0 and pv[P_CONTACT] != CONTACT_LITERAL:
+        return FLIGHT
+    return mode
+
+
+@njit(nogil=True)
+def _jump_kind(old, new):
+    """Event kind of a mode change at an input jump."""
+    if old == STICK:
+        return EV_BREAKAWAY
+    return EV_CONTACT_LOST if new == FLIGHT else EV_TOUCHDOWN
+
+
 @njit(nogil=True)
 def _record(n_ev, t, kind, old, new, y, ev_t, ev_kind, ev_from, ev_to, ev_y):
     """Append one switching event if there is room; return the new event count."""
@@ -299,6 +331,19 @@ def _integrate(y0, mode0, t0, t_end, pv, tu, uu, interp, t_out, rtol, h_init, ou
     err = np.empty(NY)
     ytmp = np.empty(NY)
     work = np.empty((6, NY))
+    n_out = 0
+    n_ev = 0
+    if mode0 >= 0:
+        # resumed in a given mode (a stepper's next advance) with a new input: the jump of the
+        # input may leave that mode invalid, as at a table breakpoint (a board stuck at rest
+        # must break away when a torque step makes the needed friction exceed mu N at once)
+        new = _mode_after_jump(mode, y, u, pv)
+        if new == _STOP:
+            return ST_CONTACT_STOP, t, y, mode, 0, 0, h_init, 0, 0
+        if new != mode:
+            n_ev = _record(n_ev, t, _jump_kind(mode, new), mode, new, y, ev_t, ev_kind,
+                           ev_from, ev_to, ev_y)
+            mode = new
     rhs(mode, y, u, pv, k1)
     ga, gb = _guards(mode, y, u, pv)
     arm_a = ga > 0.0
@@ -306,8 +351,6 @@ def _integrate(y0, mode0, t0, t_end, pv, tu, uu, interp, t_out, rtol, h_init, ou
     h = h_init
     if h <= 0.0:
         h = 1e-4
-    n_out = 0
-    n_ev = 0
     n_steps = 0
     n_rej = 0
     zeno = 0
@@ -467,26 +510,16 @@ def _integrate(y0, mode0, t0, t_end, pv, tu, uu, interp, t_out, rtol, h_init, ou
                 if u_next != u:
                     u = u_next
                     rhs(mode, y, u, pv, k1)
-                    ga, gb = _guards(mode, y, u, pv)
                     # a jump of the input may leave the mode invalid: re-choose
-                    if ga <= 0.0 or gb <= 0.0:
-                        old = mode
-                        if mode == STICK and ga <= 0.0:
-                            vdot, wdot, nn, ff, freq, pin, pdis = accelerations(STICK, y, u, pv)
-                            mode = SLIP_NEG if freq > 0.0 else SLIP_POS
-                        elif mode == FLIGHT:
-                            mode = _contact_mode(y, u, pv)
-                        elif gb <= 0.0 and pv[P_CONTACT] == CONTACT_STOP:
-                            return ST_CONTACT_STOP, t, y, mode, n_out, n_ev, h, n_steps, n_rej
-                        elif gb <= 0.0 and pv[P_CONTACT] != CONTACT_LITERAL:
-                            mode = FLIGHT
-                        if mode != old:
-                            kind = EV_BREAKAWAY if old == STICK else (
-                                EV_CONTACT_LOST if mode == FLIGHT else EV_TOUCHDOWN)
-                            n_ev = _record(n_ev, t, kind, old, mode, y, ev_t, ev_kind, ev_from,
-                                           ev_to, ev_y)
-                            rhs(mode, y, u, pv, k1)
-                            ga, gb = _guards(mode, y, u, pv)
+                    new = _mode_after_jump(mode, y, u, pv)
+                    if new == _STOP:
+                        return ST_CONTACT_STOP, t, y, mode, n_out, n_ev, h, n_steps, n_rej
+                    if new != mode:
+                        n_ev = _record(n_ev, t, _jump_kind(mode, new), mode, new, y, ev_t,
+                                       ev_kind, ev_from, ev_to, ev_y)
+                        mode = new
+                        rhs(mode, y, u, pv, k1)
+                    ga, gb = _guards(mode, y, u, pv)
                     arm_a = ga > 0.0
                     arm_b = gb > 0.0
             # next step size
