@@ -304,8 +304,12 @@ def _record(n_ev, t, kind, old, new, y, ev_t, ev_kind, ev_from, ev_to, ev_y):
 
 @njit(nogil=True)
 def _integrate(y0, mode0, t0, t_end, pv, tu, uu, interp, t_out, rtol, h_init, out_y,
-               out_mode, out_n, out_f, ev_t, ev_kind, ev_from, ev_to, ev_y, max_steps):
+               out_mode, out_n, out_f, ev_t, ev_kind, ev_from, ev_to, ev_y, max_steps,
+               input_jumped):
     """Integrate the hybrid model from t0 to t_end.
+
+    mode0: the mode at t0 (-1: chosen from the state); ``input_jumped``: the input changed at
+    t0 (a stepper's new torque), so mode0 is re-checked as at a table breakpoint.
 
     Outputs on the grid t_out (increasing, within (t0, t_end]) go to out_y (n, 6), out_mode,
     out_n (normal force), out_f (friction); events go to ev_* (capacity len(ev_t)).
@@ -333,7 +337,7 @@ def _integrate(y0, mode0, t0, t_end, pv, tu, uu, interp, t_out, rtol, h_init, ou
     work = np.empty((6, NY))
     n_out = 0
     n_ev = 0
-    if mode0 >= 0:
+    if mode0 >= 0 and input_jumped:
         # resumed in a given mode (a stepper's next advance) with a new input: the jump of the
         # input may leave that mode invalid, as at a table breakpoint (a board stuck at rest
         # must break away when a torque step makes the needed friction exceed mu N at once)
@@ -676,7 +680,7 @@ def simulate(params: BoardParams, t_end: float, *, dt_out: float = 1e-3,
         (status, t, y, mode, n_o, n_e, h, n_s, n_r) = _integrate(
             y, mode, t, float(t_end), pv, tu, uu, kind, t_out[done:], rtol, h,
             out_y[done:], out_mode[done:], out_n[done:], out_f[done:], ev_t, ev_kind, ev_from,
-            ev_to, ev_y, max_steps)
+            ev_to, ev_y, max_steps, False)
         done += n_o
         steps += n_s
         rejected += n_r
@@ -774,6 +778,7 @@ class BoardStepper:
         if dt == 0:
             return
         self.last_events = []
+        jumped = self._torque != self._uu[0]
         self._tu[0] = self._t
         self._uu[0] = self._torque
         t_end = self._t + dt
@@ -782,7 +787,8 @@ class BoardStepper:
                 self._y, self._mode, self._t, t_end, self._pv, self._tu, self._uu, 0,
                 self._empty, self._rtol, self._h, self._out_y, self._out_i, self._empty,
                 self._empty, self._ev_t, self._ev_kind, self._ev_from, self._ev_to, self._ev_y,
-                10_000_000)
+                10_000_000, jumped)
+            jumped = False        # a resume after a full event buffer: the same input
             self._t, self._y, self._mode, self._h = float(t), y, int(mode), float(h)
             for k, te in zip(self._ev_kind[:n_e], self._ev_t[:n_e]):
                 self.event_counts[EVENT_NAMES[k]] += 1
