@@ -1,6 +1,7 @@
 """The lab report: markdown + PNG (measured vs the twins before/after, the cause, the gain)."""
 from __future__ import annotations
 
+import dataclasses
 import datetime
 import json
 import math
@@ -60,6 +61,244 @@ def _fmt(value: Any, scale: float = 1.0, digits: int = 4) -> str:
     return '-' if value is None else str(value)
 
 
+# Units of the parameters the report shows: the base model's here, every effect parameter's
+# from the doctor's catalogue (kf_board_ros.doctor.effects, where each is defined once).
+_BASE_UNITS = {'M': 'kg', 'm': 'kg', 'mu': '-', 'u': 'N m', 'torque': 'N m', 'torque_gain': '-',
+               'r': 'm', 'l': 'm', 'I': 'kg m^2', 'd_c': 'N m s', 'g': 'm/s^2',
+               'slider_angle': 'rad', 'x1_0': 'm', 'theta_0': 'rad', 'v_0': 'm/s',
+               'omega_0': 'rad/s'}
+_MEANINGS = {
+    'M': 'board mass', 'm': 'internal (slider) mass', 'mu': 'kinetic friction coefficient',
+    'u': "applied crank torque at the take's command level (identify)",
+    'torque': 'constant-torque fallback (the twins are driven by the command log)',
+    'torque_gain': 'applied torque / commanded torque',
+    'mu_s': 'static friction coefficient', 'viscous_friction': 'board-floor viscous coefficient',
+    'mu_backward_delta': 'extra friction coefficient moving backward',
+    'floor_slope': 'floor inclination along x', 'sensor_latency': 'mocap stamp lag',
+    'wheel_inertia': 'horizontal inertia without weight',
+    'rod_mass_fraction': 'fraction of m riding on the rod',
+    'guide_friction': 'Coulomb coefficient slider-guide',
+    'motor_torque_speed': 'torque-speed slope of the motor'}
+TABLE_KEYS = ('M', 'm', 'mu', 'u', 'torque_gain', 'torque', 'mu_s', 'viscous_friction',
+              'mu_backward_delta', 'floor_slope', 'sensor_latency', 'wheel_inertia',
+              'rod_mass_fraction', 'guide_friction', 'motor_torque_speed')
+
+
+def unit_of(name: str) -> str:
+    """SI unit of a parameter shown in the report ('-': dimensionless; '?' unknown)."""
+    if name in _BASE_UNITS:
+        return _BASE_UNITS[name]
+    from kf_board_ros.doctor.effects import EFFECTS
+    for effect in EFFECTS.values():
+        if effect.param == name:
+            return effect.unit
+    return '?'
+
+
+def format_interval(interval: Any, digits: int = 4) -> str:
+    """``[lo, hi]`` of a report.json as text: '[0.1102, 0.1157]', 'not determined' when a bound
+    is missing or infinite (JSON null), '-' without an interval."""
+    if interval is None:
+        return '-'
+    try:
+        lo, hi = interval
+    except (TypeError, ValueError):
+        return f'malformed ({interval!r:.40})'
+    ok = [isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+          for v in (lo, hi)]
+    if not all(ok):
+        return 'not determined'
+    return f'[{lo:.{digits}g}, {hi:.{digits}g}]'
+
+
+def parameter_table(truth_params: Any, twins: dict[str, Any], ident: dict[str, Any]
+                    ) -> list[str]:
+    """Markdown table: parameter, unit, meaning, hidden truth, the three twins, identify's 95 %
+    interval. ``truth_params``: the truth's BoardParams-like (or None); ``twins``: name ->
+    BoardParams of before/identified/extended (missing ones shown '-'); ``ident``: identify's
+    report.json (its ``params`` give ``u``, its ``intervals`` the last column)."""
+    conf = ident.get('confidence', 0.95)
+    conf_text = f'{conf * 100:g} %' if isinstance(conf, (int, float)) else str(conf)
+    lines = [f'| parameter | unit | meaning | hidden truth | twin before | identified | '
+             f'extended | identify {conf_text} interval |',
+             '| --- | --- | --- | ---: | ---: | ---: | ---: | --- |']
+    intervals = ident.get('intervals') or {}
+    ident_params = ident.get('params') or {}
+    for key in TABLE_KEYS:
+        if key == 'u':
+            row = [None, None, ident_params.get('u'), None]
+        else:
+            row = [getattr(truth_params, key, None) if truth_params is not None else None]
+            row += [getattr(twins.get(n), key, None) for n in ('before', 'identified',
+                                                                'extended')]
+            if key == 'mu_s' and truth_params is not None:
+                row[0] = getattr(truth_params, 'mu_static', row[0])
+            if key == 'torque':
+                row[0] = 'command profile'
+        lines.append(f'| {key} | {unit_of(key)} | {_MEANINGS.get(key, "")} | '
+                     + ' | '.join(_fmt(v) for v in row)
+                     + f' | {format_interval(intervals.get(key))} |')
+    extra = sorted(k for k in intervals if k not in TABLE_KEYS)
+    for key in extra:
+        lines.append(f'| {key} | {unit_of(key)} | (identify) | - | - | '
+                     f'{_fmt(ident_params.get(key))} | - | {format_interval(intervals[key])} |')
+    levels = ident.get('u_levels')
+    if isinstance(levels, dict) and levels:
+        lines += ['', 'Applied torque per command level (identify `u_levels`): ' + ', '.join(
+            f'{k} N m -> {_fmt(v)} N m' for k, v in levels.items())]
+    elif isinstance(levels, list) and levels:
+        lines += ['', 'Applied torque per command level (identify `u_levels`): '
+                  + ', '.join(f'{_fmt(v)} N m' for v in levels)]
+    return lines
+
+
+def refit_verdict(entry: dict[str, Any], cause: Any, ties: list[str]) -> str:
+    """How to read one refit of the doctor's ranking."""
+    dbic = entry.get('delta_bic')
+    lr = entry.get('likelihood_ratio')
+    if not isinstance(dbic, (int, float)) or not math.isfinite(dbic):
+        return '**refit failed** (no delta BIC)'
+    if dbic > 0:
+        if isinstance(lr, (int, float)) and lr < 0:
+            return ('**refit failed** (delta BIC > 0: the extended fit ended worse than the '
+                    'base fit it started from)')
+        return ('**rejected** (delta BIC > 0: the extra parameter does not pay for itself; '
+                'the data give no evidence of this effect)')
+    if entry.get('effect') == cause:
+        return 'named cause'
+    if entry.get('effect') in ties:
+        return 'explains the data equally well (tie)'
+    return 'improves the fit, not chosen (the cause fits better or its held-out test failed)'
+
+
+def ranking_table(doctor: dict[str, Any], limit: int = 10) -> list[str]:
+    """The doctor's refits as a markdown table with a verdict per row."""
+    ranking = doctor.get('ranking') or []
+    if not ranking:
+        return []
+    cause = doctor.get('cause')
+    ties = list(doctor.get('equally_explained_by') or [])
+    lines = ['| effect | delta BIC | held-out RMSE [mm] | verdict |',
+             '| --- | ---: | ---: | --- |']
+    for entry in ranking[:limit]:
+        lines.append(f'| {entry.get("effect")} | {_fmt(entry.get("delta_bic"))} | '
+                     f'{_fmt(entry.get("heldout_rmse_m"), 1e3)} | '
+                     f'{refit_verdict(entry, cause, ties)} |')
+    failed = [e for e in ranking[:limit] if not (isinstance(e.get('delta_bic'), (int, float))
+                                                 and e['delta_bic'] <= 0)]
+    lines += ['', 'delta BIC = BIC(extended) - BIC(base) on the identification run: negative '
+              'means the effect explains the data beyond its extra parameter.'
+              + (f' {len(failed)} refit(s) with delta BIC > 0 are not evidence of anything.'
+                 if failed else '')]
+    return lines
+
+
+@dataclasses.dataclass(frozen=True)
+class Take:
+    """What the identification take (the recording identify and the doctor saw) consisted of.
+
+    levels: distinct non-zero commanded torques [N m] in their order; staircase: more than one
+    command level (as the doctor saw it where it says); calibration_takes: pulley takes given;
+    weighed_mass: total mass given [kg] (None: not weighed).
+    """
+
+    levels: tuple[float, ...] = ()
+    staircase: bool = False
+    calibration_takes: int = 0
+    weighed_mass: float | None = None
+
+    def describe(self) -> str:
+        """One line: 'a torque staircase of 3 levels (0.13-0.2 N m), 2 pulley takes, ...'."""
+        if self.staircase:
+            span = (f' ({_fmt(min(self.levels), digits=3)}-{_fmt(max(self.levels), digits=3)} '
+                    'N m)') if self.levels else ''
+            n = f'{len(self.levels)} ' if self.levels else 'several '
+            parts = [f'a torque staircase of {n}levels{span}']
+        elif self.levels:
+            parts = [f'a constant torque command ({_fmt(self.levels[0], digits=3)} N m)']
+        else:
+            parts = ['a constant torque command']
+        parts.append(f'{self.calibration_takes} pulley calibration take(s)'
+                     if self.calibration_takes else 'no pulley calibration take')
+        parts.append(f'the weighed total mass ({_fmt(self.weighed_mass)} kg)'
+                     if self.weighed_mass is not None else 'no weighed mass')
+        return ', '.join(parts)
+
+
+def take_of(result: Any, options: Any, doctor: dict[str, Any]) -> Take:
+    """The identification take from the lab's experiment file, its pulley takes and what the
+    doctor's report.json says it saw (``inputs``: constant_torque, calibration, total_mass)."""
+    levels: list[float] = []
+    path = getattr(options, 'experiment', None)
+    if path is not None:
+        from kf_board_ros.lab.profile import ProfileError, TorqueProfile
+        try:
+            for v in TorqueProfile.from_file(path).values:
+                if v != 0.0 and v not in levels:
+                    levels.append(float(v))
+        except (ProfileError, OSError):
+            levels = []
+    inputs = doctor.get('inputs') or {}
+    constant = inputs.get('constant_torque')
+    staircase = (not constant) if isinstance(constant, bool) else len(levels) > 1
+    takes = len(getattr(result, 'takes', ()) or ())
+    if not takes and inputs.get('calibration'):
+        takes = 1
+    mass = inputs.get('total_mass')
+    return Take(tuple(levels), staircase, takes,
+                float(mass) if isinstance(mass, (int, float)) else None)
+
+
+_NEEDS = {'staircase': 'a torque staircase (several command levels, e.g. 4 steps of 2-3 s)',
+          'calibration': 'pulley calibration takes (paper Eq. 20-21, two or more hanging '
+                         'masses: the inertial mass)',
+          'total_mass': 'the weighed total mass M + m (--total-mass)'}
+
+
+def advice(doctor: dict[str, Any], take: Take) -> list[str]:
+    """What to measure next, from the doctor's recommendations, worded for this take: what
+    the doctor's catalogue asks for and the take already has is never asked for again."""
+    from kf_board_ros.doctor.effects import EFFECTS
+    have = {'staircase': take.staircase, 'calibration': take.calibration_takes > 0,
+            'total_mass': take.weighed_mass is not None}
+    lines = []
+    for rec in doctor.get('recommendations') or []:
+        effect = str(rec.get('effect'))
+        text = str(rec.get('experiment') or '')
+        why = str(rec.get('why') or f'{effect} is not separated in this take')
+        needs = list(EFFECTS[effect].needs) if effect in EFFECTS else []
+        if 'staircase' in text and 'staircase' not in needs:
+            needs.append('staircase')
+        missing = [n for n in needs if not have.get(n, False)]
+        if missing:
+            already = [n for n in needs if n not in missing]
+            line = f'- `{effect}`: {why}. Add ' + '; '.join(_NEEDS[n] for n in missing) + '.'
+            if already:
+                line += ' (The take already has ' + ', '.join(
+                    _NEEDS[n].split(' (')[0] for n in already) + '.)'
+            elif text:
+                line += f" The doctor's catalogue: {text}."
+        elif needs:
+            nxt = []
+            if 'staircase' in needs:
+                span = (f'{_fmt(min(take.levels), digits=3)}-{_fmt(max(take.levels), digits=3)}'
+                        ' N m' if take.levels else 'its levels')
+                nxt.append(f'a staircase over a wider command range than this one ({span}: '
+                           'other crank speeds) with longer steps')
+            only = text.find('only a ')
+            if only >= 0:
+                nxt.append(text[only:].rstrip('.'))
+            nxt = nxt or ['a take at another operating point']
+            line = (f"- `{effect}`: {why}, although the take already is what the doctor's "
+                    f'catalogue asks for ({take.describe()}). Next: ' + '; '.join(nxt) + '.')
+        else:
+            line = f'- `{effect}`: {why}. ' + (f'{text[0].upper()}{text[1:]}.' if text else '')
+        lines.append(line)
+    if not lines:
+        lines.append('- Nothing to add: the doctor found no effect this take leaves confounded.')
+    return lines
+
+
 def _plots(pipeline_data: Any, predictions: dict[str, Any], run_dir: Path) -> list[Path]:
     import matplotlib
     matplotlib.use('Agg')
@@ -93,8 +332,24 @@ def _plots(pipeline_data: Any, predictions: dict[str, Any], run_dir: Path) -> li
     return paths
 
 
+def _link(run: Path, rel: str, label: str) -> str:
+    """A relative markdown link to RUN/rel, or a note that the stage did not write it."""
+    return f'[{label}]({rel})' if (run / rel).exists() else f'{label} (`{rel}` not written)'
+
+
+# figures of the other stages embedded in the lab report (relative to RUN), when written
+STAGE_FIGURES = (('identify/fit.png', 'identify: the fit'),
+                 ('identify/residuals.png', 'identify: residuals'),
+                 ('doctor/residuals.png', 'doctor: residuals of the base model'),
+                 ('doctor/heldout.png', 'doctor: held-out prediction, base vs extended'))
+
+
 def write_report(result: Any, options: Any, pipeline: Any | None = None) -> Path:
-    """Write RUN/report.md (+ PNGs, report.json) from a LabResult; return the markdown path."""
+    """Write RUN/report.md (+ PNGs, report.json) from a LabResult; return the markdown path.
+
+    ``options``: the LabOptions (its ``experiment`` file describes the take; may be None);
+    ``pipeline``: gives ``twin_params()``, ``predictions`` and ``validation_data`` (None: no
+    twin columns, no validation figure)."""
     run = Path(result.run_dir)
     doctor = result.doctor_report or {}
     ident = result.identify_report or {}
@@ -109,11 +364,15 @@ def write_report(result: Any, options: Any, pipeline: Any | None = None) -> Path
     s = result.scores
     gain_total = gain(s.get('before', float('nan')), s.get('extended', float('nan')))
     gain_ext = gain(s.get('identified', float('nan')), s.get('extended', float('nan')))
+    take = take_of(result, options, doctor)
     lines = [
         '# Virtual lab report', '',
         f'Run: `{run}`, {datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M:%S} UTC.',
+        '', 'Stage reports: ' + _link(run, 'identify/report.md', 'identification report')
+        + ', ' + _link(run, 'doctor/report.md', 'model doctor report') + '.',
         '',
         '## Verdict', '',
+        f'- Identification take: {take.describe()}.',
         f'- Hidden cause (the lab\'s truth): **{", ".join(hidden) or "none"}**',
         f'- Cause named by the doctor: **{cause}** '
         f'(discrepancy detected: {doctor.get("discrepancy_detected")})'
@@ -121,58 +380,52 @@ def write_report(result: Any, options: Any, pipeline: Any | None = None) -> Path
         f'- Held-out RMSE of board x (validation run, open loop): before '
         f'{_fmt(s.get("before"), 1e3)} mm, identified {_fmt(s.get("identified"), 1e3)} mm, '
         f'identified + extended {_fmt(s.get("extended"), 1e3)} mm',
-        f'- Gain (1 - after/before): **{_fmt(gain_total, 1, 3)}**; gain of the extension alone '
-        f'(1 - extended/identified): {_fmt(gain_ext, 1, 3)}; the doctor\'s own gain (its '
-        f'held-out split of the identification run): {_fmt(doctor.get("gain"), 1, 3)}',
+        f'- **Gain: {_fmt(gain_total, 1, 3)}**, defined as 1 - RMSE(after) / RMSE(before): the '
+        'held-out RMSE of board x on the validation run (which identify and the doctor never '
+        "saw), after = the identified + extended twin, before = the twin's own parameters "
+        'file. 1 = the misfit is gone, 0 = no better, < 0 = worse.',
+        "- Other ratios (not the gain above): the extension's share, 1 - RMSE(extended) / "
+        f"RMSE(identified) on the same run: {_fmt(gain_ext, 1, 3)}; the doctor's held-out "
+        "score (its report's `gain`: 1 - extended / base model RMSE on the held-out tail of "
+        f'the identification run): {_fmt(doctor.get("gain"), 1, 3)}.',
         '- Held-out RMSE averaged over each crank revolution (walking progress, insensitive to '
-        'the phase within a cycle): ' + ', '.join(
-            f'{k} {_fmt(v, 1e3)} mm' for k, v in result.cycle_scores.items()),
+        'the phase within a cycle): ' + (', '.join(
+            f'{k} {_fmt(v, 1e3)} mm' for k, v in result.cycle_scores.items()) or '-'),
     ]
     if result.live_scores:
         lines.append('- Live twins (sim_node) beside the replayed validation run, RMSE of board '
                      'x: ' + ', '.join(f'{k} {_fmt(v, 1e3)} mm'
                                        for k, v in result.live_scores.items()))
-    lines += ['', '## Parameters', '',
-              '| parameter | hidden truth | twin before | identified | extended |',
-              '| --- | --- | --- | --- | --- |']
     params = {}
     if pipeline is not None:
         try:
             params = pipeline.twin_params()
-        except (OSError, ValueError):
+        except (OSError, ValueError, AssertionError):
             params = {}
-    keys = ['M', 'm', 'mu', 'torque', 'mu_s', 'viscous_friction', 'mu_backward_delta',
-            'floor_slope', 'sensor_latency', 'wheel_inertia', 'rod_mass_fraction',
-            'guide_friction', 'motor_torque_speed', 'torque_gain']
-    for key in keys:
-        row = [getattr(truth.params, key, None) if truth else None]
-        row += [getattr(params.get(n), key, None) if params.get(n) is not None else None
-                for n in ('before', 'identified', 'extended')]
-        if key == 'mu_s' and truth is not None:
-            row[0] = truth.params.mu_static
-        if key == 'torque':
-            row[0] = 'commanded profile'
-        lines.append(f'| {key} | ' + ' | '.join(_fmt(v) for v in row) + ' |')
-    if 'intervals' in ident:
-        lines += ['', f'Identify intervals: `{json.dumps(ident["intervals"])[:400]}`']
-    ranking = doctor.get('ranking') or []
+    lines += ['', '## Parameters', '']
+    lines += parameter_table(truth.params if truth else None, params, ident)
+    lines += ['', "Units SI (- : dimensionless). Intervals: identify's, conditional on the "
+              'fixed parameters; "not determined": the data do not bound it.']
+    ranking = ranking_table(doctor)
     if ranking:
-        lines += ['', '## Doctor ranking', '', '| effect | delta BIC | held-out RMSE [mm] |',
-                  '| --- | --- | --- |']
-        for entry in ranking[:10]:
-            lines.append(f'| {entry.get("effect")} | {_fmt(entry.get("delta_bic"))} | '
-                         f'{_fmt(entry.get("heldout_rmse_m"), 1e3)} |')
+        lines += ['', '## Doctor ranking (refits on the identification run)', ''] + ranking
+    lines += ['', '## What to measure next', ''] + advice(doctor, take)
     figures = []
     if pipeline is not None and getattr(pipeline, 'predictions', None):
         figures = _plots(pipeline.validation_data, pipeline.predictions, run)
-    if figures:
-        lines += ['', '## Figures', ''] + [f'![{p.stem}]({p.name})' for p in figures]
+    embedded = [(p.name, p.stem.replace('_', ' ')) for p in figures]
+    embedded += [(rel, label) for rel, label in STAGE_FIGURES if (run / rel).exists()]
+    if embedded:
+        lines += ['', '## Figures', '']
+        for rel, label in embedded:
+            lines += [f'![{label}]({rel})', '']
     lines += ['', '## Files', '']
     for name, bag in result.bags.items():
         lines.append(f'- bag `{name}`: `{bag}`')
     for label, path in (('identified parameters', result.identified_yaml),
                         ('extended parameters', result.extended_yaml),
-                        ('doctor report', run / 'doctor' / 'report.json'),
+                        ('identification report (JSON)', run / 'identify' / 'report.json'),
+                        ('doctor report (JSON)', run / 'doctor' / 'report.json'),
                         ('hidden truth', run / 'truth' / 'truth.yaml'),
                         ('child logs', run / 'logs')):
         if path is not None:
@@ -185,8 +438,10 @@ def write_report(result: Any, options: Any, pipeline: Any | None = None) -> Path
     summary = {
         'hidden_effects': hidden, 'cause': cause, 'equally_explained_by': ties,
         'match': verdict.startswith('MATCH'),
-        'heldout_rmse_m': s, 'heldout_cycle_rmse_m': result.cycle_scores, 'gain': gain_total, 'gain_extension': gain_ext,
-        'doctor_gain': doctor.get('gain'), 'live_rmse_m': result.live_scores,
+        'heldout_rmse_m': s, 'heldout_cycle_rmse_m': result.cycle_scores, 'gain': gain_total,
+        'gain_definition': '1 - heldout_rmse_m.extended / heldout_rmse_m.before',
+        'gain_extension': gain_ext, 'doctor_gain': doctor.get('gain'),
+        'live_rmse_m': result.live_scores,
         'figures': [str(p) for p in figures], 'bags': {k: str(v) for k, v in result.bags.items()},
         'stage_times_s': result.stage_times,
     }
