@@ -102,10 +102,13 @@ def test_staircase_torque_with_known_total_mass_recovers_the_gain():
     lo, hi = report['intervals']['torque_gain']
     assert lo <= 0.9 <= hi
     _check_recovery(report, truth, names=('M', 'm', 'mu'))
-    # u = gain x the time-weighted mean command over the fitted 70 % (0 .. 4.2 s)
-    mean_cmd = (0.17 * 2.0 + 0.21 * 2.0 + 0.19 * 0.2) / 4.2
+    # u = gain x the take's walking level: the time-weighted mean of the three levels over the
+    # whole take (interfaces.md), one applied torque per level in u_levels
+    mean_cmd = (0.17 + 0.21 + 0.19) / 3
     assert report['params']['u'] == pytest.approx(report['params']['torque_gain'] * mean_cmd,
                                                   rel=0.01)
+    assert report['u_levels'] == pytest.approx(
+        [report['params']['torque_gain'] * c for c in (0.17, 0.21, 0.19)])
 
 
 def test_without_calibration_or_mass_the_scale_is_flagged_unidentifiable():

@@ -77,6 +77,35 @@ class FitData:
             return float(self.uu[-1])
         return float(np.sum(w * self.uu) / w.sum())
 
+    def command_levels(self) -> list[tuple[float, float]]:
+        """The walking levels of the command table: (command [N m], time held [s]) of every
+        distinct non-zero value held within the data span, in order of first appearance.
+
+        A rest at zero command (before the motor starts, after it stops) is not a level: the
+        board does not walk there (interfaces.md: u is the torque at the take's level).
+        """
+        if self.uu.size == 0:
+            return []
+        edges = np.clip(np.concatenate([self.tu, [self.t_end]]), self.t_start, self.t_end)
+        held = np.diff(edges)
+        tiny = 1e-12 * max(1.0, float(np.max(np.abs(self.uu))))
+        levels: dict[float, float] = {}
+        for value, dt in zip(self.uu, held):
+            if abs(value) > tiny and dt > 0:
+                levels[float(value)] = levels.get(float(value), 0.0) + float(dt)
+        return list(levels.items())
+
+    def walking_command(self) -> float:
+        """The take's command level while the board walks [N m]: the single non-zero level,
+        or the time-weighted mean of several (a staircase; see :meth:`command_levels`); a
+        leading or trailing rest at zero does not dilute it. nan without a command log; the
+        time mean when the command is zero throughout."""
+        levels = self.command_levels()
+        if not levels:
+            return self.mean_command()
+        total = sum(dt for _, dt in levels)
+        return float(sum(v * dt for v, dt in levels) / total)
+
     def segment(self, t_lo: float, t_hi: float) -> FitData:
         """The samples with t_lo <= t < t_hi (the command table is kept whole)."""
         b = (self.tb >= t_lo) & (self.tb < t_hi)

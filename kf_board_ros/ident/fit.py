@@ -143,7 +143,7 @@ class FitResult:
     scale: summary of the scale direction (members, sd of the common log-scale, anchored_by).
     sigma: noise std per channel used as weights; train: ChannelTrace per channel of the
         fitted segment (multiple-shooting predictions); u: applied torque [N m] (gain x
-        time-weighted mean command); shooting: (sim start, first sample, end, sim end) [s]
+        the walking command level); shooting: (sim start, first sample, end, sim end) [s]
         per window; window_states: fitted (x1 marker, theta encoder, v, omega) at each sim
         start; measurement: slider_offset_x/z [m], encoder_offset [rad], sensor_latency [s];
         cost, nfev, success, message, wall_time [s], n_residuals, simulation_failures;
@@ -802,7 +802,7 @@ def fit(data: FitData | object, params0: BoardParams,
         intervals = {n: (values[n] - 1.96 * std[n], values[n] + 1.96 * std[n])
                      for n in space.names}
         gain = params.torque_gain
-        u_cmd = data.mean_command() if (data.uu.size and not data.constant_torque) \
+        u_cmd = data.walking_command() if (data.uu.size and not data.constant_torque) \
             else params.torque
         return FitResult(
             params=params, values={n: float(v) for n, v in values.items()}, std=std,

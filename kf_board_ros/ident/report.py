@@ -98,21 +98,44 @@ def warnings_for(ident: Identification) -> list[str]:
     return out
 
 
+def applied_torque(ident: Identification) -> tuple[float, list[dict]]:
+    """u and the command levels (interfaces.md): u is the torque gain x the take's command
+    level while the board walks (over the whole take, a rest at zero command excluded; the
+    time-weighted mean of the levels of a staircase); each level: command [N m], time held
+    [s], applied torque u [N m]. A constant torque (no command log): u = gain x torque."""
+    res = ident.fit
+    gain = res.params.torque_gain
+    if not ident.data.uu.size or ident.data.constant_torque:
+        return gain * res.params.torque, []
+    levels = [{'command': c, 'duration_s': dt, 'u': gain * c}
+              for c, dt in ident.data.command_levels()]
+    return gain * ident.data.walking_command(), levels
+
+
 def report_dict(ident: Identification) -> dict:
     """The JSON report as a dict (JSON-safe: inf/NaN become None)."""
     res = ident.fit
-    params = {'M': res.params.M, 'm': res.params.m, 'u': res.u, 'mu': res.params.mu}
+    u, levels = applied_torque(ident)
+    params = {'M': res.params.M, 'm': res.params.m, 'u': u, 'mu': res.params.mu}
     for name, value in res.values.items():
         params.setdefault(name, value)
     intervals = {n: [_num(lo), _num(hi)] for n, (lo, hi) in res.intervals.items()}
     std = {n: _num(v) for n, v in res.std.items()}
-    # u's interval: from torque (constant command) or torque_gain (command log)
+    # u's interval (and each level's): from torque (constant command) or torque_gain
+    # (command log): u = k x the fitted value with k the torque gain or the command level
     for src in ('torque', 'torque_gain'):
         if src in res.values and res.values[src] > 0:
-            k = res.u / res.values[src]
-            intervals['u'] = [_num(k * res.intervals[src][0]), _num(k * res.intervals[src][1])]
+            lo, hi = res.intervals[src]
+            k = u / res.values[src]
+            intervals['u'] = [_num(k * lo), _num(k * hi)]
             std['u'] = _num(k * res.std[src])
+            if src == 'torque_gain':
+                for level in levels:
+                    level['interval'] = [_num(level['command'] * lo),
+                                         _num(level['command'] * hi)]
             break
+    if levels:
+        intervals['u_levels'] = [level.get('interval', [None, None]) for level in levels]
     heldout_fp = ident.heldout_fit_percent()
     heldout_rmse = ident.heldout_rmse()
     return json_safe({
@@ -122,6 +145,8 @@ def report_dict(ident: Identification) -> dict:
         'confidence': 0.95,
         'free': list(res.names),
         'measurement': {k: _num(v) for k, v in res.measurement.items()},
+        'u_levels': [level['u'] for level in levels] if levels else None,
+        'command_levels': levels,
         'fit_percent': {'train': {c: _num(v) for c, v in res.fit_percent().items()},
                         'heldout': {c: _num(v) for c, v in heldout_fp.items()}},
         'rmse': {'train': {c: _num(tr.rmse()) for c, tr in res.train.items()},
@@ -148,7 +173,8 @@ def report_dict(ident: Identification) -> dict:
                              'encoder': int(ident.data.te.size),
                              'command_changes': int(ident.data.tu.size)}},
         'solver': {'cost': res.cost, 'rss': res.rss, 'n_data': res.n_data,
-                   'n_params': res.n_params, 'bic': res.bic(), 'nfev': res.nfev, 'success': res.success,
+                   'n_params': res.n_params, 'bic': res.bic(), 'nfev': res.nfev,
+                   'success': res.success,
                    'message': res.message, 'wall_time_s': res.wall_time,
                    'n_residuals': res.n_residuals, 'windows': len(res.shooting),
                    'simulation_failures': res.simulation_failures, 'rtol': res.rtol},
@@ -169,6 +195,10 @@ def markdown(ident: Identification, report: dict, plots: list[str]) -> str:
         sds = '-' if name not in report['std'] else ('inf' if sd is None else f'{sd:.3g}')
         lines.append(f'| {name} | {value:.6g} | {sds} | {ivs} |' if value is not None
                      else f'| {name} | - | {sds} | {ivs} |')
+    if report['u_levels']:
+        lines += ['', 'u_levels (applied torque per command level): ' + ', '.join(
+            f'{lv["command"]:.4g} N m x gain -> {lv["u"]:.5g} N m ({lv["duration_s"]:.2f} s)'
+            for lv in report['command_levels'])]
     if report['warnings']:
         lines += ['', '**Warnings:**', ''] + [f'- {w}' for w in report['warnings']]
     lines += ['', 'Intervals are conditional on the fixed parameters (r, l, I, d_c, slider angle, '
@@ -274,7 +304,8 @@ def write(ident: Identification, out_dir: str | Path, *, plots: bool = True) -> 
     report = report_dict(ident)
     res = ident.fit
     header = (f'identified by kf_board_ros identify from {ident.data.source}\n'
-              f'M = {res.params.M:.6g} kg, m = {res.params.m:.6g} kg, u = {res.u:.6g} N m, '
+              f'M = {res.params.M:.6g} kg, m = {res.params.m:.6g} kg, '
+              f'u = {report["params"]["u"]:.6g} N m, '
               f'mu = {res.params.mu:.6g}')
     extra = None
     if ident.data.tu.size and not ident.data.constant_torque:
