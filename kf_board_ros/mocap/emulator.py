@@ -5,7 +5,9 @@ It answers NAT_CONNECT (NAT_SERVERINFO), NAT_REQUEST_MODELDEF (NAT_MODELDEF, wit
 to skip), NAT_KEEPALIVE, NAT_REQUEST ``FrameRate`` and NAT_DISCONNECT on its command port, and
 streams NAT_FRAMEOFDATA of a chosen bitstream version at a set rate, multicast (to the group,
 TTL 0: never leaves the host) or unicast (to each connected client's command socket, or its data
-port), from an injected pose source.  Jitter, loss and corruption can be injected.
+port), from an injected pose source.  Jitter, loss and corruption can be injected.  Requests
+are read like Motive reads them (:func:`natnet.unpack_request`: trailing NULs after the declared
+payload, as OptiTrack's SDK Python client sends, are ignored); keep-alives get no reply.
 
 Host-clock ticks are realistic: the frame is captured (mid-exposure) ``latency`` seconds before
 it is transmitted, data-received lies in between, all on a host clock with its own epoch at
@@ -270,7 +272,7 @@ class NatNetEmulator:
     def handle_command(self, data: bytes, source: tuple[str, int]) -> bytes | None:
         """Answer one command datagram (None: no reply)."""
         try:
-            message_id, payload = natnet.unpack_packet(data)
+            message_id, payload = natnet.unpack_request(data)
         except NatNetError:
             self.stats.bad_requests += 1
             return None

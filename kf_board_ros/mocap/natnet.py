@@ -200,6 +200,29 @@ def unpack_packet(data: bytes) -> tuple[int, bytes]:
     return message_id, bytes(data[_HEADER.size:])
 
 
+def unpack_request(data: bytes) -> tuple[int, bytes]:
+    """Split a client request into (message id, payload), as Motive reads its command port.
+
+    Like :func:`unpack_packet`, but NUL bytes after the declared payload are ignored: OptiTrack's
+    NatNet SDK Python client (PyPI ``natnetsdk``) sends NAT_REQUEST_MODELDEF and NAT_KEEPALIVE
+    with nDataBytes 0 followed by one NUL byte, and the PyPI ``natnet`` client declares that NUL
+    (nDataBytes 1).  A payload shorter than declared, or extra bytes that are not NUL, are
+    malformed.
+    """
+    if len(data) < _HEADER.size:
+        raise NatNetError(f'request of {len(data)} bytes is shorter than the header')
+    if len(data) > MAX_PACKET_SIZE:
+        raise NatNetError(f'request of {len(data)} bytes exceeds {MAX_PACKET_SIZE}')
+    message_id, size = _HEADER.unpack_from(data, 0)
+    carried = len(data) - _HEADER.size
+    if size > carried:
+        raise NatNetError(f'request declares {size} payload bytes but carries {carried}')
+    end = _HEADER.size + size
+    if any(data[end:]):
+        raise NatNetError(f'request carries {carried - size} bytes after its declared payload')
+    return message_id, bytes(data[_HEADER.size:end])
+
+
 def _cstring(buf: bytes, off: int, end: int) -> tuple[str, int]:
     """Read a NUL-terminated UTF-8 string at off; return (text, offset after the NUL)."""
     stop = buf.find(b'\0', off, end)
