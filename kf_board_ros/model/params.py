@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
+import sys
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
@@ -269,21 +271,150 @@ def field_names() -> tuple[str, ...]:
     return tuple(f.name for f in dataclasses.fields(BoardParams))
 
 
+# ------------------------------------------------------------------ ROS parameter YAML
+# The scalars of a parameters file typed as rcl's parser (rcl_yaml_param_parser, what
+# ``--ros-args --params-file`` and so every node uses) types them, not as YAML 1.1 does: a plain
+# scalar is a bool if it is one of these words, else an integer if C strtol (base 0) reads all of
+# it, else a double if strtod does (in range), else a string; quoted or !!str: a string. So
+# ``1e-1`` is the double 0.1 (YAML 1.1: a string), ``010`` the integer 8, ``~``/``null`` strings.
+_RCL_TRUE = frozenset({'Y', 'y', 'yes', 'Yes', 'YES', 'true', 'True', 'TRUE', 'on', 'On', 'ON'})
+_RCL_FALSE = frozenset({'N', 'n', 'no', 'No', 'NO', 'false', 'False', 'FALSE', 'off', 'Off',
+                        'OFF'})
+_STRTOL = re.compile(r'[+-]?(0[xX][0-9a-fA-F]+|0[0-7]*|[1-9][0-9]*)')
+_STRTOD_DEC = re.compile(r'[+-]?([0-9]+\.?[0-9]*|\.[0-9]+)([eE][+-]?[0-9]+)?')
+_STRTOD_HEX = re.compile(r'[+-]?0[xX]([0-9a-fA-F]+\.?[0-9a-fA-F]*|\.[0-9a-fA-F]+)'
+                         r'([pP][+-]?[0-9]+)?')
+_STRTOD_SPECIAL = re.compile(r'([+-]?)(inf|infinity|nan(\([0-9A-Za-z_]*\))?)', re.IGNORECASE)
+_YAML_SPECIAL = {'.inf': math.inf, '.Inf': math.inf, '.INF': math.inf, '+.inf': math.inf,
+                 '+.Inf': math.inf, '+.INF': math.inf, '-.inf': -math.inf, '-.Inf': -math.inf,
+                 '-.INF': -math.inf, '.nan': math.nan, '.NaN': math.nan, '.NAN': math.nan}
+_PLAIN_TAG = '!kf_board_ros/plain'
+_STR_TAG = 'tag:yaml.org,2002:str'
+_MAX_NODES = 100_000            # an alias "bomb" (nested aliases expanding exponentially)
+
+
+class _RosParamLoader(yaml.SafeLoader):
+    """PyYAML's safe composer, with plain (untagged, unquoted) scalars left for rcl typing."""
+
+    def resolve(self, kind, value, implicit):  # noqa: D102 (PyYAML hook)
+        if kind is yaml.ScalarNode and implicit[0]:
+            return _PLAIN_TAG
+        return super().resolve(kind, value, implicit)
+
+
+def rcl_scalar(text: str) -> bool | int | float | str:
+    """The value rcl gives a plain YAML scalar of a parameters file (see the rules above)."""
+    if text in _RCL_TRUE:
+        return True
+    if text in _RCL_FALSE:
+        return False
+    if _STRTOL.fullmatch(text):
+        body = text.lstrip('+-')
+        sign = -1 if text.startswith('-') else 1
+        if body[:2] in ('0x', '0X'):
+            value = int(body, 16)
+        elif len(body) > 1 and body[0] == '0':
+            value = int(body, 8)
+        else:
+            value = int(body)
+        value *= sign
+        if -2 ** 63 <= value < 2 ** 63:
+            return value
+        # out of int64 range: strtol fails, strtod reads it (below)
+    if text in _YAML_SPECIAL:
+        return _YAML_SPECIAL[text]
+    special = _STRTOD_SPECIAL.fullmatch(text)
+    if special:
+        value = math.nan if special.group(2).lower().startswith('nan') else math.inf
+        return -value if special.group(1) == '-' else value
+    if _STRTOD_DEC.fullmatch(text) or _STRTOD_HEX.fullmatch(text):
+        try:
+            value = float.fromhex(text) if 'x' in text.lower() else float(text)
+        except (ValueError, OverflowError):
+            return text
+        tiny = value != 0.0 and abs(value) < sys.float_info.min
+        zero = value == 0.0 and any(c in '123456789abcdefABCDEF' for c in
+                                    re.split('[eEpP]', text.lower().replace('0x', ''))[0])
+        if math.isinf(value) or tiny or zero:   # strtod ERANGE: rcl keeps the string
+            return text
+        return value
+    return text
+
+
+def _construct(node: yaml.Node, where: str, stack: set[int], count: list[int]) -> Any:
+    count[0] += 1
+    if count[0] > _MAX_NODES:
+        raise ParameterError(f'more than {_MAX_NODES} values (an alias expanding without '
+                             'bound?)')
+    if isinstance(node, yaml.ScalarNode):
+        if node.tag == _PLAIN_TAG:
+            if node.value == '':
+                raise ParameterError(f'{where or "document"}: no value')
+            return rcl_scalar(node.value)
+        if node.tag == _STR_TAG:
+            return node.value
+        return rcl_scalar(node.value)   # rcl honours only !!str among the tags
+    if id(node) in stack:
+        line = node.start_mark.line + 1
+        raise ParameterError(f'{where or "document"}: recursive YAML alias (line {line} '
+                             'contains itself)')
+    stack.add(id(node))
+    try:
+        if isinstance(node, yaml.SequenceNode):
+            return [_construct(item, f'{where}[{i}]', stack, count)
+                    for i, item in enumerate(node.value)]
+        out: dict[str, Any] = {}
+        for key_node, value_node in node.value:
+            if not isinstance(key_node, yaml.ScalarNode):
+                raise ParameterError(f'{where or "document"}: a key is not a plain name '
+                                     f'(line {key_node.start_mark.line + 1})')
+            key = key_node.value
+            out[key] = _construct(value_node, f'{where}.{key}' if where else key, stack, count)
+        return out
+    finally:
+        stack.discard(id(node))
+
+
+def load_ros_yaml(text: str) -> Any:
+    """Parse a ROS 2 parameters YAML document with rcl's scalar typing (see rcl_scalar).
+
+    Raises ParameterError (one line) for invalid YAML, several documents, a recursive alias,
+    an alias bomb, nesting too deep or an empty value.
+    """
+    try:
+        node = yaml.compose(text, Loader=_RosParamLoader)
+    except yaml.YAMLError as err:
+        raise ParameterError('not valid YAML: ' + ' '.join(str(err).split())) from err
+    except RecursionError as err:
+        raise ParameterError('not valid YAML: nested too deeply') from err
+    if node is None:
+        return None
+    try:
+        return _construct(node, '', set(), [0])
+    except RecursionError as err:
+        raise ParameterError('nested too deeply') from err
+
+
 def read_ros_parameters(path: str | Path, node_name: str | None = None) -> dict[str, Any]:
     """Read the ``ros__parameters`` of a ROS 2 parameters YAML as one flat dict.
 
     Sections ``/**`` (and ``**``) apply first, then the section of ``node_name`` (with or
     without a leading slash or namespace), as ROS does. Nested dicts are flattened with dots.
+    Scalars are typed as rcl types them (:func:`rcl_scalar`: ``1e-1`` is a double, as for
+    ``--params-file``), so a file means the same here as in every node.
     """
     path = Path(path)
     try:
-        text = path.read_text()
+        text = path.read_text(encoding='utf-8')
     except OSError as err:
         raise ParameterError(f'cannot read parameters file {path}: {err}') from err
+    except UnicodeDecodeError as err:
+        raise ParameterError(f'{path}: not a text file (not UTF-8: {err.reason} at byte '
+                             f'{err.start})') from err
     try:
-        doc = yaml.safe_load(text)
-    except yaml.YAMLError as err:
-        raise ParameterError(f'{path}: not valid YAML: {err}') from err
+        doc = load_ros_yaml(text)
+    except ParameterError as err:
+        raise ParameterError(f'{path}: {err}') from err
     if not isinstance(doc, dict):
         raise ParameterError(f'{path}: expected a mapping of node names to ros__parameters')
     merged: dict[str, Any] = {}
