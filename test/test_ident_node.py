@@ -204,3 +204,56 @@ def test_node_refuses_bad_start_up_parameters(spawn):
     assert proc.wait(timeout=60) == 1
     out = proc.stdout.read().decode()
     assert 'refusing to start' in out and 'M' in out
+
+
+@pytest.mark.ros
+def test_a_foreign_node_cannot_redirect_params_out(ros_context, tmp_path):
+    """params_out is read-only at run time: set_parameters over the graph (and locally) is
+    refused, the value stays, and ~/identify never touches the other file."""
+    from rcl_interfaces.msg import Parameter as ParameterMsg, ParameterType, ParameterValue
+    from rcl_interfaces.srv import SetParameters, SetParametersAtomically
+    from rclpy.executors import MultiThreadedExecutor
+    from rclpy.node import Node
+    from rclpy.parameter import Parameter
+    from std_srvs.srv import Trigger
+
+    from kf_board_ros.ros.identification_node import IdentificationNode
+
+    out = tmp_path / 'live.yaml'
+    victim = tmp_path / 'victim.txt'
+    victim.write_text('precious\n')
+    node = IdentificationNode(context=ros_context, namespace='/kf_board', parameter_overrides=[
+        Parameter('params_out', value=str(out))])
+    peer = Node('intruder', context=ros_context, namespace='/elsewhere')
+    executor = MultiThreadedExecutor(num_threads=2, context=ros_context)
+    executor.add_node(node)
+    executor.add_node(peer)
+    msg = ParameterMsg(name='params_out', value=ParameterValue(
+        type=ParameterType.PARAMETER_STRING, string_value=str(victim)))
+    try:
+        for srv_type, name, request in (
+                (SetParameters, 'set_parameters', SetParameters.Request(parameters=[msg])),
+                (SetParametersAtomically, 'set_parameters_atomically',
+                 SetParametersAtomically.Request(parameters=[msg]))):
+            client = peer.create_client(srv_type, f'/kf_board/identification_node/{name}')
+            assert client.wait_for_service(timeout_sec=10.0)
+            fut = client.call_async(request)
+            executor.spin_until_future_complete(fut, timeout_sec=30.0)
+            results = fut.result().results if name == 'set_parameters' else [
+                fut.result().result]
+            assert not results[0].successful, name
+        local = node.set_parameters([Parameter('params_out', value=str(victim))])
+        assert not local[0].successful
+        assert node.get_parameter('params_out').value == str(out)
+        trigger = peer.create_client(Trigger, '/kf_board/identification_node/identify')
+        assert trigger.wait_for_service(timeout_sec=10.0)
+        fut = trigger.call_async(Trigger.Request())
+        executor.spin_until_future_complete(fut, timeout_sec=30.0)
+        assert fut.result() is not None and not fut.result().success   # no data yet
+        assert victim.read_text() == 'precious\n'
+        # the other parameters stay settable (read-only is only for the output path)
+        assert node.set_parameters([Parameter('fit_period', value=0.0)])[0].successful
+    finally:
+        executor.shutdown()
+        peer.destroy_node()
+        node.destroy_node()

@@ -5,7 +5,8 @@ Subscribes to ``board/pose``, ``slider/pose`` (sensor-data QoS), ``joint_states`
 std_srvs/Trigger service ``~/identify`` or every ``fit_period`` seconds (0: only on request);
 publishes the result as JSON (std_msgs/String, the ``report.json`` content) on
 ``identification/result`` and, when ``params_out`` is set, writes the identified parameters
-as a ROS 2 parameters YAML there (the simulator loads it as is).
+as a ROS 2 parameters YAML there (the simulator loads it as is). ``params_out`` is read-only
+after start: no node on the graph can redirect the write to another file.
 
 The scale (masses and torque together) needs ``total_mass`` (weighed M + m) or
 ``calibration_mass`` (pulley M_c with ``calibration_mass_se``); without either the result
@@ -43,6 +44,7 @@ from kf_board_ros.model.params import BoardParams, to_ros_yaml
 
 MODEL_PARAMETERS = ('M', 'm', 'r', 'l', 'I', 'd_c', 'g', 'mu', 'slider_angle', 'torque',
                     'torque_gain')
+OUTPUT_PARAMETERS = ('params_out',)    # paths the node writes: fixed at start
 _RANGES = {'window': (1.0, 600.0), 'fit_period': (0.0, 3600.0), 'total_mass': (0.0, 100.0),
            'calibration_mass': (0.0, 100.0), 'calibration_mass_se': (0.0, 10.0)}
 
@@ -81,8 +83,11 @@ class IdentificationNode(Node):
             description='time each command step by the first joint_states effort that shows '
                         'it applied (motor_driver_node ev3 back end; see identify '
                         '--command-at-effort)'))
+        # read-only: set at start (command line, params file) only, so another node on the
+        # graph cannot point it at a file of its choice and have ~/identify overwrite it
         self.declare_parameter('params_out', '', ParameterDescriptor(
-            description='write the identified parameters YAML here after each fit (empty: no)'))
+            description='write the identified parameters YAML here after each fit (empty: no); '
+                        'read-only after start', read_only=True))
         self.add_on_set_parameters_callback(self.parameters_callback)
         # start-up overrides do not pass through the set callback: validate them here
         self.params0()
@@ -120,9 +125,12 @@ class IdentificationNode(Node):
 
     # -- parameters ---------------------------------------------------------------------------
     def parameters_callback(self, params: list[Any]) -> SetParametersResult:
-        """Reject non-finite numbers and model values the model refuses."""
+        """Reject output paths, non-finite numbers and model values the model refuses."""
         changes = {}
         for p in params:
+            if p.name in OUTPUT_PARAMETERS:   # also refused if a descriptor loses read_only
+                return SetParametersResult(successful=False, reason=f'{p.name}: an output '
+                                           'path is read-only after start')
             if p.name in MODEL_PARAMETERS or p.name in _RANGES:
                 if not isinstance(p.value, (int, float)) or not math.isfinite(p.value):
                     return SetParametersResult(successful=False,
