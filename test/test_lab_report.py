@@ -49,7 +49,13 @@ def _ident():
                        'torque_gain': 0.99996},
             'intervals': {'M': [0.11123456789, 0.12512345], 'm': [0.05, 0.06],
                           'mu': [0.13, None], 'torque_gain': [0.98, 1.02],
-                          'u': [0.19, 0.2], 'd_c': [0.009, 0.011]},
+                          'u': [0.19, 0.2], 'd_c': [0.009, 0.011],
+                          'u_levels': [[0.159, 0.161], [0.199, 0.201]]},
+            'u_levels': [0.16, 0.2],
+            'command_levels': [{'command': 0.16, 'duration_s': 4.0, 'u': 0.16,
+                                'interval': [0.159, 0.161]},
+                               {'command': 0.2, 'duration_s': 4.0, 'u': 0.2,
+                                'interval': [0.199, 0.201]}],
             'confidence': 0.95}
 
 
@@ -128,7 +134,10 @@ def test_parameter_table_has_a_unit_for_every_row_and_formatted_intervals():
     assert rows['d_c'][1] == 'N m s' and rows['d_c'][-1] == '[0.009, 0.011]'   # extra row
     assert rows['mu_s'][3] == '0.2'                     # the truth's static coefficient
     assert rows['viscous_friction'][-1] == '-'          # not fitted: no interval
+    assert rows['u at 0.16 N m'][1] == 'N m' and rows['u at 0.2 N m'][-1] == '[0.199, 0.201]'
+    assert 'u_levels' not in rows
     text = '\n'.join(lines)
+    assert 'malformed' not in text
     assert '{' not in text and '"' not in text          # no JSON left in the table
 
 

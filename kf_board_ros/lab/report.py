@@ -138,17 +138,19 @@ def parameter_table(truth_params: Any, twins: dict[str, Any], ident: dict[str, A
         lines.append(f'| {key} | {unit_of(key)} | {_MEANINGS.get(key, "")} | '
                      + ' | '.join(_fmt(v) for v in row)
                      + f' | {format_interval(intervals.get(key))} |')
-    extra = sorted(k for k in intervals if k not in TABLE_KEYS)
+    levels = ident.get('command_levels')
+    for level in levels if isinstance(levels, list) else []:
+        if not isinstance(level, dict):
+            continue
+        held = level.get('duration_s')
+        lines.append(f'| u at {_fmt(level.get("command"))} N m | N m | applied torque at this '
+                     'command level' + (f' (held {_fmt(held, digits=3)} s)' if held else '')
+                     + f' | - | - | {_fmt(level.get("u"))} | - | '
+                     f'{format_interval(level.get("interval"))} |')
+    extra = sorted(k for k in intervals if k not in TABLE_KEYS and k != 'u_levels')
     for key in extra:
         lines.append(f'| {key} | {unit_of(key)} | (identify) | - | - | '
                      f'{_fmt(ident_params.get(key))} | - | {format_interval(intervals[key])} |')
-    levels = ident.get('u_levels')
-    if isinstance(levels, dict) and levels:
-        lines += ['', 'Applied torque per command level (identify `u_levels`): ' + ', '.join(
-            f'{k} N m -> {_fmt(v)} N m' for k, v in levels.items())]
-    elif isinstance(levels, list) and levels:
-        lines += ['', 'Applied torque per command level (identify `u_levels`): '
-                  + ', '.join(f'{_fmt(v)} N m' for v in levels)]
     return lines
 
 
