@@ -13,6 +13,7 @@ setup(
         ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
         ('share/' + package_name, ['package.xml']),
         ('share/' + package_name + '/config', glob('config/*.yaml')),
+        ('share/' + package_name + '/rviz', glob('rviz/*.rviz')),
     ],
     package_data={package_name: ['data/*']},
     install_requires=['setuptools'],
@@ -39,6 +40,7 @@ setup(
             'virtual_lab = kf_board_ros.lab.cli:main',
             'torque_profile_node = kf_board_ros.ros.torque_profile_node:main',
             'truth_board = kf_board_ros.lab.truth_board:main',
+            'board_viz_node = kf_board_ros.ros.board_viz_node:main',
         ],
     },
 )
