@@ -337,3 +337,35 @@ def test_pulley_takes_on_the_truth_board_continue_from_where_the_board_is():
         assert board.source.pose_at(now[0]) == pytest.approx(moved)      # no jump at the start
         now[0] = second.end + 0.5
         assert board.source.pose_at(now[0])[0] > moved[0] + 0.05
+
+
+def test_a_pulley_take_is_built_without_the_bricks_lock(monkeypatch):
+    """Building a take (its integration, formerly a first heavy import) must not hold the
+    brick's lock: while it did, EV3 replies and mocap frames stalled and the first pull of a
+    lab run fell into a 0.2-1.2 s gap of the stream (issue 12.5)."""
+    import threading
+
+    from kf_board_ros.lab import truth_board as tb
+    with _offline_truth_board('wheel_inertia', 3, 50.0) as (board, now):
+        # the board imported what a take needs before it served anything
+        assert 'kf_board_ros.ident.calibration' in sys.modules
+        held: list[bool] = []
+
+        class WatchedTake(tb.PulleyTake):
+            def __init__(self, *args, **kwargs):
+                got = []
+
+                def try_lock():          # as the EV3 server or the mocap thread would
+                    got.append(board.brick.lock.acquire(timeout=2.0))
+                    if got[0]:
+                        board.brick.lock.release()
+                probe = threading.Thread(target=try_lock)
+                probe.start()
+                probe.join()
+                held.append(not got[0])
+                super().__init__(*args, **kwargs)
+
+        monkeypatch.setattr(tb, 'PulleyTake', WatchedTake)
+        take = board.start_pulley(0.06)
+        assert held == [False]
+        assert take.end > now[0]

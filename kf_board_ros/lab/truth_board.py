@@ -234,6 +234,9 @@ class TruthBoard:
                  serial_number: str = '0016533F0C1E') -> None:
         from kf_board_ros.ev3.emulator import TcpEndpoint, VirtualBrick
         from kf_board_ros.ev3.motor import DcMotorModel
+        # what a pulley take and a mocap frame import, imported before serving (not while the
+        # brick's lock or the stream thread waits on it)
+        from kf_board_ros.ident import calibration  # noqa: F401
         from kf_board_ros.mocap import natnet
         from kf_board_ros.mocap.emulator import EmulatorConfig, NatNetEmulator
         from kf_board_ros.model.simulator import BoardStepper
@@ -287,10 +290,14 @@ class TruthBoard:
                      pull: float = 0.4) -> PulleyTake:
         """Begin a pulley calibration take ``release`` [s] from now (TruthError if the mass
         cannot break the static friction); the board's pose stays the take's from then on."""
+        # The take is computed before the brick's lock is taken: building it integrates the
+        # pull (and imported ident.calibration on first use, 1.2 s on a busy cold machine),
+        # and under the lock that stalled every EV3 reply and every mocap frame meanwhile
+        # (a 0.2-1.2 s gap in the first take of each lab run, fallen exactly on the pull).
+        now = self.clock()
+        take = PulleyTake(self.truth.params, hanging_mass, now + release, pull)
         with self.brick.lock:
-            now = self.clock()
             self.brick.advance_to(now)
-            take = PulleyTake(self.truth.params, hanging_mass, now + release, pull)
             # from where the board is now (after an earlier take: where that one left it)
             self.source.start_take(take, self.source.pose_at(now))
         return take
