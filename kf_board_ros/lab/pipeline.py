@@ -30,6 +30,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from kf_board_ros.lab.checks import pulley_take_problem, summarize_stream
 from kf_board_ros.lab.errors import StageError
 from kf_board_ros.lab.profile import TorqueProfile
 from kf_board_ros.lab.supervisor import Child, Supervisor
@@ -289,11 +290,13 @@ class LabPipeline:
                                    f'pulley take {i} ({mass:g} kg)')
             self.sup.watch(0.3, f'recording the end of pulley take {i}')
             self._stop_recorder(recorder, name, bag, f'pulley take {i}')
-            n = len(self._read_bag(bag, f'pulley take {i}').series('board/pose'))
-            if n < 50:
-                raise StageError(f'pulley take {i} ({bag}) holds {n} board poses (need >= 50)')
+            poses = self._read_bag(bag, f'pulley take {i}').series('board/pose')
+            summary = summarize_stream(poses.stamp, poses.position[:, 0])
+            problem = pulley_take_problem(summary)
+            if problem is not None:
+                raise StageError(f'pulley take {i} ({mass:g} kg, {bag}): {problem}')
             self.result.takes.append((bag, mass))
-            self._progress(f'  pulley take {i}: {mass * 1e3:.0f} g, {bag} ({n} board poses)')
+            self._progress(f'  pulley take {i}: {mass * 1e3:.0f} g, {bag}: {summary.describe()}')
         self._end('calibration', t)
 
     def _start_recorder(self, name: str, role: str, topics: str | None = None,

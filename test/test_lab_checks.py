@@ -1,0 +1,45 @@
+"""The lab's stage checks name what was measured (issue 12.5: a gap in the mocap stream is not
+"no pull recorded")."""
+import numpy as np
+
+from kf_board_ros.lab.checks import pulley_take_problem, summarize_stream
+
+
+def _take(rate=120.0, seconds=2.0, gap=None, pull=0.1, seed=0):
+    """Stamps and board x of a take: at rest, pulled (a parabola to ``pull`` m from 0.8 s to
+    1.2 s), coasting; ``gap`` (start, end) [s] removes those frames; 0.2 mm noise."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(0.0, seconds, 1.0 / rate) + rng.normal(0, 1e-4, int(seconds * rate))
+    s = np.clip((t - 0.8) / 0.4, 0.0, 1.0)
+    x = 0.3 + pull * s ** 2 + rng.normal(0, 2e-4, t.size)
+    if gap is not None:
+        keep = (t < gap[0]) | (t > gap[1])
+        t, x = t[keep], x[keep]
+    return t, x
+
+
+def test_a_complete_take_passes_and_is_described():
+    summary = summarize_stream(*_take())
+    assert pulley_take_problem(summary) is None
+    assert summary.moved > 0.09 and abs(summary.interval - 1 / 120) < 1e-3
+    assert '240 poses' in summary.describe() or 'poses over' in summary.describe()
+
+
+def test_a_pull_inside_a_stream_gap_is_reported_as_the_gap():
+    # the first run's failure: the pull fell into a 1.19 s gap, the board "moved 0.74 mm"
+    t, x = _take(gap=(0.7, 1.89))
+    summary = summarize_stream(t, x)
+    problem = pulley_take_problem(summary)
+    assert problem is not None and 'gap of 1.19 s' in problem and 'no pull' not in problem
+    assert 't = 0.70 s' in problem or 't = 0.69 s' in problem
+
+
+def test_a_board_that_did_not_move_in_a_complete_stream_says_so():
+    problem = pulley_take_problem(summarize_stream(*_take(pull=0.0)))
+    assert problem is not None and 'did not move' in problem and 'no gap' in problem
+
+
+def test_too_few_poses_and_empty_streams():
+    assert 'too few' in pulley_take_problem(summarize_stream(*_take(seconds=0.2)))
+    empty = summarize_stream(np.array([]), np.array([]))
+    assert empty.count == 0 and 'too few' in pulley_take_problem(empty)
