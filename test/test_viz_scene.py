@@ -182,3 +182,24 @@ def test_colour_parsing():
     for bad in ('red', '#gg0000', '1.5,0,0', 'nan,0,0'):
         with pytest.raises(VizError):
             parse_color(bad)
+
+
+def test_a_copy_extended_with_path_since_stays_the_path():
+    """The node keeps its own copy of each path (path_since): after any number of appends,
+    also past the bound, the copy is the drawn path."""
+    scene = SourceScene('kf_board', GEOM, BLUE, offset=(0.0, 0.5, 0.0), path_length=30)
+    copy, seen = [], 0
+    rng = np.random.default_rng(3)
+    x = 0.0
+    for burst in rng.integers(0, 45, 40):
+        for _ in range(burst):
+            x += float(rng.uniform(0.0, 0.003))
+            scene.board(0.0, (x, 0.0, 0.0), (0, 0, 0, 1))
+        copy.extend(scene.path_since(seen))
+        seen = scene.path_total
+        del copy[:max(0, len(copy) - len(scene.path))]
+        drawn = {s.name: s for s in scene.shapes()}.get('path')
+        if drawn is not None:
+            assert tuple(copy) == drawn.points
+            assert {s.name: s for s in scene.shapes(path=False)}['path'].points == ()
+    assert seen > 30

@@ -131,6 +131,9 @@ class BoardVizNode(Node):
             self.get_logger().info(
                 'tf2_ros is not importable here (no tf2 wheels on PyPI): no /tf, the markers '
                 'carry the geometry (on a ROS install: ros-jazzy-tf2-ros)')
+        # each source's path as Point messages, extended as it grows (converting the whole
+        # path every tick cost ~20 ms of CPU at 2 x 2000 points): [points, path_total seen]
+        self._paths: list[list[Any]] = [[[], 0] for _ in self.scenes]
         self._warned = 0
         self._last_warn = self.get_clock().now()
         self._timer = self.create_timer(1.0 / rate, self.timer_callback)
@@ -194,8 +197,8 @@ class BoardVizNode(Node):
     def marker_array(self) -> MarkerArray:
         """The current MarkerArray (marker ns = source label, id = index in SHAPE_NAMES)."""
         out = MarkerArray()
-        for scene in self.scenes:
-            for shape in scene.shapes():
+        for scene, cache in zip(self.scenes, self._paths):
+            for shape in scene.shapes(path=False):
                 m = Marker()
                 m.header.frame_id = self.frame_id       # stamp 0: the latest transform
                 m.ns = scene.label
@@ -208,10 +211,22 @@ class BoardVizNode(Node):
                 m.scale.x, m.scale.y, m.scale.z = shape.scale
                 m.color.r, m.color.g, m.color.b, m.color.a = shape.color
                 m.text = shape.text
-                m.points = [Point(x=float(x), y=float(y), z=float(z))
-                            for x, y, z in shape.points]
+                if shape.name == 'path':
+                    m.points = self._path_points(scene, cache)
+                else:
+                    m.points = [Point(x=x, y=y, z=z) for x, y, z in shape.points]
                 out.markers.append(m)
         return out
+
+    @staticmethod
+    def _path_points(scene: SourceScene, cache: list[Any]) -> list[Point]:
+        points, seen = cache
+        points.extend(Point(x=x, y=y, z=z) for x, y, z in scene.path_since(seen))
+        cache[1] = scene.path_total
+        excess = len(points) - len(scene.path)
+        if excess > 0:
+            del points[:excess]
+        return points
 
     def _transform_msg(self, t: Any) -> TransformStamped:
         msg = TransformStamped()

@@ -185,6 +185,7 @@ class SourceScene:
         self.offset = offset
         self.path_min_step = float(path_min_step)
         self.path: collections.deque[Vec3] = collections.deque(maxlen=int(path_length))
+        self.path_total = 0          # points ever appended (the path's revision)
         self.received = dict.fromkeys(TOPICS, 0)
         self.dropped = dict.fromkeys(TOPICS, 0)
         self.board_position: Vec3 | None = None
@@ -220,7 +221,19 @@ class SourceScene:
             self.stamp = float(stamp)
         if not self.path or math.dist(self.path[-1], pose[0]) >= self.path_min_step:
             self.path.append(pose[0])
+            self.path_total += 1
         return True
+
+    def path_since(self, total: int) -> list[Vec3]:
+        """World points [m] (lane offset included) appended after the path had ``total``
+        points ever (at most the kept ones): lets a caller extend its own copy of the path
+        instead of converting all of it every time."""
+        new = min(self.path_total - int(total), len(self.path))
+        if new <= 0:
+            return []
+        off = self.offset
+        n = len(self.path)
+        return [_add(self.path[i], off) for i in range(n - new, n)]
 
     def slider(self, position: Sequence[float], orientation: Sequence[float] = (0, 0, 0, 1)
                ) -> bool:
@@ -265,8 +278,10 @@ class SourceScene:
         return (_add(axis, quat_rotate(q, (xp, 0.0, zp))),
                 _add(axis, quat_rotate(q, (xs, 0.0, zs))))
 
-    def shapes(self) -> list[Shape]:
-        """What to draw now (nothing before the first board pose); see SHAPE_NAMES."""
+    def shapes(self, path: bool = True) -> list[Shape]:
+        """What to draw now (nothing before the first board pose); see SHAPE_NAMES.
+        ``path`` False gives the path's style without its points (a caller keeping its own
+        copy of them, see path_since)."""
         axis = self.crank_axis()
         if axis is None:
             return []
@@ -300,7 +315,7 @@ class SourceScene:
         if len(self.path) >= 2:
             out.append(Shape('path', 'line_strip', scale=(0.003, 0.0, 0.0),
                              color=(r, gr, b, 0.8 * a),
-                             points=tuple(_add(p, off) for p in self.path)))
+                             points=tuple(_add(p, off) for p in self.path) if path else ()))
         return out
 
     def transforms(self, fixed_frame: str) -> list[Transform]:
