@@ -234,3 +234,70 @@ def test_rviz_config_shows_the_node_markers_and_tf_in_its_frame():
     setup = (root / 'setup.py').read_text()
     assert "glob('rviz/*.rviz')" in setup
     assert "'board_viz_node = kf_board_ros.ros.board_viz_node:main'" in setup
+
+
+class _Broadcaster:
+    """Stands in for tf2_ros.TransformBroadcaster (no tf2 wheels on PyPI): records sends."""
+
+    def __init__(self, node):
+        self.sent = []
+
+    def sendTransform(self, transforms):  # noqa: N802 (tf2_ros' name)
+        self.sent.append(list(transforms))
+
+
+def test_transforms_go_to_the_broadcaster_where_tf2_exists(rig, monkeypatch):
+    import kf_board_ros.ros.board_viz_node as viz
+    monkeypatch.setattr(viz, '_tf_broadcaster', _Broadcaster)
+    r = rig()
+    r.wait_matched()
+
+    def sent():
+        return r.node._tf.sent and len(r.node._tf.sent[-1]) == 3
+    for _ in range(20):
+        r.publish('/kf_board', 'board', _pose(0.4))
+        r.publish('/kf_board', 'joints', _joints(['crank'], [0.0]))
+        if r.spin(0.3, sent):
+            break
+    assert sent(), r.node._tf.sent[-1:]
+    tfs = {t.child_frame_id: t for t in r.node._tf.sent[-1]}
+    assert set(tfs) == {'kf_board/board', 'kf_board/crank', 'kf_board/slider'}
+    board = tfs['kf_board/board']
+    assert board.header.frame_id == 'world' and board.header.stamp.sec == 5
+    assert board.transform.translation.x == pytest.approx(0.4)
+    slider = tfs['kf_board/slider']
+    assert slider.header.frame_id == 'kf_board/board'
+    p = slider_position(0.0, PAPER.r, PAPER.l)
+    assert slider.transform.translation.x == pytest.approx(p * math.cos(PAPER.slider_angle))
+    assert slider.transform.translation.z == pytest.approx(p * math.sin(PAPER.slider_angle))
+
+
+def test_the_twin_slider_sits_at_the_end_of_the_drawn_rod(rig, spawn):
+    """sim_node (a separate process) publishes its slider from its own dynamics; the viz node
+    draws the rod from the crank angle alone: both meet (the kinematics agree)."""
+    from kf_board_ros.viz.scene import SHAPE_NAMES
+    proc = spawn('kf_board_ros.ros.sim_node', '--ros-args', '--params-file',
+                 'config/paper_experiment.yaml', '-r', '__ns:=/kf_board', '-p', 'rate:=50')
+    r = rig(sources=['/kf_board'])
+    slider_id, rod_id = SHAPE_NAMES.index('slider'), SHAPE_NAMES.index('rod')
+    gaps = []
+
+    def enough():
+        m = r.latest()
+        if ('kf_board', rod_id) in m and r.node.scenes[0].slider_position is not None:
+            end = m[('kf_board', rod_id)].points[1]
+            s = m[('kf_board', slider_id)].pose.position
+            gap = math.dist((end.x, end.y, end.z), (s.x, s.y, s.z))
+            if not gaps or gaps[-1] != gap:
+                gaps.append(gap)
+        return len(gaps) >= 20
+    assert r.spin(60.0, enough), f'{len(gaps)} arrays with a rod; sim_node alive: ' \
+        f'{proc.poll() is None}'
+    # the slider pose and the crank angle of one twin step coincide (a later crank angle
+    # before its slider pose arrives moves the rod's end by r dtheta)
+    median = sorted(gaps)[len(gaps) // 2]
+    print(f'rod-slider gaps [m]: median {median:.2e}, max {max(gaps):.2e}')
+    assert sorted(gaps)[len(gaps) // 2] < 1e-6, gaps
+    assert max(gaps) < PAPER.r
+    theta = r.node.scenes[0].theta
+    assert theta is not None and abs(theta) > 0.5       # the crank did turn
