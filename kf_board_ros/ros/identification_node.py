@@ -27,10 +27,8 @@ from typing import Any
 
 from geometry_msgs.msg import PoseStamped
 from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor, SetParametersResult
-import rclpy
-from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
-from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.executors import MultiThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, qos_profile_sensor_data
 from sensor_msgs.msg import JointState
@@ -41,6 +39,7 @@ from kf_board_ros.ident.errors import IdentError
 from kf_board_ros.ident.live import calibration_prior, identify_buffer, LiveBuffer
 from kf_board_ros.model.errors import ModelError
 from kf_board_ros.model.params import BoardParams, to_ros_yaml
+from kf_board_ros.ros._shell import run, ShellNode
 
 MODEL_PARAMETERS = ('M', 'm', 'r', 'l', 'I', 'd_c', 'g', 'mu', 'slider_angle', 'torque',
                     'torque_gain')
@@ -63,7 +62,7 @@ def summary_line(report: dict) -> str:
     return text
 
 
-class IdentificationNode(Node):
+class IdentificationNode(ShellNode, Node):
     """Live identification (see module doc)."""
 
     def __init__(self, **kwargs: Any) -> None:
@@ -88,6 +87,7 @@ class IdentificationNode(Node):
         self.declare_parameter('params_out', '', ParameterDescriptor(
             description='write the identified parameters YAML here after each fit (empty: no); '
                         'read-only after start', read_only=True))
+        self.refuse_unknown_parameters()
         self.add_on_set_parameters_callback(self.parameters_callback)
         # start-up overrides do not pass through the set callback: validate them here
         self.params0()
@@ -217,28 +217,9 @@ class IdentificationNode(Node):
 
 def main(args: list[str] | None = None) -> int:
     """Spin the node until Ctrl-C; exit status 1 when its parameters are invalid."""
-    try:
-        rclpy.init(args=args)
-    except _rclpy.RCLError as err:   # e.g. a params file that is missing or not YAML
-        print(f'identification_node: refusing to start: {err}', file=sys.stderr)
-        return 1
-    try:
-        node = IdentificationNode()
-    except (IdentError, ModelError) as err:
-        rclpy.logging.get_logger('identification_node').fatal(f'refusing to start: {err}')
-        rclpy.try_shutdown()
-        return 1
-    executor = MultiThreadedExecutor(num_threads=2)
-    executor.add_node(node)
-    try:
-        executor.spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        executor.shutdown()
-        node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+    return run(IdentificationNode, args, name='identification_node',
+               errors=(IdentError, ModelError),
+               executor=lambda: MultiThreadedExecutor(num_threads=2))
 
 
 if __name__ == '__main__':

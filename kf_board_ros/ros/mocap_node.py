@@ -25,16 +25,14 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PoseStamped
 from rcl_interfaces.msg import (IntegerRange, ParameterDescriptor, ParameterType,
                                 SetParametersResult)
-import rclpy
-from rclpy.exceptions import (InvalidParameterTypeException, InvalidParameterValueException,
-                              InvalidTopicNameException)
-from rclpy.executors import ExternalShutdownException
+from rclpy.exceptions import InvalidTopicNameException
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from rclpy.qos import qos_profile_sensor_data
 from rclpy.validate_topic_name import validate_topic_name
 
 from kf_board_ros.mocap.client import NatNetClient, NatNetSession, PoseSample, UdpTransport
 from kf_board_ros.mocap.errors import MocapError
+from kf_board_ros.ros._shell import run, ShellNode
 
 DEFAULT_RIGID_BODIES = ['board:board/pose', 'slider:slider/pose']
 
@@ -116,7 +114,7 @@ def fill_pose(msg: PoseStamped, sample: PoseSample, frame_id: str) -> PoseStampe
     return msg
 
 
-class MocapNode(LifecycleNode):
+class MocapNode(ShellNode, LifecycleNode):
     """NatNet ingest node (see module doc)."""
 
     def __init__(self, **kwargs: Any) -> None:
@@ -149,6 +147,7 @@ class MocapNode(LifecycleNode):
         self.declare_parameter('autostart', True, ParameterDescriptor(
             type=ParameterType.PARAMETER_BOOL,
             description='configure and activate at start-up'))
+        self.refuse_unknown_parameters()
         self.add_on_set_parameters_callback(self.parameters_callback)
         self._config: MocapConfig | None = None
         self._client: NatNetClient | None = None
@@ -327,23 +326,10 @@ class MocapNode(LifecycleNode):
 
 def main(args: list[str] | None = None) -> int:
     """Run mocap_node; a parameter of the wrong type or range is refused with exit status 1."""
-    rclpy.init(args=args)
-    try:
-        node = MocapNode()
-    except (InvalidParameterTypeException, InvalidParameterValueException) as err:
-        # e.g. `-p up_axis:=y`: YAML reads a bare y as the bool true; quote it: up_axis:="'y'"
-        print(f'mocap_node: refusing to start: {err} (string values that YAML reads as '
-              "bool or number need quotes, e.g. -p \"up_axis:='y'\")", file=sys.stderr)
-        rclpy.try_shutdown()
-        return 1
-    try:
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+    # e.g. `-p up_axis:=y`: YAML reads a bare y as the bool true; quote it: up_axis:="'y'"
+    return run(MocapNode, args, name='mocap_node',
+               hint=' (string values that YAML reads as bool or number need quotes, e.g. '
+                    '-p "up_axis:=\'y\'")')
 
 
 if __name__ == '__main__':

@@ -17,6 +17,7 @@ Link health goes to ``/diagnostics`` once per ``diagnostics_period``.
 from __future__ import annotations
 
 import math
+import sys
 import threading
 import time
 from typing import Any
@@ -26,7 +27,6 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import (
     FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult)
 from rclpy.duration import Duration
-from rclpy.executors import ExternalShutdownException
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64
@@ -36,6 +36,7 @@ from kf_board_ros.ev3.errors import Ev3Error
 from kf_board_ros.ev3.link import Backoff, Ev3Link
 from kf_board_ros.ev3.motor import DcMotorModel
 from kf_board_ros.ev3.transport import hid_available, make_transport
+from kf_board_ros.ros._shell import run, ShellNode
 
 _STRING_CHOICES = {
     'backend': ('sim', 'ev3'),
@@ -45,30 +46,37 @@ _STRING_CHOICES = {
 
 # name: (default, description, (low, high) or None)
 PARAMETERS: dict[str, tuple[Any, str, tuple[float, float] | None]] = {
-    'backend': ('sim', "'sim' (actuator model -> motor/applied_torque) or 'ev3' (drive a brick)", None),
-    'transport': ('tcp', "EV3 link: 'tcp' (WiFi / emulator), 'serial' (Bluetooth RFCOMM, pty), 'usb' (HID)", None),
+    'backend': ('sim', "'sim' (actuator model -> motor/applied_torque) or 'ev3' (drive a "
+                "brick)", None),
+    'transport': ('tcp', "EV3 link: 'tcp' (WiFi / emulator), 'serial' (Bluetooth RFCOMM, pty), "
+                  "'usb' (HID)", None),
     'host': ('127.0.0.1', 'EV3 address for transport tcp', None),
     'port': (5555, 'EV3 TCP port for transport tcp', (1, 65535)),
     'serial_device': ('/dev/rfcomm0', 'serial device for transport serial', None),
-    'serial_number': ('', 'EV3 serial number (12 hex digits) for the WiFi unlock / beacon filter', None),
-    'wifi_discovery': (False, 'tcp: wait for the UDP beacon instead of connecting to host:port', None),
+    'serial_number': ('', 'EV3 serial number (12 hex digits) for the WiFi unlock / beacon '
+                      'filter', None),
+    'wifi_discovery': (False, 'tcp: wait for the UDP beacon instead of connecting to host:port',
+                       None),
     'beacon_bind': ('', 'address the beacon listener binds ("" = all interfaces)', None),
     'beacon_port': (3015, 'UDP port of the EV3 beacon', (1, 65535)),
     'motor_port': ('A', 'EV3 output port of the crank motor, A..D', None),
     'gear_ratio': (1.0, 'crank turns per motor turn (negative reverses)', (-100.0, 100.0)),
     'stall_torque': (0.4, 'motor stall torque at 100 % power [N m]', (0.01, 10.0)),
     'no_load_speed': (170.0 * 2.0 * math.pi / 60.0,
-                      'motor no-load speed at 100 % power [rad/s] (EV3 large: 170 rpm)', (0.1, 200.0)),
+                      'motor no-load speed at 100 % power [rad/s] (EV3 large: 170 rpm)',
+                      (0.1, 200.0)),
     'command_timeout': (0.5, 'a torque command older than this stops the motor [s]', (0.01, 10.0)),
     'max_torque': (0.4, 'commands are clamped to +-max_torque [N m]', (0.0, 10.0)),
     'rate': (100.0, 'control loop / publish rate [Hz]', (1.0, 1000.0)),
     'reply_timeout': (0.1, 'ev3: wait at most this long for each reply [s]', (0.002, 2.0)),
     'connect_timeout': (2.0, 'ev3: connect / unlock timeout [s]', (0.05, 30.0)),
     'reconnect_max_delay': (2.0, 'ev3: longest reconnect backoff [s]', (0.05, 60.0)),
-    'compensate_back_emf': (True, 'ev3: add the back-EMF term to the power so torque ~ command', None),
+    'compensate_back_emf': (True, 'ev3: add the back-EMF term to the power so torque ~ command',
+                            None),
     'power_dither': (True, 'ev3: carry the whole-percent rounding error of the power to the next '
                      'tick so the mean torque equals the command', None),
-    'torque_speed_curve': (False, 'sim: limit the applied torque to the DC motor torque-speed band', None),
+    'torque_speed_curve': (False, 'sim: limit the applied torque to the DC motor torque-speed '
+                           'band', None),
     'velocity_filter': (0.02, 'ev3: low-pass time constant of the published crank speed [s] (the '
                         'back-EMF term uses the raw tick speed)', (0.0, 1.0)),
     'diagnostics_period': (1.0, 'period of /diagnostics messages [s]', (0.05, 60.0)),
@@ -76,7 +84,7 @@ PARAMETERS: dict[str, tuple[Any, str, tuple[float, float] | None]] = {
 }
 
 
-class MotorDriverNode(LifecycleNode):
+class MotorDriverNode(ShellNode, LifecycleNode):
     """Lifecycle shell around :class:`SimActuator` / :class:`Ev3Driver`."""
 
     def __init__(self, **kwargs: Any) -> None:
@@ -90,6 +98,7 @@ class MotorDriverNode(LifecycleNode):
                 descriptor.integer_range = [IntegerRange(
                     from_value=int(bounds[0]), to_value=int(bounds[1]), step=1)]
             self.declare_parameter(name, default, descriptor)
+        self.refuse_unknown_parameters()
         self.add_on_set_parameters_callback(self.parameters_callback)
         self._active = False
         self._lock = threading.Lock()
@@ -128,10 +137,13 @@ class MotorDriverNode(LifecycleNode):
                                            reason=f'{name} must be {type(default).__name__}')
             if name in _STRING_CHOICES and value not in _STRING_CHOICES[name]:
                 return SetParametersResult(
-                    successful=False, reason=f'{name} must be one of {_STRING_CHOICES[name]}, got {value!r}')
-            if bounds is not None and not (math.isfinite(value) and bounds[0] <= value <= bounds[1]):
-                return SetParametersResult(successful=False,
-                                           reason=f'{name} must be in [{bounds[0]}, {bounds[1]}], got {value}')
+                    successful=False,
+                    reason=f'{name} must be one of {_STRING_CHOICES[name]}, got {value!r}')
+            if bounds is not None and not (
+                    math.isfinite(value) and bounds[0] <= value <= bounds[1]):
+                return SetParametersResult(
+                    successful=False,
+                    reason=f'{name} must be in [{bounds[0]}, {bounds[1]}], got {value}')
             if name == 'gear_ratio' and abs(value) < 1e-3:
                 return SetParametersResult(successful=False, reason='gear_ratio must not be 0')
         return SetParametersResult(successful=True)
@@ -169,13 +181,16 @@ class MotorDriverNode(LifecycleNode):
             self._timers.append(self.create_timer(period, self.sim_timer_callback))
         else:
             if self._param('transport') == 'usb' and not hid_available():
-                self.get_logger().error('transport usb needs the hidapi module (pip install hidapi)')
+                self.get_logger().error(
+                    'transport usb needs the hidapi module (pip install hidapi)')
                 self._teardown()
                 return TransitionCallbackReturn.FAILURE
             transport = make_transport(
                 self._param('transport'), host=self._param('host'), port=self._param('port'),
-                serial_device=self._param('serial_device'), serial_number=self._param('serial_number'),
-                connect_timeout=self._param('connect_timeout'), discover=self._param('wifi_discovery'),
+                serial_device=self._param('serial_device'),
+                serial_number=self._param('serial_number'),
+                connect_timeout=self._param('connect_timeout'),
+                discover=self._param('wifi_discovery'),
                 beacon_bind=self._param('beacon_bind'), beacon_port=self._param('beacon_port'))
             link = Ev3Link(transport, self._param('motor_port'), time.monotonic,
                            self._param('reply_timeout'),
@@ -307,7 +322,8 @@ class MotorDriverNode(LifecycleNode):
             elif delay > 0:
                 self._stop_thread.wait(delay)
 
-    def _publish_joint(self, sample_time: float, angle: float, velocity: float, effort: float) -> None:
+    def _publish_joint(self, sample_time: float, angle: float, velocity: float,
+                       effort: float) -> None:
         msg = JointState()
         age = max(0.0, time.monotonic() - sample_time)
         msg.header.stamp = (self.get_clock().now() - Duration(seconds=age)).to_msg()
@@ -351,7 +367,8 @@ class MotorDriverNode(LifecycleNode):
                     'reconnects': str(stats.reconnects),
                     'connect_failures': str(stats.connect_failures),
                     'battery_voltage': f'{stats.battery_voltage:.3f}',
-                    'power_percent': 'stopped' if self._last_power is None else str(self._last_power),
+                    'power_percent': ('stopped' if self._last_power is None
+                                      else str(self._last_power)),
                     'last_error': stats.last_error,
                 })
             if state != 'connected':
@@ -364,18 +381,10 @@ class MotorDriverNode(LifecycleNode):
         self._pubs['diagnostics'].publish(array)
 
 
-def main(args: list[str] | None = None) -> None:
-    """Run the node until Ctrl-C; the motor is stopped on the way out."""
-    rclpy.init(args=args)
-    node = MotorDriverNode()
-    try:
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        node.destroy_node()
-        rclpy.try_shutdown()
+def main(args: list[str] | None = None) -> int:
+    """Run the node until Ctrl-C (the motor is stopped on the way out); 1 if it cannot start."""
+    return run(MotorDriverNode, args, name='motor_driver_node')
 
 
 if __name__ == '__main__':
-    main()
+    sys.exit(main())

@@ -26,26 +26,23 @@ import datetime
 import importlib
 import signal
 import sys
-import threading
 
-import rclpy
 from rcl_interfaces.msg import (
     FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult)
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
-from rclpy.signals import SignalHandlerOptions
 from rclpy.qos import (
     DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy)
 
 from kf_board_ros.bag.errors import BagWriteError
 from kf_board_ros.bag.experiment import SENSOR_DATA_TOPICS, TOPIC_TYPES, full_topic
 from kf_board_ros.bag.writer import STORAGES, BagSink, make_qos, sensor_data_qos
+from kf_board_ros.ros._shell import run, ShellNode
 
 READ_ONLY = ('output', 'storage', 'plant_namespace', 'topics', 'min_free_bytes', 'fsync', 'depth')
 
 
 def message_class(msgtype: str):
-    """'pkg/msg/Type' -> the rclpy message class (ImportError/AttributeError/ValueError if unknown)."""
+    """'pkg/msg/Type' -> the rclpy message class (ImportError/AttributeError/ValueError)."""
     parts = msgtype.split('/')
     if len(parts) != 3:
         raise ValueError(f'message type {msgtype!r} is not of the form pkg/msg/Type')
@@ -59,7 +56,7 @@ def _bag_qos_of(profile) -> object:
                     transient_local=profile.durability == DurabilityPolicy.TRANSIENT_LOCAL)
 
 
-class RecorderNode(Node):
+class RecorderNode(ShellNode, Node):
     """Records topics to a bag; see the module docstring for parameters and durability."""
 
     def __init__(self, **kwargs) -> None:
@@ -75,7 +72,8 @@ class RecorderNode(Node):
             description='extra absolute topics to record (type discovered from the graph)',
             read_only=True))
         self.declare_parameter('flush_period', 0.5, ParameterDescriptor(
-            description='[s] period of making the bag durable; a hard kill loses at most this much',
+            description='[s] period of making the bag durable; a hard kill loses at most this '
+                        'much',
             floating_point_range=[FloatingPointRange(from_value=0.05, to_value=60.0)]))
         self.declare_parameter('min_free_bytes', 16 * 1024 * 1024, ParameterDescriptor(
             description='[bytes] refuse to start with less free disk space', read_only=True,
@@ -85,6 +83,7 @@ class RecorderNode(Node):
         self.declare_parameter('depth', 1000, ParameterDescriptor(
             description='subscription queue depth', read_only=True,
             integer_range=[IntegerRange(from_value=1, to_value=100000, step=1)]))
+        self.refuse_unknown_parameters()
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
         gp = self.get_parameter
@@ -122,7 +121,8 @@ class RecorderNode(Node):
     def _subscribe(self, topic: str, msgtype: str, best_effort: bool, offered) -> None:
         qos = QoSProfile(
             history=HistoryPolicy.KEEP_LAST, depth=self._depth,
-            reliability=ReliabilityPolicy.BEST_EFFORT if best_effort else ReliabilityPolicy.RELIABLE,
+            reliability=(ReliabilityPolicy.BEST_EFFORT if best_effort
+                         else ReliabilityPolicy.RELIABLE),
             durability=DurabilityPolicy.VOLATILE)
         self.sink.add_topic(topic, msgtype, offered)
         self._topic_subs.append(self.create_subscription(
@@ -175,49 +175,27 @@ class RecorderNode(Node):
             self.get_logger().info(f'closed bag {self.sink.path} ({counts})')
 
     def destroy_node(self) -> None:
+        """Finish the bag; if that fails, keep what was flushed (exit status 1)."""
         try:
             self.close()
+        except BagWriteError as err:
+            self.get_logger().error(f'could not finish the bag: {err}; what was flushed before '
+                                    'stays readable with recover=True')
+            self.sink.abort()
+            self.exit_code = 1
         finally:
             super().destroy_node()
 
 
-def main(args=None) -> None:
+def main(args: list[str] | None = None) -> int:
+    """Record until SIGINT/SIGTERM; exit status 1 when the bag cannot be written."""
     # a file size limit (RLIMIT_FSIZE) must give EFBIG errors, not kill the process
     signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
-    # SIGINT/SIGTERM only set a flag, checked between callbacks: rclpy's own handlers raise
-    # KeyboardInterrupt wherever the main thread is, and one raised inside a write left a
-    # half-written MCAP chunk that close() then sealed (a corrupt bag, seen once in the lab)
-    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
-    logger = rclpy.logging.get_logger('recorder')
-    node = None
-    code = 0
-    try:
-        node = RecorderNode()
-        executor = SingleThreadedExecutor()
-        executor.add_node(node)
-        while not stop.is_set() and rclpy.ok():
-            executor.spin_once(timeout_sec=0.1)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except BagWriteError as err:
-        logger.error(f'recorder stopped: {err}')
-        code = 1
-    finally:
-        if node is not None:
-            try:
-                node.destroy_node()
-            except BagWriteError as err:
-                logger.error(f'could not finish the bag: {err}; what was flushed before stays '
-                             f'readable with recover=True')
-                node.sink.abort()
-                code = 1
-        rclpy.try_shutdown()
-    if code:
-        sys.exit(code)
+    # the shell's SIGINT/SIGTERM only set a flag, checked between callbacks: rclpy's own
+    # handlers raise KeyboardInterrupt wherever the main thread is, and one raised inside a
+    # write left a half-written MCAP chunk that close() then sealed (a corrupt bag, seen once)
+    return run(RecorderNode, args, name='recorder', errors=(BagWriteError,))
 
 
 if __name__ == '__main__':
-    main()
+    sys.exit(main())

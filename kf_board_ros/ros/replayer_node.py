@@ -31,10 +31,8 @@ import sys
 import threading
 import time
 
-import rclpy
 from rcl_interfaces.msg import (
     FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult)
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
@@ -43,6 +41,7 @@ from kf_board_ros.bag.errors import BagReadError
 from kf_board_ros.bag.reader import read_raw
 from kf_board_ros.bag.replay import Player, ReplayPlan, restamp
 from kf_board_ros.bag.writer import jazzy_typestore
+from kf_board_ros.ros._shell import run, ShellNode
 from kf_board_ros.ros.recorder_node import message_class
 
 
@@ -59,7 +58,7 @@ def _rclpy_qos(bag_qos: list) -> QoSProfile:
                     else DurabilityPolicy.VOLATILE))
 
 
-class ReplayerNode(Node):
+class ReplayerNode(ShellNode, Node):
     """Publishes a bag; see the module docstring."""
 
     def __init__(self, **kwargs) -> None:
@@ -89,8 +88,10 @@ class ReplayerNode(Node):
             integer_range=[IntegerRange(from_value=0, to_value=1000, step=1)], **ro))
         self.declare_parameter('recover', False, ParameterDescriptor(
             description='replay an unfinished bag as far as it was flushed', **ro))
+        self.refuse_unknown_parameters()
         self.add_on_set_parameters_callback(
-            lambda params: SetParametersResult(successful=False, reason='parameters are read-only'))
+            lambda params: SetParametersResult(successful=False,
+                                               reason='parameters are read-only'))
 
         gp = self.get_parameter
         path = gp('bag').value
@@ -177,27 +178,11 @@ class ReplayerNode(Node):
         super().destroy_node()
 
 
-def main(args=None) -> None:
-    rclpy.init(args=args)
-    logger = rclpy.logging.get_logger('replayer')
-    node = None
-    code = 0
-    try:
-        node = ReplayerNode()
-        while rclpy.ok() and not node.done.is_set():
-            rclpy.spin_once(node, timeout_sec=0.1)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except (BagReadError, ValueError) as err:
-        logger.error(f'replayer: {err}')
-        code = 1
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-    if code:
-        sys.exit(code)
+def main(args: list[str] | None = None) -> int:
+    """Replay the bag once (or until Ctrl-C with loop); exit status 1 on a bad bag."""
+    return run(ReplayerNode, args, name='replayer', errors=(BagReadError, ValueError),
+               until=lambda node: node.done.is_set())
 
 
 if __name__ == '__main__':
-    main()
+    sys.exit(main())

@@ -15,7 +15,6 @@ from __future__ import annotations
 import sys
 from typing import Any
 
-import rclpy
 from builtin_interfaces.msg import Time as TimeMsg
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PoseStamped, WrenchStamped
@@ -23,8 +22,6 @@ from nav_msgs.msg import Odometry
 from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor, SetParametersResult
 from rclpy.clock import Clock, ClockType
 from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
-from rclpy.executors import ExternalShutdownException
-from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rosgraph_msgs.msg import Clock as ClockMsg
@@ -33,9 +30,10 @@ from std_msgs.msg import Float64
 from std_srvs.srv import Trigger
 
 from kf_board_ros.model.errors import ParameterError
-from kf_board_ros.model.params import BoardParams, field_names, NODE_PARAMETER_NAMES
+from kf_board_ros.model.params import BoardParams, field_names
+from kf_board_ros.ros._shell import run, ShellNode
 from kf_board_ros.ros._twin import (
-    check_unknown_parameters, ContactLoss, MODEL_CHOICES, MODEL_RANGES, model_field_kinds,
+    ContactLoss, MODEL_CHOICES, MODEL_RANGES, model_field_kinds,
     model_params_from_values, NODE_PARAMETERS, node_parameter_error, NS_PER_S, SimTimePacer,
     Twin, TwinSample, WallClockSync)
 
@@ -114,7 +112,7 @@ def _stamp(ns: int) -> TimeMsg:
     return TimeMsg(sec=ns // NS_PER_S, nanosec=ns % NS_PER_S)
 
 
-class SimNode(Node):
+class SimNode(ShellNode, Node):
     """The twin node. Raises ParameterError (naming the key) when its parameters are invalid.
 
     Keyword arguments go to rclpy Node (context, namespace, parameter_overrides, cli_args).
@@ -229,10 +227,9 @@ class SimNode(Node):
         # ignored silently) is refused, as the model loader refuses it.
         overrides = {name: getattr(p, 'value', p) for name, p in
                      getattr(self, '_parameter_overrides', {}).items()}
-        unknown = check_unknown_parameters(overrides, allowed=NODE_PARAMETER_NAMES)
+        unknown = self.unknown_parameter(declared=(*field_names(), *NODE_PARAMETERS))
         if unknown is not None:
-            raise ParameterError(f'invalid parameter {unknown}: unknown parameter (not a model '
-                                 'parameter nor a parameter of a kf_board_ros node)')
+            raise ParameterError(unknown)
         for name in NODE_PARAMETERS:
             if name in overrides:
                 problem = node_parameter_error(name, overrides[name])
@@ -405,25 +402,7 @@ class SimNode(Node):
 
 def main(args: list[str] | None = None) -> int:
     """Run the twin until Ctrl-C; exit status 1 when the arguments or parameters are invalid."""
-    try:
-        rclpy.init(args=args)
-    except _rclpy.RCLError as err:   # e.g. a params file that is missing or not YAML
-        print(f'{NODE_NAME}: refusing to start: {err}', file=sys.stderr)
-        return 1
-    try:
-        node = SimNode()
-    except ParameterError as err:
-        rclpy.logging.get_logger(NODE_NAME).fatal(f'refusing to start: {err}')
-        rclpy.try_shutdown()
-        return 1
-    try:
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+    return run(SimNode, args, name=NODE_NAME, errors=(ParameterError,))
 
 
 if __name__ == '__main__':

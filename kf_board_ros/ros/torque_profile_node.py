@@ -19,14 +19,14 @@ import rclpy
 from rcl_interfaces.msg import (
     FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult)
 from rclpy.clock import Clock, ClockType
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from std_msgs.msg import Float64
 
 from kf_board_ros.lab.profile import ProfileError, TorqueProfile
+from kf_board_ros.ros._shell import run, ShellNode
 
 
-class TorqueProfileNode(Node):
+class TorqueProfileNode(ShellNode, Node):
     """Publishes the profile's command at ``rate``; raises ProfileError on a bad profile."""
 
     def __init__(self, **kwargs: Any) -> None:
@@ -47,6 +47,7 @@ class TorqueProfileNode(Node):
         self.declare_parameter('start_delay', 0.0, ParameterDescriptor(
             description='wait this long after the subscribers matched [s]',
             floating_point_range=[FloatingPointRange(from_value=0.0, to_value=60.0)]))
+        self.refuse_unknown_parameters()
         self.add_on_set_parameters_callback(self.parameters_callback)
         self.profile = TorqueProfile.from_values({
             'torque_profile_times': list(self.get_parameter('torque_profile_times').value),
@@ -96,24 +97,11 @@ class TorqueProfileNode(Node):
                 print(f'profile done after {t:.2f} s', flush=True)
 
 
-def main(args: list[str] | None = None) -> None:
-    """Run the profile once, then exit."""
-    rclpy.init(args=args)
-    try:
-        node = TorqueProfileNode()
-    except ProfileError as err:
-        print(f'torque_profile_node: {err}', file=sys.stderr)
-        rclpy.try_shutdown()
-        sys.exit(2)
-    try:
-        while rclpy.ok() and not node.done:
-            rclpy.spin_once(node, timeout_sec=0.1)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        node.destroy_node()
-        rclpy.try_shutdown()
+def main(args: list[str] | None = None) -> int:
+    """Run the profile once, then exit (status 2 on a bad profile)."""
+    return run(TorqueProfileNode, args, name='torque_profile_node', errors=(ProfileError,),
+               error_status=2, until=lambda node: node.done)
 
 
 if __name__ == '__main__':
-    main()
+    sys.exit(main())
