@@ -36,13 +36,16 @@ NODE_PARAMETER_NAMES = frozenset({
     'no_load_speed', 'torque_speed_curve', 'velocity_filter', 'connect_timeout',
     'reply_timeout', 'serial_number', 'wifi_handshake', 'wifi_discovery', 'beacon_bind',
     'beacon_port', 'reconnect_max_delay', 'compensate_back_emf', 'diagnostics_period',
+    'power_dither',
     # mocap_node
     'server_address', 'local_address', 'multicast', 'multicast_group', 'command_port',
     'data_port', 'rigid_bodies', 'up_axis', 'keepalive_period',
     # recorder / replayer / identification
     'output', 'storage', 'topics', 'bag', 'start_offset', 'loop', 'clock', 'clock_rate',
     'restamp', 'window', 'fit_period', 'params_out', 'total_mass',
-    'calibration_mass', 'calibration_mass_se',
+    'calibration_mass', 'calibration_mass_se', 'command_at_effort', 'plant_namespace',
+    'flush_period', 'min_free_bytes', 'fsync', 'depth', 'delay', 'wait_for_subscribers',
+    'recover', 'start_delay',
     # torque profile of an experiment (staircase): times [s] and commanded torques [N m]
     'torque_profile_times', 'torque_profile_values',
 })
