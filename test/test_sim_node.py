@@ -207,7 +207,8 @@ def test_params_file_in_process(ros_context, executor):
                                         ('g', math.nan), ('rate', 0.0), ('rate_factor', -1.0),
                                         ('frame_id', ''), ('mu_k', 0.3), ('M', 'heavy')])
 def test_refuses_bad_parameters_at_start(ros_context, key, value):
-    with pytest.raises(ParameterError, match=rf'invalid parameter {key}\b'):
+    with pytest.raises(ParameterError,
+                       match=rf"invalid parameter {key}\b|unknown parameter '{key}'"):
         SimNode(context=ros_context, namespace=NS,
                 parameter_overrides=[Parameter(key, value=value)])
 

@@ -58,14 +58,11 @@ class UnknownParameterError(StartupError):
 
 def package_parameter_names() -> frozenset[str]:
     """Every parameter name of a kf_board_ros node or of the model (shared params files)."""
-    return NODE_PARAMETER_NAMES | frozenset(field_names())
+    return NODE_PARAMETER_NAMES | frozenset(field_names()) | ROS_PARAMETERS
 
 
 def _declared_type(spec: tuple) -> Parameter.Type | None:
-    """The static type a declare_parameters tuple gives (None: dynamically typed/unknown)."""
-    descriptor = spec[2] if len(spec) > 2 else None
-    if descriptor is not None and descriptor.dynamic_typing:
-        return None
+    """The type a declare_parameters tuple gives: the static type, else its default's type."""
     second = spec[1] if len(spec) > 1 else None
     if isinstance(second, Parameter.Type):
         return second
@@ -88,7 +85,9 @@ class ShellNode:
     """Mixin for kf_board_ros nodes (before ``Node``/``LifecycleNode`` in the bases).
 
     Keyword argument ``strict_parameters``: names given specifically for this node (the
-    command line's ``-p``; :func:`run` passes them) that must be declared parameters.
+    command line's ``-p`` and node sections of params files; :func:`run` passes them) that
+    must be declared parameters; so must the names of ``parameter_overrides`` and those
+    ``cli_args`` give.
     ``exit_code`` is the status :func:`run` exits with (a node sets it on a fatal error).
     """
 
@@ -97,7 +96,8 @@ class ShellNode:
     def __init__(self, *args: Any, strict_parameters: Iterable[str] = (), **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
         self._strict_parameter_names = set(strict_parameters) | {
-            p.name for p in kwargs.get('parameter_overrides') or ()}
+            p.name for p in kwargs.get('parameter_overrides') or ()} | given_parameter_names(
+            kwargs.get('cli_args') or [])
         self.add_pre_set_parameters_callback(self.coerce_parameters_callback)
 
     def declare_parameters(self, namespace: str, parameters: list, ignore_override: bool = False
@@ -115,11 +115,9 @@ class ShellNode:
         """Run time: an integer set for a double parameter becomes that double."""
         out = []
         for param in parameters:
-            declared = None
-            if self.has_parameter(param.name):
-                descriptor = self.describe_parameter(param.name)
-                if not descriptor.dynamic_typing:
-                    declared = Parameter.Type(descriptor.type)
+            # the declared type; a dynamically typed parameter: the type of its value now
+            declared = (self.get_parameter(param.name).type_ if self.has_parameter(param.name)
+                        else None)
             out.append(as_double(param, declared))
         return out
 
