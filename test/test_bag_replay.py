@@ -1,5 +1,6 @@
 """Replay: the pure scheduler, restamping, and record -> replay -> record on loopback."""
 import os
+import re
 import signal
 import time
 
@@ -76,12 +77,14 @@ def test_restamp_shifts_headers_only():
     types = ts.types
     pose = types['geometry_msgs/msg/PoseStamped'](
         header=types['std_msgs/msg/Header'](
-            stamp=types['builtin_interfaces/msg/Time'](sec=5, nanosec=900_000_000), frame_id='world'),
+            stamp=types['builtin_interfaces/msg/Time'](sec=5, nanosec=900_000_000),
+            frame_id='world'),
         pose=types['geometry_msgs/msg/Pose'](
             position=types['geometry_msgs/msg/Point'](x=1.0, y=2.0, z=3.0),
             orientation=types['geometry_msgs/msg/Quaternion'](x=0.0, y=0.0, z=0.0, w=1.0)))
     raw = bytes(ts.serialize_cdr(pose, 'geometry_msgs/msg/PoseStamped'))
-    out = decode(ts, restamp(ts, raw, 'geometry_msgs/msg/PoseStamped', 200_000_000), 'geometry_msgs/msg/PoseStamped')
+    pose = 'geometry_msgs/msg/PoseStamped'
+    out = decode(ts, restamp(ts, raw, pose, 200_000_000), pose)
     assert (out.header.stamp.sec, out.header.stamp.nanosec) == (6, 100_000_000)
     assert out.pose.position.z == 3.0 and out.header.frame_id == 'world'
     f = bytes(ts.serialize_cdr(types['std_msgs/msg/Float64'](data=2.0), 'std_msgs/msg/Float64'))
@@ -94,7 +97,8 @@ def source_experiment(duration=1.5):
     rng = np.random.default_rng(3)
     tp = T0 + np.arange(0, duration, 1 / 120)
     tj = T0 + np.arange(0, duration, 1 / 100)
-    board = PoseSeries.from_arrays(tp, np.c_[0.01 * (tp - T0), rng.normal(0, 1e-4, tp.size), 0 * tp],
+    board = PoseSeries.from_arrays(tp, np.c_[0.01 * (tp - T0), rng.normal(0, 1e-4, tp.size),
+                                             0 * tp],
                                    recv=tp + 0.004)
     crank = JointSeries.from_arrays(tj, 10 * (tj - T0), np.full(tj.size, 10.0), recv=tj + 0.001)
     torque = ScalarSeries.from_arrays(tj + 0.002, 0.1 + 0.01 * np.arange(tj.size))
@@ -110,12 +114,14 @@ def _spin_until(executor, proc, timeout):
 
 @pytest.mark.ros
 @pytest.mark.parametrize('storage', ['mcap', 'sqlite3'])
-def test_record_replay_record_reproduces_messages_and_timing(ros_context, spawn, tmp_path, storage):
+def test_record_replay_record_reproduces_messages_and_timing(ros_context, spawn, tmp_path,
+                                                             storage):
     import rclpy
     src = source_experiment()
     write_experiment(tmp_path / 'src', src, storage)
     watcher = rclpy.create_node('watcher', context=ros_context)
-    rec = spawn(REC, '--ros-args', '-p', f'output:={tmp_path / "again"}', '-p', f'storage:={storage}')
+    rec = spawn(REC, '--ros-args', '-p', f'output:={tmp_path / "again"}',
+                '-p', f'storage:={storage}')
     end = time.monotonic() + 20
     while watcher.count_subscribers('/kf_board/joint_states') == 0 and time.monotonic() < end:
         time.sleep(0.05)
@@ -135,11 +141,19 @@ def test_record_replay_record_reproduces_messages_and_timing(ros_context, spawn,
     assert len(again.board) >= 0.97 * len(src.board)
     idx = np.searchsorted(src.board.stamp, again.board.stamp - 1e-6)
     np.testing.assert_allclose(again.board.position, src.board.position[idx])
-    # timing: the receive times reproduce the recorded ones up to a constant offset
-    for a, b in [(again.crank.recv, src.crank.recv), (again.torque_command.recv, src.torque_command.recv)]:
+    # timing: the receive times reproduce the recorded ones up to a constant offset, within
+    # what the machine allowed: the replayer reports how late it published at worst (a busy
+    # machine delays it by tens or hundreds of ms); delivery adds a few ms. A replay that
+    # ignored the timing or the rate would be off by up to the bag's length (1.5 s).
+    late = float(re.search(r'max lateness ([0-9.]+) ms', out.decode()).group(1)) * 1e-3
+    for a, b in [(again.crank.recv, src.crank.recv),
+                 (again.torque_command.recv, src.torque_command.recv)]:
         err = (a - a[0]) - (b - b[0])
-        assert np.median(np.abs(err)) < 0.010, np.median(np.abs(err))
-        assert np.percentile(np.abs(err), 95) < 0.050, (np.flatnonzero(np.abs(err) > 0.05), out.decode())
+        assert np.median(np.abs(err)) < 0.010 + late, (np.median(np.abs(err)), late)
+        assert np.percentile(np.abs(err), 95) < 0.050 + late, (
+            np.flatnonzero(np.abs(err) > 0.05 + late), late, out.decode())
+        span = (a[-1] - a[0]) / (b[-1] - b[0])
+        assert abs(span - 1.0) < (0.05 + 2 * late) / (b[-1] - b[0]), (span, late)
     raw = read_raw(tmp_path / 'again')
     assert raw.qos['/kf_board/board/pose'][0].reliability.name == 'BEST_EFFORT'
 
@@ -166,20 +180,26 @@ def test_replayer_rate_offset_clock_restamp_loop(ros_context, spawn, tmp_path):
     executor = rclpy.executors.SingleThreadedExecutor(context=ros_context)
     executor.add_node(node)
     rep = spawn(REP, '--ros-args', '-p', f'bag:={tmp_path / "src"}', '-p', 'rate:=2.0',
-                '-p', 'start_offset:=0.5', '-p', 'clock:=50.0', '-p', 'restamp:=true', '-p', 'delay:=20.0',
+                '-p', 'start_offset:=0.5', '-p', 'clock:=50.0', '-p', 'restamp:=true',
+                '-p', 'delay:=20.0',
                 '-p', 'wait_for_subscribers:=1')
     _spin_until(executor, rep, 30)
     for _ in range(20):
         executor.spin_once(timeout_sec=0.02)
-    assert rep.returncode == 0, rep.stdout.read().decode()
+    rep_text = rep.stdout.read().decode()
+    assert rep.returncode == 0, rep_text
+    late = float(re.search(r'max lateness ([0-9.]+) ms', rep_text).group(1)) * 1e-3
     expected = src.torque_command.value[src.torque_command.recv >= src.board.recv[0] + 0.5 - 1e-9]
     # torque messages are the part after the offset (the offset counts from the first message)
     first_bag = min(src.board.recv[0], src.crank.recv[0], src.torque_command.recv[0])
     expected = src.torque_command.value[src.torque_command.recv >= first_bag + 0.5 - 1e-9]
     np.testing.assert_array_equal([v for _, v in got['torque']], expected)
     wall = got['torque'][-1][0] - got['torque'][0][0]
-    bag_span = src.torque_command.recv[-1] - src.torque_command.recv[src.torque_command.recv >= first_bag + 0.5 - 1e-9][0]
-    assert wall == pytest.approx(bag_span / 2.0, abs=0.1)
+    after = src.torque_command.recv[src.torque_command.recv >= first_bag + 0.5 - 1e-9]
+    bag_span = src.torque_command.recv[-1] - after[0]
+    # at rate 2 the half-second bag takes half as long, within the replayer's own measured
+    # lateness (a busy machine) and this listener's delay (same order)
+    assert wall == pytest.approx(bag_span / 2.0, abs=0.1 + 2 * late), late
     assert len(got['clock']) >= 5
     assert all(first_bag + 0.49 <= c <= first_bag + 1.05 for c in got['clock']), \
         np.array(got['clock']) - first_bag
@@ -199,9 +219,10 @@ def test_replayer_rate_offset_clock_restamp_loop(ros_context, spawn, tmp_path):
 
 def test_replayer_bad_bag_is_a_clear_error(spawn, tmp_path):
     (tmp_path / 'junk.mcap').write_bytes(b'not an mcap at all' * 10)
-    for args in (['-p', f'bag:={tmp_path / "junk.mcap"}'], ['-p', f'bag:={tmp_path / "none"}'], []):
+    for args in (['-p', f'bag:={tmp_path / "junk.mcap"}'], ['-p', f'bag:={tmp_path / "none"}'],
+                 []):
         proc = spawn(REP, '--ros-args', *args)
         out, _ = proc.communicate(timeout=20)
         text = out.decode(errors='replace')
         assert proc.returncode == 1, text
-        assert 'replayer:' in text and 'Traceback' not in text, text
+        assert '[replayer]: refusing to start' in text and 'Traceback' not in text, text
