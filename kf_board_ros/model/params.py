@@ -48,6 +48,9 @@ NODE_PARAMETER_NAMES = frozenset({
     'recover', 'start_delay',
     # torque profile of an experiment (staircase): times [s] and commanded torques [N m]
     'torque_profile_times', 'torque_profile_values',
+    # board_viz_node
+    'sources', 'colors', 'path_length', 'path_min_step', 'spacing', 'publish_tf',
+    'crank_offset', 'board_size', 'slider_size',
 })
 
 
