@@ -301,3 +301,11 @@ def test_the_twin_slider_sits_at_the_end_of_the_drawn_rod(rig, spawn):
     assert max(gaps) < PAPER.r
     theta = r.node.scenes[0].theta
     assert theta is not None and abs(theta) > 0.5       # the crank did turn
+
+
+def test_one_params_file_serves_the_viz_node_and_the_others():
+    """Every board_viz_node parameter is a known node parameter of the package, so sim_node
+    and the tools ignore it in a shared params file instead of refusing it."""
+    from kf_board_ros.model.params import field_names, NODE_PARAMETER_NAMES
+    from kf_board_ros.ros.board_viz_node import PARAMETERS
+    assert set(PARAMETERS) - set(field_names()) <= NODE_PARAMETER_NAMES
