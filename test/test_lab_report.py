@@ -185,6 +185,11 @@ def test_advice_asks_for_what_the_take_lacks():
     assert 'pulley calibration' in text and 'already has a torque staircase' in text
     assert 'several command levels' not in text
     assert advice(_doctor(recommendations=[]), partly)[0].startswith('- Nothing to add')
+    wheels = [{'effect': 'wheel_inertia', 'experiment': EFFECTS['wheel_inertia'].experiment,
+               'why': 'wheel_inertia is absorbed by M and m in this recording'}]
+    text = advice(_doctor(recommendations=wheels), Take((0.18,), False, 2, 0.17))[0]
+    assert 'already' in text and 'more and heavier hanging masses' in text
+    assert 'staircase over' not in text
 
 
 def test_take_follows_the_experiment_file_and_the_doctor(tmp_path):

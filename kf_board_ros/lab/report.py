@@ -287,6 +287,9 @@ def advice(doctor: dict[str, Any], take: Take) -> list[str]:
                         ' N m' if take.levels else 'its levels')
                 nxt.append(f'a staircase over a wider command range than this one ({span}: '
                            'other crank speeds) with longer steps')
+            if 'calibration' in needs:
+                nxt.append('pulley takes with more and heavier hanging masses (a wider force '
+                           'range)')
             only = text.find('only a ')
             if only >= 0:
                 nxt.append(text[only:].rstrip('.'))
