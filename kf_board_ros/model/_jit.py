@@ -26,6 +26,7 @@ def njit(*args: Any, **kwargs: Any) -> Callable[..., Any]:
             return args[0]
         return lambda f: f
     kwargs.setdefault('cache', True)
+    kwargs.setdefault('error_model', 'numpy')
     if args and callable(args[0]):
         return _njit(**kwargs)(args[0])
     return _njit(*args, **kwargs)

@@ -34,7 +34,7 @@ import math
 import numpy as np
 
 from kf_board_ros.model._jit import njit
-from kf_board_ros.model.kinematics import ellipse_point, rod_point
+from kf_board_ros.model.kinematics import ellipse_point
 from kf_board_ros.model.params import BoardParams
 
 STICK = 0
@@ -48,7 +48,9 @@ P_M, P_MS, P_R, P_L, P_I, P_DC, P_G, P_MU, P_MUS, P_PHI = range(10)
 (P_GAIN, P_SMALL, P_K, P_CONTACT, P_ERRATUM, P_VISC, P_MUBACK, P_SLOPE, P_MWHEEL,
  P_RODFRAC, P_RODK, P_MUGUIDE, P_KOMEGA, P_MECH, P_DRIVE, P_ALPHA, P_BETA, P_PHASE,
  P_TORQUE, P_SPEED) = range(10, 30)
-N_PARAMS = 30
+# derived constants, computed once by pack() so that the right-hand side does not repeat them
+(P_CPHI, P_SPHI, P_GX, P_GZ, P_LAM, P_MT, P_MIN, P_TGUIDE, P_DAMP, P_INVLAM) = range(30, 40)
+N_PARAMS = 40
 
 CONTACT_FREE = 0
 CONTACT_LITERAL = 1
@@ -90,7 +92,61 @@ def pack(params: BoardParams) -> np.ndarray:
     pv[P_PHASE] = params.ellipse_phase
     pv[P_TORQUE] = params.torque
     pv[P_SPEED] = params.crank_speed
+    pv[P_CPHI] = math.cos(params.slider_angle)
+    pv[P_SPHI] = math.sin(params.slider_angle)
+    pv[P_GX] = params.g * math.sin(params.floor_slope)
+    pv[P_GZ] = params.g * math.cos(params.floor_slope)
+    pv[P_LAM] = params.r / params.l
+    pv[P_INVLAM] = params.l / params.r
+    pv[P_MT] = params.M + params.m
+    pv[P_MIN] = params.M + params.m + params.wheel_inertia
+    # guide friction torque per unit |dp/dtheta| and unit saturated sign [N]
+    pv[P_TGUIDE] = (params.guide_friction * params.m * (1.0 - params.rod_mass_fraction)
+                    * params.g * math.cos(params.slider_angle))
+    pv[P_DAMP] = params.motor_torque_speed + params.d_c
     return pv
+
+
+@njit(nogil=True)
+def _rod_terms(st, ct, s, k, small, pv):
+    """(xi, dxi, ddxi, eta, deta, ddeta) of the rod point at fraction k, from sin/cos(theta) and
+    s = sqrt(1 - lambda^2 sin^2 theta) (kinematics.rod_point with the slider angle's sin/cos
+    precomputed; the same formulas)."""
+    r = pv[P_R]
+    lam = pv[P_LAM]
+    if small:
+        px = r * ct + k * pv[P_L]
+        xk = st
+        dxk = ct
+    else:
+        inv_s = 1.0 / s
+        sc = st * ct
+        px = r * (ct + k * s * pv[P_INVLAM])
+        xk = st + k * lam * sc * inv_s
+        dxk = ct + k * lam * ((ct * ct - st * st) * inv_s
+                              + lam * lam * sc * sc * inv_s * inv_s * inv_s)
+    dpx = -r * xk
+    ddpx = -r * dxk
+    rk = r * (1.0 - k)
+    py = rk * st
+    dpy = rk * ct
+    ddpy = -rk * st
+    c = pv[P_CPHI]
+    s_ = pv[P_SPHI]
+    return (c * px - s_ * py, c * dpx - s_ * dpy, c * ddpx - s_ * ddpy,
+            s_ * px + c * py, s_ * dpx + c * dpy, s_ * ddpx + c * ddpy)
+
+
+@njit(nogil=True)
+def _trig(theta, pv):
+    """(sin theta, cos theta, sqrt(1 - lambda^2 sin^2 theta)): the only transcendental calls of
+    the slider-crank terms (1 for the small-lambda kinematics)."""
+    st = math.sin(theta)
+    ct = math.cos(theta)
+    if pv[P_SMALL] > 0.5:
+        return st, ct, 1.0
+    lam = pv[P_LAM]
+    return st, ct, math.sqrt(1.0 - lam * lam * st * st)
 
 
 @njit(nogil=True)
@@ -100,19 +156,21 @@ def geometry(theta, pv):
     Returns (A, B, C, G1, G2, Jm, guide_ratio): A = sum m xi' [kg m], B = sum m xi'',
     C = sum m (xi' xi'' + eta' eta''), G1 = sum m eta', G2 = sum m eta'', Jm = sum m (xi'^2 +
     eta'^2) [kg m^2], guide_ratio = |dp/dtheta| of the slider along its guide [m/rad].
+    One sin, one cos and one sqrt per call (slider angle, slope, lambda precomputed by pack).
     """
     m = pv[P_MS]
-    small = pv[P_SMALL] > 0.5
     if pv[P_MECH] > 0.5:
         xi, dxi, ddxi, eta, deta, ddeta = ellipse_point(theta, pv[P_ALPHA], pv[P_BETA],
                                                         pv[P_PHASE])
         A = m * dxi
         return (A, m * ddxi, m * (dxi * ddxi + deta * ddeta), m * deta, m * ddeta,
                 m * (dxi * dxi + deta * deta), 0.0)
+    st, ct, s = _trig(theta, pv)
+    small = pv[P_SMALL] > 0.5
+    lam = pv[P_LAM]
     frac = pv[P_RODFRAC]
     ms = m * (1.0 - frac)
-    xi, dxi, ddxi, eta, deta, ddeta = rod_point(theta, pv[P_R], pv[P_L], pv[P_K], pv[P_PHI],
-                                                small)
+    xi, dxi, ddxi, eta, deta, ddeta = _rod_terms(st, ct, s, pv[P_K], small, pv)
     A = ms * dxi
     B = ms * ddxi
     C = ms * (dxi * ddxi + deta * ddeta)
@@ -121,8 +179,7 @@ def geometry(theta, pv):
     Jm = ms * (dxi * dxi + deta * deta)
     if frac > 0.0:
         mr = m * frac
-        xi, dxi, ddxi, eta, deta, ddeta = rod_point(theta, pv[P_R], pv[P_L], pv[P_RODK],
-                                                    pv[P_PHI], small)
+        xi, dxi, ddxi, eta, deta, ddeta = _rod_terms(st, ct, s, pv[P_RODK], small, pv)
         A += mr * dxi
         B += mr * ddxi
         C += mr * (dxi * ddxi + deta * ddeta)
@@ -131,8 +188,11 @@ def geometry(theta, pv):
         Jm += mr * (dxi * dxi + deta * deta)
     guide = 0.0
     if pv[P_MUGUIDE] > 0.0:
-        xi, dxi, ddxi, eta, deta, ddeta = rod_point(theta, pv[P_R], pv[P_L], 1.0, 0.0, small)
-        guide = abs(dxi)
+        # |dp/dtheta| along the guide: the slider (k = 1) before the rotation by varphi
+        if small:
+            guide = abs(pv[P_R] * st)
+        else:
+            guide = abs(pv[P_R] * (st + lam * st * ct / s))
     return A, B, C, G1, G2, Jm, guide
 
 
@@ -158,30 +218,27 @@ def accelerations(mode, y, u_cmd, pv):
         (vdot [m/s^2], omegadot [rad/s^2], N [N], F [N] friction on the board,
          F_req [N] friction a stick would need, p_in [W], p_diss [W]).
     """
-    theta = y[1]
     v = y[2]
     w = y[3]
-    A, B, C, G1, G2, Jm, guide = geometry(theta, pv)
-    mt = pv[P_M] + pv[P_MS]
-    m_in = mt + pv[P_MWHEEL]
-    g = pv[P_G]
-    gx = g * math.sin(pv[P_SLOPE])
-    gz = g * math.cos(pv[P_SLOPE])
+    A, B, C, G1, G2, Jm, guide = geometry(y[1], pv)
+    mt = pv[P_MT]
+    m_in = pv[P_MIN]
+    gx = pv[P_GX]
+    gz = pv[P_GZ]
     ieff = pv[P_I] + Jm
     speed_drive = pv[P_DRIVE] > 0.5
     # crank generalized forces
     u_in = pv[P_GAIN] * u_cmd
-    sat = w / GUIDE_EPS
+    sat = w * (1.0 / GUIDE_EPS)
     if sat > 1.0:
         sat = 1.0
     elif sat < -1.0:
         sat = -1.0
-    tau_guide = pv[P_MUGUIDE] * pv[P_MS] * (1.0 - pv[P_RODFRAC]) * g * math.cos(pv[P_PHI]) \
-        * guide * sat
+    tau_guide = pv[P_TGUIDE] * guide * sat
     grav_theta = -gz * G1
     if pv[P_ERRATUM] > 0.5:
         grav_theta = gz * G1
-    q_theta = u_in - pv[P_KOMEGA] * w - pv[P_DC] * w - tau_guide + grav_theta - gx * A \
+    q_theta = u_in - pv[P_DAMP] * w - tau_guide + grav_theta - gx * A \
         - C * w * w
     q_x = -B * w * w - pv[P_VISC] * v - mt * gx
     if mode == STICK:
@@ -196,8 +253,9 @@ def accelerations(mode, y, u_cmd, pv):
             vdot = q_x / m_in
         else:
             det = m_in * ieff - A * A
-            vdot = (q_x * ieff - A * q_theta) / det
-            wdot = (m_in * q_theta - A * q_x) / det
+            inv_det = 1.0 / det
+            vdot = (q_x * ieff - A * q_theta) * inv_det
+            wdot = (m_in * q_theta - A * q_x) * inv_det
         n = mt * gz + G1 * wdot + G2 * w * w
         f = 0.0
         f_req = A * wdot - q_x
@@ -211,8 +269,9 @@ def accelerations(mode, y, u_cmd, pv):
         else:
             a12 = A + s * muk * G1
             det = m_in * ieff - a12 * A
-            vdot = (b1 * ieff - a12 * q_theta) / det
-            wdot = (m_in * q_theta - A * b1) / det
+            inv_det = 1.0 / det
+            vdot = (b1 * ieff - a12 * q_theta) * inv_det
+            wdot = (m_in * q_theta - A * b1) * inv_det
         n = mt * gz + G1 * wdot + G2 * w * w
         f = -s * muk * n
         f_req = A * wdot - q_x
@@ -221,13 +280,17 @@ def accelerations(mode, y, u_cmd, pv):
         p_diss = pv[P_VISC] * v * v - f * v
     else:
         p_in = u_in * w
-        p_diss = (pv[P_KOMEGA] + pv[P_DC]) * w * w + tau_guide * w + pv[P_VISC] * v * v - f * v
+        p_diss = pv[P_DAMP] * w * w + tau_guide * w + pv[P_VISC] * v * v - f * v
     return vdot, wdot, n, f, f_req, p_in, p_diss
 
 
 @njit(nogil=True)
 def rhs(mode, y, u_cmd, pv, out):
-    """Write dy/dt (shape (6,)) of the hybrid model in ``mode`` into ``out``; return N [N]."""
+    """Write dy/dt (shape (6,)) of the hybrid model in ``mode`` into ``out``.
+
+    Returns (N [N], F_req [N]): the values the mode's guards need, so that the guards at a step's
+    end cost no further evaluation.
+    """
     vdot, wdot, n, f, f_req, p_in, p_diss = accelerations(mode, y, u_cmd, pv)
     out[0] = y[2]
     out[1] = y[3]
@@ -235,7 +298,7 @@ def rhs(mode, y, u_cmd, pv, out):
     out[3] = wdot
     out[4] = p_in
     out[5] = p_diss
-    return n
+    return n, f_req
 
 
 @njit(nogil=True)
@@ -245,10 +308,8 @@ def mechanical_energy(y, pv):
     v = y[2]
     w = y[3]
     m = pv[P_MS]
-    g = pv[P_G]
-    gx = g * math.sin(pv[P_SLOPE])
-    gz = g * math.cos(pv[P_SLOPE])
-    small = pv[P_SMALL] > 0.5
+    gx = pv[P_GX]
+    gz = pv[P_GZ]
     kin = 0.5 * (pv[P_M] + pv[P_MWHEEL]) * v * v + 0.5 * pv[P_I] * w * w
     pot = gx * pv[P_M] * y[0]
     if pv[P_MECH] > 0.5:
@@ -257,29 +318,63 @@ def mechanical_energy(y, pv):
         kin += 0.5 * m * ((v + dxi * w) ** 2 + (deta * w) ** 2)
         pot += m * (gx * (y[0] + xi) + gz * eta)
         return kin + pot
+    st, ct, s = _trig(theta, pv)
+    return _energy_trig(y, st, ct, s, pv)
+
+
+@njit(nogil=True)
+def _energy_trig(y, st, ct, s, pv):
+    """mechanical_energy() of the slider-crank from the values of _trig."""
+    v = y[2]
+    w = y[3]
+    m = pv[P_MS]
+    gx = pv[P_GX]
+    gz = pv[P_GZ]
+    small = pv[P_SMALL] > 0.5
+    kin = 0.5 * (pv[P_M] + pv[P_MWHEEL]) * v * v + 0.5 * pv[P_I] * w * w
+    pot = gx * pv[P_M] * y[0]
     frac = pv[P_RODFRAC]
     for j in range(2):
         mj = m * (1.0 - frac) if j == 0 else m * frac
         if mj == 0.0:
             continue
         k = pv[P_K] if j == 0 else pv[P_RODK]
-        xi, dxi, ddxi, eta, deta, ddeta = rod_point(theta, pv[P_R], pv[P_L], k, pv[P_PHI],
-                                                    small)
+        xi, dxi, ddxi, eta, deta, ddeta = _rod_terms(st, ct, s, k, small, pv)
         kin += 0.5 * mj * ((v + dxi * w) ** 2 + (deta * w) ** 2)
         pot += mj * (gx * (y[0] + xi) + gz * eta)
     return kin + pot
 
 
 @njit(nogil=True)
+def sample(mode, y, u_cmd, pv):
+    """Output values at a state, with one evaluation of the mechanism terms.
+
+    Returns (N [N], F [N], x2 [m], z2 [m], E [J]): as accelerations()[2:4], mass_positions()
+    and mechanical_energy(), bit for bit (positions and energy share one _trig call).
+    """
+    acc = accelerations(mode, y, u_cmd, pv)
+    if pv[P_MECH] > 0.5:
+        x2, z2 = mass_positions(y, pv)
+        return acc[2], acc[3], x2, z2, mechanical_energy(y, pv)
+    st, ct, s = _trig(y[1], pv)
+    x2, z2 = _positions_trig(y, st, ct, s, pv)
+    return acc[2], acc[3], x2, z2, _energy_trig(y, st, ct, s, pv)
+
+
+@njit(nogil=True)
 def mass_positions(y, pv):
     """World position of the internal mass centre (x2, z2) [m] (board reference = crank axis)."""
     theta = y[1]
-    m = pv[P_MS]
     if pv[P_MECH] > 0.5:
         xi, dxi, ddxi, eta, deta, ddeta = ellipse_point(theta, pv[P_ALPHA], pv[P_BETA],
                                                         pv[P_PHASE])
         return y[0] + xi, eta
-    small = pv[P_SMALL] > 0.5
-    xi, dxi, ddxi, eta, deta, ddeta = rod_point(theta, pv[P_R], pv[P_L], pv[P_K], pv[P_PHI],
-                                                small)
+    st, ct, s = _trig(theta, pv)
+    return _positions_trig(y, st, ct, s, pv)
+
+
+@njit(nogil=True)
+def _positions_trig(y, st, ct, s, pv):
+    """mass_positions() of the slider-crank from the values of _trig."""
+    xi, dxi, ddxi, eta, deta, ddeta = _rod_terms(st, ct, s, pv[P_K], pv[P_SMALL] > 0.5, pv)
     return y[0] + xi, eta

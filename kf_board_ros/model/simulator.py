@@ -29,8 +29,8 @@ import numpy as np
 from kf_board_ros.model._jit import njit
 from kf_board_ros.model.dynamics import (
     accelerations, CONTACT_LITERAL, CONTACT_STOP, FLIGHT, friction_coefficients,
-    mass_positions, mechanical_energy, MODE_NAMES, P_CONTACT, P_DRIVE, P_SPEED, P_TORQUE, pack,
-    rhs, SLIP_NEG, SLIP_POS, STICK)
+    mass_positions, MODE_NAMES, P_CONTACT, P_DRIVE, P_SPEED, P_TORQUE, pack, rhs, sample,
+    SLIP_NEG, SLIP_POS, STICK)
 from kf_board_ros.model.errors import ContactLostError, SimulationError
 from kf_board_ros.model.params import BoardParams
 
@@ -47,6 +47,10 @@ EV_BREAKAWAY = 1
 EV_CONTACT_LOST = 2
 EV_TOUCHDOWN = 3
 EVENT_NAMES = ('velocity_zero', 'breakaway', 'contact_lost', 'touchdown')
+# Default relative tolerance of simulate() and BoardStepper: x1 after 10 s of the Sec. 3.1 case
+# within 0.2 um of a rtol 1e-12 run (benchmarks/bench_sim.py prints it), 1000x below the mocap's
+# 0.2 mm resolution, and a smooth function of the parameters for the fits' finite differences.
+DEFAULT_RTOL = 1e-7
 # state scales for the absolute tolerance: atol_i = rtol * scale_i
 _SCALE = np.array([1e-2, 1.0, 1e-1, 10.0, 1e-2, 1e-2])
 
@@ -70,11 +74,9 @@ def _input(t, tu, uu, interp, pv):
 
 
 @njit(nogil=True)
-def _guards(mode, y, u, pv):
-    """Guard values of ``mode`` (positive inside the mode): (g_a, g_b) and their event kinds."""
-    vdot, wdot, n, f, f_req, p_in, p_diss = accelerations(mode, y, u, pv)
+def _guards_nf(mode, y, n, f_req, pv):
+    """Guard values of ``mode`` (positive inside the mode) from the state, N and F_req."""
     ga = np.inf
-    gb = np.inf
     if mode == SLIP_POS:
         ga = y[2]
     elif mode == SLIP_NEG:
@@ -86,6 +88,13 @@ def _guards(mode, y, u, pv):
     # contact guard: active in every policy, so that a loss of contact is always recorded
     gb = -n if mode == FLIGHT else n
     return ga, gb
+
+
+@njit(nogil=True)
+def _guards(mode, y, u, pv):
+    """Guard values of ``mode`` (positive inside the mode): (g_a, g_b) and their event kinds."""
+    vdot, wdot, n, f, f_req, p_in, p_diss = accelerations(mode, y, u, pv)
+    return _guards_nf(mode, y, n, f_req, pv)
 
 
 @njit(nogil=True)
@@ -125,7 +134,8 @@ def _choose_mode(y, u, pv):
 def _dp_step(mode, t, y, k1, h, u, pv, ynew, k7, err_vec, work):
     """One Dormand-Prince 5(4) step of size h from (t, y) with k1 = f(t, y); fills ynew, k7.
 
-    ``work`` is scratch space of shape (6, NY).
+    ``work`` is scratch space of shape (6, NY). Returns (N, F_req) at ynew (from the FSAL
+    stage k7), for the guards at the step's end.
     """
     k2 = work[0]
     k3 = work[1]
@@ -155,11 +165,12 @@ def _dp_step(mode, t, y, k1, h, u, pv, ynew, k7, err_vec, work):
         ynew[i] = y[i] + h * (35.0 / 384.0 * k1[i] + 500.0 / 1113.0 * k3[i]
                               + 125.0 / 192.0 * k4[i] - 2187.0 / 6784.0 * k5[i]
                               + 11.0 / 84.0 * k6[i])
-    rhs(mode, ynew, u, pv, k7)
+    n7, fr7 = rhs(mode, ynew, u, pv, k7)
     for i in range(NY):
         err_vec[i] = h * (71.0 / 57600.0 * k1[i] - 71.0 / 16695.0 * k3[i]
                           + 71.0 / 1920.0 * k4[i] - 17253.0 / 339200.0 * k5[i]
                           + 22.0 / 525.0 * k6[i] - 1.0 / 40.0 * k7[i])
+    return n7, fr7
 
 
 @njit(nogil=True)
@@ -304,15 +315,16 @@ def _record(n_ev, t, kind, old, new, y, ev_t, ev_kind, ev_from, ev_to, ev_y):
 
 @njit(nogil=True)
 def _integrate(y0, mode0, t0, t_end, pv, tu, uu, interp, t_out, rtol, h_init, out_y,
-               out_mode, out_n, out_f, ev_t, ev_kind, ev_from, ev_to, ev_y, max_steps,
-               input_jumped):
+               out_mode, out_n, out_f, out_x2, out_z2, out_e, ev_t, ev_kind, ev_from, ev_to,
+               ev_y, max_steps, input_jumped):
     """Integrate the hybrid model from t0 to t_end.
 
     mode0: the mode at t0 (-1: chosen from the state); ``input_jumped``: the input changed at
     t0 (a stepper's new torque), so mode0 is re-checked as at a table breakpoint.
 
     Outputs on the grid t_out (increasing, within (t0, t_end]) go to out_y (n, 6), out_mode,
-    out_n (normal force), out_f (friction); events go to ev_* (capacity len(ev_t)).
+    out_n (normal force), out_f (friction), out_x2, out_z2 (mass position), out_e (mechanical
+    energy); events go to ev_* (capacity len(ev_t)).
     Returns (status, t, y, mode, n_out, n_events, h, n_steps, n_rejected).
     """
     atol = np.empty(NY)
@@ -382,7 +394,7 @@ def _integrate(y0, mode0, t0, t_end, pv, tu, uu, interp, t_out, rtol, h_init, ou
             u = _input(t, tu, uu, interp, pv)
             rhs(mode, y, u, pv, k1)
             continue
-        _dp_step(mode, t, y, k1, h_use, u, pv, ynew, k7, err, work)
+        n7, fr7 = _dp_step(mode, t, y, k1, h_use, u, pv, ynew, k7, err, work)
         n_steps += 1
         e = 0.0
         for i in range(NY):
@@ -398,7 +410,7 @@ def _integrate(y0, mode0, t0, t_end, pv, tu, uu, interp, t_out, rtol, h_init, ou
             continue
         t_new = t + h_use
         # guards at the step end
-        ga_new, gb_new = _guards(mode, ynew, u, pv)
+        ga_new, gb_new = _guards_nf(mode, ynew, n7, fr7, pv)
         cross_a = arm_a and ga_new <= 0.0
         cross_b = arm_b and gb_new <= 0.0
         # A mode entered on its guard's boundary (g = 0, not yet armed) whose guard goes
@@ -456,12 +468,15 @@ def _integrate(y0, mode0, t0, t_end, pv, tu, uu, interp, t_out, rtol, h_init, ou
                     ytmp[i] = y[i]
             if mode == STICK:
                 ytmp[2] = 0.0
-            vdot, wdot, nn, ff, freq, pin, pdis = accelerations(mode, ytmp, u, pv)
+            nn, ff, x2, z2, en = sample(mode, ytmp, u, pv)
             for i in range(NY):
                 out_y[i_out, i] = ytmp[i]
             out_mode[i_out] = mode
             out_n[i_out] = nn
             out_f[i_out] = ff
+            out_x2[i_out] = x2
+            out_z2[i_out] = z2
+            out_e[i_out] = en
             i_out += 1
             n_out += 1
         if t_new - t > 1e-12:
@@ -628,7 +643,7 @@ def _initial_state(params: BoardParams) -> np.ndarray:
 
 
 def simulate(params: BoardParams, t_end: float, *, dt_out: float = 1e-3,
-             torque: TorqueInput = None, interp: str = 'zoh', rtol: float = 1e-9,
+             torque: TorqueInput = None, interp: str = 'zoh', rtol: float = DEFAULT_RTOL,
              y0: np.ndarray | None = None, t_out: np.ndarray | None = None,
              max_steps: int = 50_000_000) -> Trajectory:
     """Simulate the board from t = 0 to t_end [s].
@@ -662,6 +677,9 @@ def simulate(params: BoardParams, t_end: float, *, dt_out: float = 1e-3,
     out_mode = np.zeros(n_out, dtype=np.int64)
     out_n = np.zeros(n_out)
     out_f = np.zeros(n_out)
+    out_x2 = np.zeros(n_out)
+    out_z2 = np.zeros(n_out)
+    out_e = np.zeros(n_out)
     cap = 256 + int(200 * t_end)
     evs: list[tuple[np.ndarray, ...]] = []
     t = 0.0
@@ -679,8 +697,8 @@ def simulate(params: BoardParams, t_end: float, *, dt_out: float = 1e-3,
         ev_y = np.zeros((cap, NY))
         (status, t, y, mode, n_o, n_e, h, n_s, n_r) = _integrate(
             y, mode, t, float(t_end), pv, tu, uu, kind, t_out[done:], rtol, h,
-            out_y[done:], out_mode[done:], out_n[done:], out_f[done:], ev_t, ev_kind, ev_from,
-            ev_to, ev_y, max_steps, False)
+            out_y[done:], out_mode[done:], out_n[done:], out_f[done:], out_x2[done:],
+            out_z2[done:], out_e[done:], ev_t, ev_kind, ev_from, ev_to, ev_y, max_steps, False)
         done += n_o
         steps += n_s
         rejected += n_r
@@ -697,34 +715,22 @@ def simulate(params: BoardParams, t_end: float, *, dt_out: float = 1e-3,
             raise SimulationError(f'step size underflow or step limit at t = {t:.9f} s')
         break
     events = Events(*(np.concatenate([e[i] for e in evs]) for i in range(5)))
-    return _trajectory(params, pv, t_out[:done], out_y[:done], out_mode[:done], out_n[:done],
-                       out_f[:done], events, tu, uu, kind, steps, rejected)
+    ys = out_y[:done]
+    return Trajectory(t=t_out[:done], x1=ys[:, 0].copy(), v=ys[:, 2].copy(),
+                      theta=ys[:, 1].copy(), omega=ys[:, 3].copy(), x2=out_x2[:done],
+                      z2=out_z2[:done], normal=out_n[:done], friction=out_f[:done],
+                      mode=out_mode[:done], torque=_torques(t_out[:done], tu, uu, kind, pv),
+                      work_in=ys[:, 4].copy(), work_diss=ys[:, 5].copy(), energy=out_e[:done],
+                      events=events, params=params, n_steps=steps, n_rejected=rejected)
 
 
 @njit(nogil=True)
-def _derived(t, ys, pv, tu, uu, kind):
-    """Slider position, mechanical energy and commanded torque on the output grid."""
-    n = t.shape[0]
-    x2 = np.empty(n)
-    z2 = np.empty(n)
-    energy = np.empty(n)
-    torque = np.empty(n)
-    for i in range(n):
-        x2[i], z2[i] = mass_positions(ys[i], pv)
-        energy[i] = mechanical_energy(ys[i], pv)
+def _torques(t, tu, uu, kind, pv):
+    """Commanded torque on the output grid."""
+    torque = np.empty(t.shape[0])
+    for i in range(t.shape[0]):
         torque[i] = _input(t[i], tu, uu, kind, pv)
-    return x2, z2, energy, torque
-
-
-def _trajectory(params, pv, t, ys, modes, normal, friction, events, tu, uu, kind, steps,
-                rejected) -> Trajectory:
-    x2, z2, energy, torque = _derived(np.ascontiguousarray(t), np.ascontiguousarray(ys), pv,
-                                      tu, uu, kind)
-    return Trajectory(t=t, x1=ys[:, 0].copy(), v=ys[:, 2].copy(), theta=ys[:, 1].copy(),
-                      omega=ys[:, 3].copy(), x2=x2, z2=z2, normal=normal, friction=friction,
-                      mode=modes, torque=torque, work_in=ys[:, 4].copy(),
-                      work_diss=ys[:, 5].copy(), energy=energy, events=events, params=params,
-                      n_steps=steps, n_rejected=rejected)
+    return torque
 
 
 class BoardStepper:
@@ -786,8 +792,8 @@ class BoardStepper:
             (status, t, y, mode, n_o, n_e, h, n_s, n_r) = _integrate(
                 self._y, self._mode, self._t, t_end, self._pv, self._tu, self._uu, 0,
                 self._empty, self._rtol, self._h, self._out_y, self._out_i, self._empty,
-                self._empty, self._ev_t, self._ev_kind, self._ev_from, self._ev_to, self._ev_y,
-                10_000_000, jumped)
+                self._empty, self._empty, self._empty, self._empty, self._ev_t, self._ev_kind,
+                self._ev_from, self._ev_to, self._ev_y, 10_000_000, jumped)
             jumped = False        # a resume after a full event buffer: the same input
             self._t, self._y, self._mode, self._h = float(t), y, int(mode), float(h)
             for k, te in zip(self._ev_kind[:n_e], self._ev_t[:n_e]):
