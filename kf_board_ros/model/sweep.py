@@ -1,21 +1,23 @@
 """Batch gait analysis over many parameter sets (the paper's Fig. 10, 11 and 20 sweeps).
 
-The compiled integrator releases the GIL, so a thread pool runs one simulation per core
-without pickling or re-compiling in worker processes.
+Each parameter set is one task of :func:`kf_board_ros.engine.map_tasks`: on threads (the
+compiled integrator releases the GIL; no start-up), on a local Dask cluster of worker processes
+(large batches, no GIL between tasks) or on a Dask cluster at an address. The results are the
+same whichever runs them (each simulation is deterministic), in input order.
 """
 from __future__ import annotations
 
 import dataclasses
-import os
+import functools
 from collections.abc import Iterable, Sequence
-from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
+from kf_board_ros.engine import check_scheduler, map_tasks
 from kf_board_ros.model.errors import ModelError
 from kf_board_ros.model.gait import GaitMetrics, trajectory_gait
 from kf_board_ros.model.params import BoardParams
-from kf_board_ros.model.simulator import simulate
+from kf_board_ros.model.simulator import DEFAULT_RTOL, simulate
 
 
 @dataclasses.dataclass(frozen=True)
@@ -38,17 +40,21 @@ def run_one(params: BoardParams, t_end: float, settle: float | None, rtol: float
 
 
 def run_batch(param_sets: Iterable[BoardParams], *, t_end: float = 10.0,
-              settle: float | None = None, rtol: float = 1e-8, dt_out: float = 2e-3,
-              workers: int | None = None) -> list[SweepResult]:
-    """Gait metrics of every parameter set, in order, on ``workers`` threads (default: cores)."""
+              settle: float | None = None, rtol: float = DEFAULT_RTOL, dt_out: float = 2e-3,
+              workers: int | None = None, scheduler: str | None = None) -> list[SweepResult]:
+    """Gait metrics of every parameter set, in order.
+
+    ``scheduler``/``workers``: see :func:`kf_board_ros.engine.map_tasks` (default 'auto':
+    threads for small batches, a local cluster of one process per core for large ones).
+    """
     sets = list(param_sets)
     if not sets:
         return []
-    # compile once before the threads start
-    simulate(sets[0].replace(), 0.01, rtol=rtol, dt_out=dt_out)
-    n = workers or os.cpu_count() or 1
-    with ThreadPoolExecutor(max_workers=n) as pool:
-        return list(pool.map(lambda p: run_one(p, t_end, settle, rtol, dt_out), sets))
+    if check_scheduler(scheduler) in ('auto', 'threads'):
+        # compile (or load the cache) once here, before threads start
+        simulate(sets[0].replace(), 0.01, rtol=rtol, dt_out=dt_out)
+    task = functools.partial(run_one, t_end=t_end, settle=settle, rtol=rtol, dt_out=dt_out)
+    return map_tasks(task, sets, scheduler=scheduler, workers=workers)
 
 
 def sweep(base: BoardParams, name: str, values: Sequence[float], **kwargs) -> list[SweepResult]:

@@ -5,6 +5,11 @@ Examples::
     gait_sweep --figure all --out out/figures
     gait_sweep --figure fig10 --points 37
     gait_sweep --params config/paper_experiment.yaml --sweep torque --values 0.1:0.4:16
+    gait_sweep --sweep mu --values 0.1:0.5:2000 --scheduler tcp://10.0.0.5:8786
+
+The runs of a sweep go through kf_board_ros.engine: --scheduler auto (default: threads for
+small sweeps, a local Dask cluster of one process per core for >= 256 runs), serial, threads,
+local, or the address of a Dask scheduler (``dask scheduler`` + ``dask worker ADDRESS``).
 """
 from __future__ import annotations
 
@@ -18,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
+from kf_board_ros.engine import check_scheduler, EngineError
 from kf_board_ros.model.errors import ModelError
 from kf_board_ros.model.params import BoardParams, field_names, load_params
 from kf_board_ros.model.simulator import simulate, Trajectory
@@ -88,8 +94,13 @@ def _history(traj: Trajectory, out: Path, name: str, title: str, simplified: boo
     plt.close(fig)
 
 
-def figure(name: str, base: BoardParams, out: Path, points: int, t_end: float) -> Path:
-    """Produce one paper figure (CSV + PNG) into ``out``; return the PNG path."""
+def figure(name: str, base: BoardParams, out: Path, points: int, t_end: float,
+           scheduler: str | None = None, workers: int | None = None) -> Path:
+    """Produce one paper figure (CSV + PNG) into ``out``; return the PNG path.
+
+    ``scheduler``/``workers``: where the sweeps run (kf_board_ros.engine.map_tasks).
+    """
+    batch = {'scheduler': scheduler, 'workers': workers}
     plt = _plt()
     out.mkdir(parents=True, exist_ok=True)
     if name in ('fig7', 'fig8'):
@@ -123,7 +134,8 @@ def figure(name: str, base: BoardParams, out: Path, points: int, t_end: float) -
         values = np.linspace(0.1, 1.0, points)
         fig, ax = plt.subplots(1, 3, figsize=(14, 4))
         for policy in ('free', 'literal'):
-            res = sweep(base.replace(contact_loss=policy), 'torque', values, t_end=t_end)
+            res = sweep(base.replace(contact_loss=policy), 'torque', values, t_end=t_end,
+                        **batch)
             tab = metrics_table(res, 'torque')
             write_csv(out / f'fig10_{policy}.csv', tab)
             ax[0].plot(tab['gait_frequency'], 1e3 * tab['displacement_per_cycle'], 'o-',
@@ -144,7 +156,8 @@ def figure(name: str, base: BoardParams, out: Path, points: int, t_end: float) -
         angles = np.linspace(math.radians(5), math.radians(85), points)
         fig, ax = plt.subplots(figsize=(7, 4))
         for u in (0.3, 0.4, 0.5):
-            res = sweep(base.replace(torque=u), 'slider_angle', angles, t_end=t_end)
+            res = sweep(base.replace(torque=u), 'slider_angle', angles, t_end=t_end,
+                        **batch)
             tab = metrics_table(res, 'slider_angle')
             write_csv(out / f'fig11_u{u:.1f}.csv', tab)
             ax.plot(np.degrees(tab['slider_angle']), tab['average_velocity'], 'o-',
@@ -161,7 +174,8 @@ def figure(name: str, base: BoardParams, out: Path, points: int, t_end: float) -
         _history(traj, out, name, f'simplified model, phase p = {p.ellipse_phase} rad', True)
     elif name == 'fig20':
         phases = np.linspace(-math.pi, math.pi, points)
-        res = sweep(BoardParams.paper_simplified(0.0), 'ellipse_phase', phases, t_end=t_end)
+        res = sweep(BoardParams.paper_simplified(0.0), 'ellipse_phase', phases, t_end=t_end,
+                    **batch)
         tab = metrics_table(res, 'ellipse_phase')
         write_csv(out / 'fig20.csv', tab)
         fig, ax = plt.subplots(figsize=(7, 4))
@@ -198,7 +212,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument('--t-end', type=float, default=10.0, help='simulated seconds per run')
     ap.add_argument('--points', type=int, default=19, help='points per figure sweep')
     ap.add_argument('--out', default='out/figures', help='output directory')
+    ap.add_argument('--scheduler', default='auto',
+                    help="auto, serial, threads, local, or a Dask address (tcp://host:8786)")
+    ap.add_argument('--workers', type=int, default=None,
+                    help='threads / local worker processes (default: cores)')
     args = ap.parse_args(argv)
+    try:
+        check_scheduler(args.scheduler)
+    except EngineError as err:
+        ap.error(str(err))
+    if args.workers is not None and not 1 <= args.workers <= 1024:
+        ap.error(f'--workers must be in [1, 1024], got {args.workers}')
     try:
         base = load_params(args.params) if args.params else BoardParams.paper_simulation()
         out = Path(args.out)
@@ -207,7 +231,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.figure:
             names = FIGURES if args.figure == 'all' else (args.figure,)
             for name in names:
-                path = figure(name, base, out, args.points, args.t_end)
+                path = figure(name, base, out, args.points, args.t_end,
+                              args.scheduler, args.workers)
                 print(f'{name}: {path}  ({time.perf_counter() - t0:.1f} s)')
         if args.sweep:
             if args.sweep not in field_names():
@@ -215,7 +240,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             if args.values is None:
                 ap.error('--sweep needs --values')
             res = run_batch((base.replace(**{args.sweep: float(v)}) for v in args.values),
-                            t_end=args.t_end)
+                            t_end=args.t_end, scheduler=args.scheduler, workers=args.workers)
             tab = metrics_table(res, args.sweep)
             path = out / f'sweep_{args.sweep}.csv'
             write_csv(path, tab)
@@ -226,7 +251,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f'sweep {args.sweep}: {len(res)} runs ({len(failed)} failed) -> {path}')
         if not (args.figure or args.sweep):
             ap.error('nothing to do: give --figure and/or --sweep')
-    except (ModelError, OSError) as err:
+    except (ModelError, EngineError, OSError) as err:
         print(f'gait_sweep: error: {err}', file=sys.stderr)
         return 2
     return 0
