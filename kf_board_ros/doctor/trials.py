@@ -18,6 +18,7 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 
 from kf_board_ros.doctor.effects import EFFECTS
+from kf_board_ros.engine import map_tasks
 from kf_board_ros.doctor.errors import DoctorError
 from kf_board_ros.ident.calibration import pulley_take
 from kf_board_ros.ident.synthetic import staircase, synthesize
@@ -104,3 +105,9 @@ def make_trial(rng: np.random.Generator, effects: Mapping[str, float] | Sequence
 def magnitude_text(effects: Mapping[str, float]) -> str:
     """'a=1.2e-3, b=...' for messages."""
     return ', '.join(f'{k}={v:.3g}' for k, v in effects.items()) or 'none'
+
+
+def run_trials(fn, keys, *, scheduler: str | None = None, workers: int | None = None) -> list:
+    """``[fn(key) for key in keys]`` through kf_board_ros.engine (threads, a local cluster of
+    processes, or a Dask cluster at an address); seed each trial from its key."""
+    return map_tasks(fn, keys, scheduler=scheduler, workers=workers)
