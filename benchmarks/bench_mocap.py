@@ -3,7 +3,8 @@ Benchmark of the OptiTrack ingest: prints numbers, asserts nothing.
 
 1. NatNet 4.1 frame parser throughput (frames/s) with 2 and 20 rigid bodies (frames carry
    marker sets and labeled markers like Motive's), parser alone and the full client session
-   (parse + clock mapping + axis conversion).  Goal: >= 50 000 frames/s for 2 bodies.
+   (source check + parse + stream guard + clock mapping + axis conversion), and how fast the
+   session rejects forged packets.  Goal: >= 50 000 frames/s for 2 bodies.
 2. Emulator -> mocap_node (a separate process) -> subscriber latency p50/p99, measured from the
    emulator's transmit time to the subscription callback.  Goal: p99 < 2 ms.
 
@@ -49,22 +50,60 @@ def throughput(n_bodies: int, seconds: float) -> tuple[float, float]:
             natnet.unpack_frame(payload, V41)
         count += 1000
     parser_rate = count / (time.perf_counter() - start)
-    session = NatNetSession()
-    info = natnet.ServerInfo('bench', (3, 1, 0, 0), V41, 10_000_000, 1511, True,
-                             '239.255.42.99')
-    session.handle(natnet.pack_server_info(info), 0.0)
-    session.handle(natnet.pack_modeldef(
-        [natnet.RigidBodyDescription(f'rb{i}', i + 1) for i in range(n_bodies)], V41), 0.0)
+    session = ready_session(n_bodies)
     raw = bytearray(packet)
+    suffix = len(raw) - 4 - 50          # NatNet 4.1 suffix (+ end-of-data marker)
+    ticks = [int.from_bytes(raw[suffix + o:suffix + o + 8], 'little') for o in (16, 24, 32)]
+    step = 10_000_000 // 120            # 120 Hz on a 10 MHz host clock
     count, start = 0, time.perf_counter()
     while time.perf_counter() - start < seconds:
         for _ in range(1000):
             count += 1
             raw[4:8] = (1000 + count).to_bytes(4, 'little')  # fresh frame numbers
-            session.handle(bytes(raw), 2000.0)
+            for o, t in zip((16, 24, 32), ticks):             # ... captured one period later
+                raw[suffix + o:suffix + o + 8] = (t + count * step).to_bytes(8, 'little')
+            session.handle(bytes(raw), 2000.0 + count / 120, SERVER)
     session_rate = count / (time.perf_counter() - start)
-    assert session.stats.malformed == 0
+    assert session.stats.rejected_total == 0 and session.stats.frames == count, \
+        session.stats.rejected
     return parser_rate, session_rate
+
+
+SERVER = ('127.0.0.1', 1510)
+
+
+def ready_session(n_bodies: int) -> NatNetSession:
+    """A session past the handshake (server info and model definitions answered)."""
+    session = NatNetSession(server=SERVER)
+    info = natnet.ServerInfo('bench', (3, 1, 0, 0), V41, 10_000_000, 1511, True,
+                             '239.255.42.99')
+    session.outgoing(0.0)
+    session.handle(natnet.pack_server_info(info), 0.0, SERVER)
+    session.outgoing(0.0)
+    session.handle(natnet.pack_modeldef(
+        [natnet.RigidBodyDescription(f'rb{i}', i + 1) for i in range(n_bodies)], V41), 0.0,
+        SERVER)
+    return session
+
+
+def rejection_rates(seconds: float) -> tuple[float, float]:
+    """Packets/s a session rejects: from a foreign address, and a frame +900 from the server."""
+    session = ready_session(2)
+    packet = frame_packet(2)
+    session.handle(packet, 2000.0, SERVER)
+    raw = bytearray(packet)
+    raw[4:8] = (1900).to_bytes(4, 'little')
+    forged = bytes(raw)
+    rates = []
+    for source in (('127.0.0.2', 1510), SERVER):
+        count, start = 0, time.perf_counter()
+        while time.perf_counter() - start < seconds:
+            for _ in range(1000):
+                session.handle(forged, 2000.001, source)
+            count += 1000
+        rates.append(count / (time.perf_counter() - start))
+    assert session.stats.frames == 1
+    return rates[0], rates[1]
 
 
 def free_udp_port() -> int:
@@ -141,6 +180,9 @@ def main() -> None:
         parser_rate, session_rate = throughput(n, args.seconds)
         print(f'natnet 4.1 parser, {n:2d} rigid bodies: {parser_rate:10.0f} frames/s '
               f'(session incl. stamps/axes: {session_rate:8.0f} frames/s)')
+    foreign, implausible = rejection_rates(args.seconds)
+    print(f'rejected forged packets: {foreign:10.0f} /s from a foreign address, '
+          f'{implausible:8.0f} /s frame +900 from the server')
     if args.no_ros:
         return
     delays = sorted(latency(args.latency_seconds, args.rate))

@@ -115,15 +115,15 @@ def test_session_handshake_and_stamps():
     assert samples[0].position == pytest.approx((0.1, -0.3, 0.2))  # Y-up -> Z-up
     assert session.stats.invalid_bodies == 1
     # later frame with less transit: the offset tightens; stamps never use arrival
-    samples = session.handle(frame_packet(14, 5_010_000, 5_014_000, [body(3)]), 100.0141)
-    assert samples[0].stamp == pytest.approx(100.0101, abs=1e-9)
+    samples = session.handle(frame_packet(14, 5_030_000, 5_034_000, [body(3)]), 100.0341)
+    assert samples[0].stamp == pytest.approx(100.0301, abs=1e-9)
     assert session.stats.lost == 2
     assert session.stats.last_latency == pytest.approx(0.004)
     # duplicates and stale frames are dropped
-    assert session.handle(frame_packet(14, 5_010_000, 5_014_000, [body(3)]), 100.02) == []
+    assert session.handle(frame_packet(14, 5_030_000, 5_034_000, [body(3)]), 100.04) == []
     assert session.stats.duplicates == 1
     # models changed flag -> modeldef re-requested
-    session.handle(frame_packet(15, 5_020_000, 5_024_000, [body(3)], params=0x02), 100.03)
+    session.handle(frame_packet(15, 5_040_000, 5_044_000, [body(3)], params=0x02), 100.0443)
     assert natnet.MessageId.NAT_REQUEST_MODELDEF in [natnet.unpack_packet(p)[0]
                                                      for p in session.outgoing(100.03)]
 
@@ -136,7 +136,9 @@ def test_session_handshake_and_stamps():
 def test_session_counts_malformed(bad):
     session = NatNetSession()
     info, modeldef = make_session_packets()
+    session.outgoing(0.0)
     session.handle(info, 0.0)
+    session.outgoing(0.0)
     session.handle(modeldef, 0.0)
     assert session.handle(bad, 1.0) == []
     assert session.stats.malformed == 1 and session.stats.last_error
@@ -145,7 +147,9 @@ def test_session_counts_malformed(bad):
 def test_session_rejects_impossible_ticks():
     session = NatNetSession()
     info, modeldef = make_session_packets()
+    session.outgoing(0.0)
     session.handle(info, 0.0)
+    session.outgoing(0.0)
     session.handle(modeldef, 0.0)
     assert session.handle(frame_packet(1, 5_004_000, 5_000_000, [body(3)]), 1.0) == []
     assert session.handle(frame_packet(2, 1_000_000, 5_000_000, [body(3)]), 1.0) == []  # 4 s

@@ -45,7 +45,9 @@ def test_commands(emulator):
 
 def session_for(emulator):
     session = NatNetSession()
+    session.outgoing(0.0)  # server info and model definitions only as answers to requests
     session.handle(natnet.pack_server_info(emulator.server_info), 0.0)
+    session.outgoing(0.0)
     session.handle(emulator.modeldef_packet(), 0.0)
     assert session.ready
     return session

@@ -189,3 +189,132 @@ def test_wrongly_typed_parameter_is_refused_clearly(spawn):
     assert proc.returncode == 1, text
     assert "refusing to start" in text and 'up_axis' in text
     assert 'Traceback' not in text
+
+
+class Forger:
+    """Sends forged NatNet packets from a loopback address of its own (127.0.0.2) or from the
+    server's address on another port (127.0.0.1), to the node's multicast data port and its
+    command socket."""
+
+    def __init__(self, address, group, data_port, command_address):
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind((address, 0))
+        self.sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, socket.inet_aton(address))
+        self.sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, 0)
+        self.sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_LOOP, 1)
+        self.targets = [(group, data_port), command_address]
+
+    def send(self, packet):
+        for target in self.targets:
+            self.sock.sendto(packet, target)
+
+    def close(self):
+        self.sock.close()
+
+
+def forged_packets(emu, rng, foreign):
+    """One round of the forgeries of issue 12, built from what the emulator streams now."""
+    from kf_board_ros.mocap import natnet
+    version = emu.version
+    info = emu.server_info
+    now = time.time()
+    _, real = natnet.unpack_packet(emu.build_frame(now - 0.004, now)[0])
+    frame = natnet.unpack_frame(real, version)
+    freq = info.clock_frequency
+    board = frame.rigid_bodies[0]
+    out = [natnet.pack_server_info(info._replace(clock_frequency=2**62)),
+           natnet.pack_server_info(info._replace(natnet_version=(3, 0, 0, 0))),
+           natnet.pack_frame(frame._replace(frame_number=frame.frame_number + 900), version),
+           natnet.pack_frame(frame._replace(
+               frame_number=frame.frame_number + 1,
+               mid_exposure_ticks=frame.mid_exposure_ticks + 1000 * freq,
+               data_received_ticks=frame.data_received_ticks + 1000 * freq,
+               transmit_ticks=frame.transmit_ticks + 1000 * freq), version),
+           natnet.pack_frame(frame._replace(frame_number=frame.frame_number + 1, rigid_bodies=(
+               board._replace(position=(board.position[0] + 5.0,) + board.position[1:]),)
+               + frame.rigid_bodies[1:]), version)]
+    # byte flips: of the frame being sent (foreign source), or of one already delivered
+    # (replayed from the server's address: a flip that keeps it plausible could otherwise
+    # stand in for a frame not yet received, see test_mocap_forged.py)
+    old = frame if foreign else frame._replace(frame_number=frame.frame_number - 3)
+    for _ in range(5):
+        raw = bytearray(natnet.pack_frame(old, version))
+        for _ in range(rng.randint(1, 3)):
+            raw[rng.randrange(4, len(raw))] ^= 1 << rng.randrange(8)
+        out.append(bytes(raw))
+    return out
+
+
+def test_forged_packets_change_nothing_published(ros_context, spawn):
+    """Issue 12.1: forged packets (another source address, the server's address on another
+    port; clock frequency 2^62, NatNet 3.0 announce, frame +900, host ticks +1000 s, board
+    x + 5 m, byte flips) change nothing published; real frames keep flowing; WARN diagnostics
+    count them."""
+    import random
+    data_port = free_udp_port()
+    cfg = EmulatorConfig(multicast=True, data_port=data_port, rate=120.0, up_axis='z', seed=3)
+
+    def source(t):
+        return {'board': BodyPose((0.3 + 0.05 * t, 0.0, 0.0)),
+                'slider': BodyPose((0.1, 0.05, -0.02))}
+
+    topic = '/kf_board/board/pose'
+    rng = random.Random(12)
+    with NatNetEmulator(source, ['board', 'slider'], cfg) as emu:
+        spawn('kf_board_ros.ros.mocap_node', '--ros-args', '-r', '__ns:=/kf_board',
+              '-p', f'command_port:={emu.command_port}', '-p', f'data_port:={data_port}')
+        collector = Collector(ros_context, [topic, '/kf_board/slider/pose'])
+        forgers = []
+        try:
+            assert collector.spin_until(lambda: len(collector.messages[topic]) >= 30
+                                        and emu.clients, 30.0)
+            command_address = emu.clients[0]
+            forgers = [Forger(a, cfg.multicast_group, data_port, command_address)
+                       for a in ('127.0.0.2', '127.0.0.1')]
+            attack_start = time.time()
+            sent = 0
+            while time.time() < attack_start + 3.0:
+                for forger in forgers:
+                    for packet in forged_packets(emu, rng, forger is forgers[0]):
+                        forger.send(packet)
+                        sent += 1
+                collector.spin_until(lambda: False, 0.1)
+            attack_end = time.time()
+            assert collector.spin_until(
+                lambda: int(diag_values(collector).get('rejected_total', 0)) >= sent, 10.0), \
+                diag_values(collector)
+            warned = [s for a in collector.diagnostics for s in a.status
+                      if 'NatNet' in s.name and s.level == s.WARN
+                      and any(kv.key == 'rejected_foreign_source' and kv.value != '0'
+                              for kv in s.values)]
+            collector.spin_until(lambda: len(collector.messages[topic]) > 0
+                                 and stamp_seconds(collector.messages[topic][-1])
+                                 > attack_end + 1.0, 10.0)
+            captures = dict(emu.captures)
+        finally:
+            for forger in forgers:
+                forger.close()
+            collector.close()
+    assert warned, 'no WARN diagnostics with rejection counters during the attack'
+    diag = diag_values(collector)
+    assert int(diag['rejected_foreign_source']) >= 1
+    assert int(diag['stream_resets']) == 0
+    assert diag['natnet_version'] == '4.1.0.0'
+    import bisect
+    streamed_x = sorted((p['board'].position[0], c) for c, p in captures.values())
+    xs = [x for x, _ in streamed_x]
+    board = collector.messages[topic]
+    stamps = []
+    for msg in board[10:]:
+        x = msg.pose.position.x
+        i = min(range(max(bisect.bisect(xs, x) - 1, 0), min(bisect.bisect(xs, x) + 1, len(xs))),
+                key=lambda j: abs(xs[j] - x))
+        assert abs(xs[i] - x) < 1e-6, f'published board x {x} never streamed'
+        assert abs(stamp_seconds(msg) - streamed_x[i][1]) < 2e-3
+        assert (msg.pose.position.y, msg.pose.position.z) == pytest.approx((0.0, 0.0))
+        stamps.append(stamp_seconds(msg))
+    during = [t for t in stamps if attack_start <= t <= attack_end]
+    streamed = [c for c, _ in captures.values() if attack_start <= c <= attack_end]
+    assert len(during) >= 0.5 * len(streamed), (len(during), len(streamed))
+    assert max(b - a for a, b in zip(stamps, stamps[1:])) < 0.5  # no black-out
+    assert stamps[-1] > attack_end + 1.0                           # and it goes on

@@ -9,10 +9,14 @@ port), from an injected pose source.  Jitter, loss and corruption can be injecte
 are read like Motive reads them (:func:`natnet.unpack_request`: trailing NULs after the declared
 payload, as OptiTrack's SDK Python client sends, are ignored); keep-alives get no reply.
 
-Host-clock ticks are realistic: the frame is captured (mid-exposure) ``latency`` seconds before
-it is transmitted, data-received lies in between, all on a host clock with its own epoch at
-``clock_frequency`` ticks/s.  Every sent frame's capture time on the emulator's clock is kept in
-:attr:`NatNetEmulator.captures` so a test can check the client's stamps.
+Host-clock ticks are realistic: frames are captured (mid-exposure) on the camera grid, one
+frame period apart, ``latency`` seconds before their nominal transmit time (a late send only
+delays the transmit tick), data-received lies in between, all on a host clock with its own
+epoch at ``clock_frequency`` ticks/s.  When the sender falls more than ten periods behind, the
+missed camera frames are skipped (frame numbers and captures stay on the grid) and counted as
+lost, as an overloaded Motive drops frames.  Every sent frame's capture time on the
+emulator's clock is kept in :attr:`NatNetEmulator.captures` so a test can check the client's
+stamps.
 """
 from __future__ import annotations
 
@@ -398,8 +402,8 @@ class NatNetEmulator:
         self.stats.frames += 1
         if c.jitter > 0.0:
             self._sleep(self._rng.uniform(0.0, c.jitter))
-        transmit = self._clock()
-        capture = transmit - c.latency
+        transmit = max(self._clock(), now)
+        capture = now - c.latency
         packet, poses = self.build_frame(capture, transmit)
         if self._rng.random() < c.loss:
             self.stats.lost += 1
@@ -425,8 +429,12 @@ class NatNetEmulator:
             self.step(next_time)
             next_time += period
             delay = next_time - self._clock()
-            if delay < -10 * period:  # fell far behind (suspended): resynchronise
-                next_time = self._clock()
+            if delay < -10 * period:  # fell far behind (suspended): skip the missed frames
+                missed = int(-delay / period)
+                next_time += missed * period
+                self.frame_number += missed
+                self.stats.frames += missed
+                self.stats.lost += missed
             elif delay > 0:
                 self._stop.wait(delay)
 

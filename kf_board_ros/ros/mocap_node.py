@@ -6,7 +6,10 @@ thread and the publishers, deactivate/cleanup undo it; ``autostart`` (default tr
 through configure and activate at start-up.  Poses are stamped with the capture time (camera
 mid-exposure mapped to the node clock), published with the sensor-data QoS, in REP-103 axes
 (``up_axis`` says what Motive streams).  Bodies without valid tracking are not published.
-``/diagnostics`` reports frame rate, drops, latency, last frame number and the bodies seen.
+``/diagnostics`` reports frame rate, drops, latency, last frame number and the bodies seen;
+it is WARN while packets are being rejected (``rejected_<reason>`` counters).  Only datagrams
+from ``server_address`` are used; the checks live in the pure core
+(:class:`kf_board_ros.mocap.client.NatNetSession`, :mod:`kf_board_ros.mocap.guard`).
 
 ``rigid_bodies`` is a string list of ``MOTIVE_NAME:TOPIC`` (or ``MOTIVE_NAME=TOPIC``) entries,
 e.g. ``['board:board/pose', 'slider:slider/pose']`` (relative topics resolve in the node
@@ -157,7 +160,7 @@ class MocapNode(ShellNode, LifecycleNode):
         self._thread: threading.Thread | None = None
         self._running = threading.Event()
         self._errors = 0
-        self._last_diag = (time.monotonic(), 0)
+        self._last_diag = (time.monotonic(), 0, 0)
         if self.get_parameter('autostart').value:
             if self.trigger_configure() == TransitionCallbackReturn.SUCCESS:
                 self.trigger_activate()
@@ -196,7 +199,8 @@ class MocapNode(ShellNode, LifecycleNode):
             self.get_logger().error(str(err))
             return TransitionCallbackReturn.FAILURE
         session = NatNetSession(up_axis=config.up_axis,  # type: ignore[arg-type]
-                                multicast=config.multicast)
+                                multicast=config.multicast,
+                                server=(config.server_address, config.command_port))
         self._client = NatNetClient(session, transport, self.now_seconds)
         self._config = config
         for name, topic in config.rigid_bodies.items():
@@ -291,9 +295,10 @@ class MocapNode(ShellNode, LifecycleNode):
         st = client.stats
         session = client.session
         now = time.monotonic()
-        last_t, last_frames = self._last_diag
+        last_t, last_frames, last_rejected = self._last_diag
         rate = (st.frames - last_frames) / max(now - last_t, 1e-6)
-        self._last_diag = (now, st.frames)
+        rejected_now = st.rejected_total - last_rejected
+        self._last_diag = (now, st.frames, st.rejected_total)
         status = DiagnosticStatus(name=f'{self.get_name()}: NatNet',
                                   hardware_id=f'{config.server_address}:{config.command_port}')
         if session.server_info is None:
@@ -302,6 +307,9 @@ class MocapNode(ShellNode, LifecycleNode):
             status.level, status.message = DiagnosticStatus.WARN, 'waiting for model definitions'
         elif rate <= 0.0:
             status.level, status.message = DiagnosticStatus.WARN, 'no frames'
+        elif rejected_now:
+            status.level = DiagnosticStatus.WARN
+            status.message = f'streaming {rate:.1f} Hz, rejected {rejected_now} packets'
         else:
             status.level, status.message = DiagnosticStatus.OK, f'streaming {rate:.1f} Hz'
         missing = sorted(set(config.rigid_bodies) - st.bodies_seen)
@@ -317,6 +325,10 @@ class MocapNode(ShellNode, LifecycleNode):
             'natnet_version': '' if session.server_info is None else '.'.join(
                 map(str, session.server_info.natnet_version)),
             'last_error': st.last_error,
+            'rejected_total': st.rejected_total,
+            **{f'rejected_{reason}': n for reason, n in st.rejected.items()},
+            'stream_resets': st.stream_resets,
+            'server_info_requests': st.server_info_requests,
         }
         status.values = [KeyValue(key=k, value=str(v)) for k, v in values.items()]
         array = DiagnosticArray(status=[status])
