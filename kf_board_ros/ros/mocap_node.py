@@ -160,7 +160,7 @@ class MocapNode(ShellNode, LifecycleNode):
         self._thread: threading.Thread | None = None
         self._running = threading.Event()
         self._errors = 0
-        self._last_diag = (time.monotonic(), 0, 0)
+        self._last_diag: tuple[float, int, dict[str, int]] = (time.monotonic(), 0, {})
         if self.get_parameter('autostart').value:
             if self.trigger_configure() == TransitionCallbackReturn.SUCCESS:
                 self.trigger_activate()
@@ -297,8 +297,15 @@ class MocapNode(ShellNode, LifecycleNode):
         now = time.monotonic()
         last_t, last_frames, last_rejected = self._last_diag
         rate = (st.frames - last_frames) / max(now - last_t, 1e-6)
-        rejected_now = st.rejected_total - last_rejected
-        self._last_diag = (now, st.frames, st.rejected_total)
+        rejected = {r: n - last_rejected.get(r, 0) for r, n in st.rejected.items()
+                    if n > last_rejected.get(r, 0)}
+        rejected_now = sum(rejected.values())
+        self._last_diag = (now, st.frames, dict(st.rejected))
+        if rejected_now:
+            self.get_logger().warn(
+                f'rejected {rejected_now} NatNet packets in {now - last_t:.1f} s: '
+                + ', '.join(f'{r} {n}' for r, n in rejected.items())
+                + f' (last: {st.last_error})')
         status = DiagnosticStatus(name=f'{self.get_name()}: NatNet',
                                   hardware_id=f'{config.server_address}:{config.command_port}')
         if session.server_info is None:
@@ -309,7 +316,8 @@ class MocapNode(ShellNode, LifecycleNode):
             status.level, status.message = DiagnosticStatus.WARN, 'no frames'
         elif rejected_now:
             status.level = DiagnosticStatus.WARN
-            status.message = f'streaming {rate:.1f} Hz, rejected {rejected_now} packets'
+            status.message = (f'streaming {rate:.1f} Hz, rejected {rejected_now} packets ('
+                              + ', '.join(f'{r} {n}' for r, n in rejected.items()) + ')')
         else:
             status.level, status.message = DiagnosticStatus.OK, f'streaming {rate:.1f} Hz'
         missing = sorted(set(config.rigid_bodies) - st.bodies_seen)
