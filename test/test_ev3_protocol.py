@@ -220,3 +220,33 @@ def test_fuzz_emulator_never_crashes(ops, global_size, counter):
     reply = brick().handle_frame(P.build_command(counter, ops, global_size))
     parsed_status = reply[4]
     assert reply[:2] == struct.pack('<H', 3 + global_size) and parsed_status in (2, 4)
+
+
+# --- the firmware's VM semantics ------------------------------------------------------------------
+def test_failed_command_keeps_the_effect_of_earlier_instructions():
+    # lms2012 runs a direct command instruction by instruction; opERROR (unknown opcode) ends it
+    # with DIRECT_REPLY_ERROR, the outputs already started stay on, the globals already written
+    # are in the reply
+    b = brick()
+    ops = (P.op_output_power('A', 30) + P.op_output_start('A') + P.op_output_get_count('A', 0)
+           + bytes([0xFE]))
+    reply = b.handle_frame(P.build_command(5, ops, global_size=4))
+    assert reply[4] == P.DIRECT_REPLY_ERROR and len(reply) == 9
+    assert b.outputs[0].running and b.outputs[0].power == 30
+    assert b.errors == 1 and 'unsupported opcode 0xFE' in b.last_error
+
+
+def test_vm_arithmetic_jump_and_endless_loop():
+    # ev3_dc's move_to program in small: 7 - 10 < 0 -> the jump is not taken, then MOVEF_8 of NaN
+    ops = (bytes([P.opMOVE32_32]) + P.lc(7) + P.lv(0) + bytes([P.opSUB32]) + P.lv(0) + P.lc(10)
+           + P.lv(0) + bytes([P.opJR_GTEQ32]) + P.lv(0) + P.lc(0) + P.lc(3)
+           + bytes([P.opMOVE32_32]) + P.lv(0) + P.gv(0)
+           + bytes([P.opDIVF]) + P.lc(0) + P.lc(0) + P.lv(4) + bytes([P.opMOVEF_8]) + P.lv(4)
+           + P.gv(4))
+    reply = brick().handle_frame(P.build_command(6, ops, global_size=5, local_size=8))
+    assert reply[4] == P.DIRECT_REPLY
+    assert struct.unpack('<ib', reply[5:]) == (-3, -128)              # DATA8_NAN
+    loop = bytes([P.opJR]) + P.lc(-2)                                 # jumps onto itself
+    b = brick()
+    assert b.handle_frame(P.build_command(7, loop))[4] == P.DIRECT_REPLY_ERROR
+    assert 'endless loop' in b.last_error

@@ -33,7 +33,8 @@ DIRECT_REPLY_ERROR = 0x04
 SYSTEM_REPLY = 0x03
 SYSTEM_REPLY_ERROR = 0x05
 
-#: Largest frame (length prefix included) the brick buffers; the firmware's USB/BT buffers are 1024 bytes.
+#: Largest frame (length prefix included) the brick buffers; the firmware's USB/BT buffers are
+#: 1024 bytes.
 MAX_FRAME_SIZE = 1024
 MAX_GLOBAL_SIZE = 1023   # 10 bits of the header
 MAX_LOCAL_SIZE = 63      # 6 bits of the header
@@ -128,7 +129,7 @@ def lv(address: int) -> bytes:
 
 @dataclass(frozen=True)
 class Param:
-    """A decoded parameter: ``kind`` is 'const', 'string', 'local' or 'global'; value int or str."""
+    """A decoded parameter: ``kind`` 'const', 'string', 'local' or 'global'; value int or str."""
 
     kind: str
     value: int | str
@@ -235,7 +236,7 @@ def op_output_read(port: str, speed_address: int, tacho_address: int, layer: int
 
 def op_input_ready_si(port_no: int, address: int, type_: int = 0, mode: int = 0,
                       layer: int = 0) -> bytes:
-    """opINPUT_DEVICE READY_SI: one SI value (float32) of input ``port_no`` (motor A..D = 16..19)."""
+    """opINPUT_DEVICE READY_SI: one SI value (float32) of input ``port_no`` (motors 16..19)."""
     return (bytes([opINPUT_DEVICE]) + lc(READY_SI) + lc(layer) + lc(port_no) + lc(type_) + lc(mode)
             + lc(1) + gv(address))
 
@@ -332,7 +333,8 @@ def parse_reply(frame: bytes, expected_counter: int | None = None,
         raise ReplyStatusError(counter, status)
     data = frame[5:]
     if global_size is not None and len(data) != global_size:
-        raise ProtocolError(f'reply carries {len(data)} bytes of global memory, expected {global_size}')
+        raise ProtocolError(f'reply carries {len(data)} bytes of global memory, '
+                            f'expected {global_size}')
     return Reply(counter, True, data)
 
 
@@ -384,13 +386,60 @@ class FrameSplitter:
 # ---------------------------------------------------------------------------------------------
 # opcode decoding (emulator side)
 
-IN, OUT8, OUT32, OUTF, SUB, NVALUES = 'in', 'out8', 'out32', 'outf', 'sub', 'nvalues'
+#: Parameter kinds of the opcode tables, named after the firmware's PAR8/PAR16/PAR32/PARF.
+#: Inputs ('in*') may be constants or variables; outputs ('out*') must be variables. OUTS is a
+#: string output whose size is the value of the parameter before it (the firmware's LENGTH).
+IN, IN16, IN32, INF = 'in', 'in16', 'in32', 'inf'
+OUT8, OUT16, OUT32, OUTF, OUTS = 'out8', 'out16', 'out32', 'outf', 'outs'
+SUB, NVALUES = 'sub', 'nvalues'
+
+# VM opcodes the emulator interprets (firmware bytecodes.h / bytecodes.c parameter lists)
+opADD32, opADDF, opSUB32, opSUBF = 0x12, 0x13, 0x16, 0x17
+opMUL32, opMULF, opDIV32, opDIVF = 0x1A, 0x1B, 0x1E, 0x1F
+opMOVE8_8, opMOVE8_32, opMOVE8_F = 0x30, 0x32, 0x33
+opMOVE32_8, opMOVE32_F, opMOVEF_8, opMOVEF_32, opMOVEF_F = 0x38, 0x3B, 0x3C, 0x3E, 0x3F
+opJR, opJR_GTEQ32 = 0x40, 0x7A
+opINFO = 0x7C
+opMATH = 0x8D
+opOUTPUT_READY = 0xAA
+opOUTPUT_STEP_POWER, opOUTPUT_TIME_POWER = 0xAC, 0xAD
+opOUTPUT_STEP_SPEED, opOUTPUT_TIME_SPEED = 0xAE, 0xAF
+opMEMORY_USAGE = 0xC5
+opCOM_GET, opCOM_SET = 0xD3, 0xD4
+
+# sub codes of opINFO, opUI_READ, opCOM_GET/SET, opMATH
+GET_VOLUME, SET_VOLUME, GET_MINUTES, SET_MINUTES = 0x04, 0x05, 0x06, 0x07
+GET_OS_VERS, GET_HW_VERS, GET_FW_VERS, GET_FW_BUILD, GET_OS_BUILD = 0x03, 0x09, 0x0A, 0x0B, 0x0C
+GET_BRICKNAME, GET_NETWORK, SET_BRICKNAME = 0x0D, 0x0E, 0x08
+ABS = 0x06
+
+_STEP = (IN, IN, IN, IN32, IN32, IN32, IN)   # LAYER NOS SPEED|POWER STEP1 STEP2 STEP3 BRAKE
 
 #: opcode -> (name, parameter kinds). Output parameters name the stored data type.
 OPCODES: dict[int, tuple[str, tuple[str, ...]]] = {
     opNOP: ('opNOP', ()),
-    opMOVE32_32: ('opMOVE32_32', (IN, OUT32)),
+    opADD32: ('opADD32', (IN32, IN32, OUT32)),
+    opADDF: ('opADDF', (INF, INF, OUTF)),
+    opSUB32: ('opSUB32', (IN32, IN32, OUT32)),
+    opSUBF: ('opSUBF', (INF, INF, OUTF)),
+    opMUL32: ('opMUL32', (IN32, IN32, OUT32)),
+    opMULF: ('opMULF', (INF, INF, OUTF)),
+    opDIV32: ('opDIV32', (IN32, IN32, OUT32)),
+    opDIVF: ('opDIVF', (INF, INF, OUTF)),
+    opMOVE8_8: ('opMOVE8_8', (IN, OUT8)),
+    opMOVE8_32: ('opMOVE8_32', (IN, OUT32)),
+    opMOVE8_F: ('opMOVE8_F', (IN, OUTF)),
+    opMOVE32_8: ('opMOVE32_8', (IN32, OUT8)),
+    opMOVE32_32: ('opMOVE32_32', (IN32, OUT32)),
+    opMOVE32_F: ('opMOVE32_F', (IN32, OUTF)),
+    opMOVEF_8: ('opMOVEF_8', (INF, OUT8)),
+    opMOVEF_32: ('opMOVEF_32', (INF, OUT32)),
+    opMOVEF_F: ('opMOVEF_F', (INF, OUTF)),
+    opJR: ('opJR', (IN32,)),
+    opJR_GTEQ32: ('opJR_GTEQ32', (IN32, IN32, IN32)),
+    opINFO: ('opINFO', (SUB,)),
     opUI_READ: ('opUI_READ', (SUB,)),
+    opMATH: ('opMATH', (SUB,)),
     opTIMER_READ_US: ('opTIMER_READ_US', (OUT32,)),
     opINPUT_DEVICE: ('opINPUT_DEVICE', (SUB,)),
     opOUTPUT_RESET: ('opOUTPUT_RESET', (IN, IN)),
@@ -401,13 +450,33 @@ OPCODES: dict[int, tuple[str, tuple[str, ...]]] = {
     opOUTPUT_POLARITY: ('opOUTPUT_POLARITY', (IN, IN, IN)),
     opOUTPUT_READ: ('opOUTPUT_READ', (IN, IN, OUT8, OUT32)),
     opOUTPUT_TEST: ('opOUTPUT_TEST', (IN, IN, OUT8)),
+    opOUTPUT_STEP_POWER: ('opOUTPUT_STEP_POWER', _STEP),
+    opOUTPUT_TIME_POWER: ('opOUTPUT_TIME_POWER', _STEP),
+    opOUTPUT_STEP_SPEED: ('opOUTPUT_STEP_SPEED', _STEP),
+    opOUTPUT_TIME_SPEED: ('opOUTPUT_TIME_SPEED', _STEP),
     opOUTPUT_CLR_COUNT: ('opOUTPUT_CLR_COUNT', (IN, IN)),
     opOUTPUT_GET_COUNT: ('opOUTPUT_GET_COUNT', (IN, IN, OUT32)),
+    opMEMORY_USAGE: ('opMEMORY_USAGE', (OUT32, OUT32)),
+    opCOM_GET: ('opCOM_GET', (SUB,)),
+    opCOM_SET: ('opCOM_SET', (SUB,)),
 }
 SUBCODES: dict[tuple[int, int], tuple[str, tuple[str, ...]]] = {
+    (opINFO, GET_VOLUME): ('GET_VOLUME', (OUT8,)),
+    (opINFO, SET_VOLUME): ('SET_VOLUME', (IN,)),
+    (opINFO, GET_MINUTES): ('GET_MINUTES', (OUT8,)),
+    (opINFO, SET_MINUTES): ('SET_MINUTES', (IN,)),
     (opUI_READ, GET_VBATT): ('GET_VBATT', (OUTF,)),
     (opUI_READ, GET_IBATT): ('GET_IBATT', (OUTF,)),
     (opUI_READ, GET_LBATT): ('GET_LBATT', (OUT8,)),
+    (opUI_READ, GET_OS_VERS): ('GET_OS_VERS', (IN, OUTS)),
+    (opUI_READ, GET_HW_VERS): ('GET_HW_VERS', (IN, OUTS)),
+    (opUI_READ, GET_FW_VERS): ('GET_FW_VERS', (IN, OUTS)),
+    (opUI_READ, GET_FW_BUILD): ('GET_FW_BUILD', (IN, OUTS)),
+    (opUI_READ, GET_OS_BUILD): ('GET_OS_BUILD', (IN, OUTS)),
+    (opCOM_GET, GET_BRICKNAME): ('GET_BRICKNAME', (IN, OUTS)),
+    (opCOM_GET, GET_NETWORK): ('GET_NETWORK', (IN, IN, OUTS, OUTS, OUTS)),
+    (opCOM_SET, SET_BRICKNAME): ('SET_BRICKNAME', (IN,)),
+    (opMATH, ABS): ('ABS', (INF, OUTF)),
     (opINPUT_DEVICE, READY_SI): ('READY_SI', (IN, IN, IN, IN, NVALUES)),     # + n x OUTF
     (opINPUT_DEVICE, READY_RAW): ('READY_RAW', (IN, IN, IN, IN, NVALUES)),   # + n x OUT32
     (opINPUT_DEVICE, GET_TYPEMODE): ('GET_TYPEMODE', (IN, IN, OUT8, OUT8)),
@@ -417,13 +486,21 @@ SUBCODES: dict[tuple[int, int], tuple[str, tuple[str, ...]]] = {
 
 @dataclass(frozen=True)
 class Instruction:
-    """One decoded opcode: its byte, name, sub code (or None), inputs and output variables."""
+    """One decoded opcode: its byte, name, sub code (or None), inputs and output variables.
+
+    ``input_kinds`` gives the data type of each input (IN = DATA8, IN16, IN32, INF; NVALUES is a
+    DATA8 count); ``offset`` and ``end`` are its byte positions in the command (``end`` is where
+    the next instruction starts, the base of a relative jump).
+    """
 
     opcode: int
     name: str
     subcode: int | None
     inputs: tuple[Param, ...]
-    outputs: tuple[tuple[str, Param], ...]   # (data type 'out8'|'out32'|'outf', variable)
+    outputs: tuple[tuple[str, Param], ...]   # (data type 'out8'|'out32'|'outf'|..., variable)
+    input_kinds: tuple[str, ...] = ()
+    offset: int = 0
+    end: int = 0
 
 
 def _const(param: Param, what: str) -> int:
@@ -433,46 +510,66 @@ def _const(param: Param, what: str) -> int:
     return param.value
 
 
+def _output(name: str, param: Param) -> Param:
+    if param.kind not in ('global', 'local'):
+        raise ProtocolError(f'{name}: output parameter must be a variable, got {param}')
+    return param
+
+
+def decode_op(ops: bytes, pos: int) -> Instruction:
+    """Decode the one opcode with its parameters at byte ``pos`` of ``ops``.
+
+    Unknown opcodes and sub codes raise ProtocolError (the firmware's opERROR, which fails the
+    command: DIRECT_REPLY_ERROR).
+    """
+    ops = bytes(ops)
+    if not 0 <= pos < len(ops):
+        raise ProtocolError(f'no opcode at byte {pos} of {len(ops)}')
+    opcode = ops[pos]
+    start = pos
+    pos += 1
+    if opcode not in OPCODES:
+        raise ProtocolError(f'unsupported opcode 0x{opcode:02X} at byte {start}')
+    name, kinds = OPCODES[opcode]
+    subcode = None
+    if kinds == (SUB,):
+        param, pos = decode_param(ops, pos)
+        subcode = _const(param, f'{name} sub code')
+        if (opcode, subcode) not in SUBCODES:
+            raise ProtocolError(f'unsupported sub code 0x{subcode & 0xFF:02X} of {name}')
+        sub_name, kinds = SUBCODES[(opcode, subcode)]
+        name = f'{name}.{sub_name}'
+    inputs: list[Param] = []
+    input_kinds: list[str] = []
+    outputs: list[tuple[str, Param]] = []
+    for kind in kinds:
+        param, pos = decode_param(ops, pos)
+        if kind.startswith('in') or kind == NVALUES:
+            inputs.append(param)
+            input_kinds.append(IN if kind == NVALUES else kind)
+        else:
+            outputs.append((kind, _output(name, param)))
+        if kind == NVALUES:
+            count = _const(param, f'{name} VALUES')
+            if not 1 <= count <= 8:
+                raise ProtocolError(f'{name}: VALUES must be 1..8, got {count}')
+            out_kind = OUTF if subcode == READY_SI else OUT32
+            for _ in range(count):
+                param, pos = decode_param(ops, pos)
+                outputs.append((out_kind, _output(name, param)))
+    return Instruction(opcode, name, subcode, tuple(inputs), tuple(outputs), tuple(input_kinds),
+                       start, pos)
+
+
 def decode_ops(ops: bytes) -> list[Instruction]:
     """Decode a sequence of opcodes with their parameters; unknown opcodes raise ProtocolError."""
     ops = bytes(ops)
     pos = 0
     result: list[Instruction] = []
     while pos < len(ops):
-        opcode = ops[pos]
-        pos += 1
-        if opcode not in OPCODES:
-            raise ProtocolError(f'unsupported opcode 0x{opcode:02X} at byte {pos - 1}')
-        name, kinds = OPCODES[opcode]
-        subcode = None
-        if kinds == (SUB,):
-            param, pos = decode_param(ops, pos)
-            subcode = _const(param, f'{name} sub code')
-            if (opcode, subcode) not in SUBCODES:
-                raise ProtocolError(f'unsupported sub code 0x{subcode & 0xFF:02X} of {name}')
-            sub_name, kinds = SUBCODES[(opcode, subcode)]
-            name = f'{name}.{sub_name}'
-        inputs: list[Param] = []
-        outputs: list[tuple[str, Param]] = []
-        for kind in kinds:
-            param, pos = decode_param(ops, pos)
-            if kind in (IN, NVALUES):
-                inputs.append(param)
-            else:
-                if param.kind not in ('global', 'local'):
-                    raise ProtocolError(f'{name}: output parameter must be a variable, got {param}')
-                outputs.append((kind, param))
-            if kind == NVALUES:
-                count = _const(param, f'{name} VALUES')
-                if not 1 <= count <= 8:
-                    raise ProtocolError(f'{name}: VALUES must be 1..8, got {count}')
-                out_kind = OUTF if subcode == READY_SI else OUT32
-                for _ in range(count):
-                    param, pos = decode_param(ops, pos)
-                    if param.kind not in ('global', 'local'):
-                        raise ProtocolError(f'{name}: output parameter must be a variable, got {param}')
-                    outputs.append((out_kind, param))
-        result.append(Instruction(opcode, name, subcode, tuple(inputs), tuple(outputs)))
+        instruction = decode_op(ops, pos)
+        result.append(instruction)
+        pos = instruction.end
     return result
 
 
@@ -499,7 +596,7 @@ def build_tick_command(counter: int, port: str, power: int | None) -> bytes:
 
 
 def build_stop_command(counter: int, port: str, reply: bool = False) -> bytes:
-    """opOUTPUT_STOP (coast) alone; by default without reply so it cannot desynchronise a stream."""
+    """opOUTPUT_STOP (coast) alone; by default without reply (it cannot desynchronise a stream)."""
     return build_command(counter, op_output_stop(port), reply=reply)
 
 
