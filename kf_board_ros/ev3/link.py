@@ -41,7 +41,8 @@ class Backoff:
 
     def failed(self, now: float) -> None:
         """Record a failed attempt: wait longer before the next."""
-        self.delay = self.initial if self.delay <= 0 else min(self.maximum, self.delay * self.factor)
+        self.delay = (self.initial if self.delay <= 0
+                      else min(self.maximum, self.delay * self.factor))
         self.next_attempt = now + self.delay
 
     def succeeded(self) -> None:
@@ -213,7 +214,11 @@ class Ev3Link:
         return self._counter
 
     def connect(self) -> bool:
-        """Open the transport if the backoff allows; probe it with a stop + read. True if connected."""
+        """Open the transport if the backoff allows; probe it with a stop + read.
+
+        True if connected. This can take connect_timeout (connect + unlock): call it from a
+        thread that may block, not from an executor callback.
+        """
         if self.connected:
             return True
         now = self.clock()
@@ -226,7 +231,7 @@ class Ev3Link:
             self._consecutive_errors = 0
             self._exchange_once(None)
         except Ev3Error as err:
-            self.transport.close()
+            self.close()                 # opened but the probe failed: stop, then close
             self.stats.connect_failures += 1
             self.stats.last_error = f'connect: {err}'
             self.backoff.failed(self.clock())
@@ -239,7 +244,7 @@ class Ev3Link:
         return True
 
     def exchange(self, power: int | None) -> LinkSample:
-        """Send one tick command (``power`` [%] -100..100, None = stop) and return its reply sample.
+        """Send one tick command (``power`` [%] -100..100, None = stop); return its reply sample.
 
         Raises LinkError when disconnected (and reconnecting is not yet allowed or fails), another
         Ev3Error after a counted drop (the motor has been sent a stop).
@@ -253,9 +258,9 @@ class Ev3Link:
             self.stats.last_error = f'{type(err).__name__}: {err}'
             self._consecutive_errors += 1
             if isinstance(err, TransportError) and not isinstance(err, TransportTimeoutError):
-                self.transport.close()
+                self.close()             # broken link: the stop is best effort
             elif self._consecutive_errors >= self.max_consecutive_errors:
-                self.transport.close()
+                self.close()             # the brick may still run at the last power: stop it
             else:
                 self.transport.flush_input()
                 self.stop()
@@ -294,8 +299,8 @@ class Ev3Link:
             except ReplyStatusError:
                 raise
             except ProtocolError as err:
-                raise ProtocolError(f'reply to command {counter} ({protocol.hexdump(reply[:16])}): '
-                                    f'{err}') from err
+                raise ProtocolError(f'reply to command {counter} '
+                                    f'({protocol.hexdump(reply[:16])}): {err}') from err
             break
         rtt = t_recv - t_send
         self.stats.replies += 1
@@ -317,7 +322,8 @@ class Ev3Link:
         return True
 
     def close(self) -> None:
-        """Stop the motor (best effort) and close the transport."""
+        """Stop the motor (best effort), then close the transport. Every close of the link
+        (shutdown, re-open after errors, failed probe) goes through here."""
         self.stop()
         self.transport.close()
 
