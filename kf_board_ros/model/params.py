@@ -29,7 +29,7 @@ _DRIVES = ('torque', 'speed')
 # beside the model's and the model loader leaves them alone. A key in neither set is an error.
 NODE_PARAMETER_NAMES = frozenset({
     'use_sim_time', 'rate', 'sim_time', 'rate_factor', 'frame_id', 'publish_odom',
-    'publish_contact', 'duration',
+    'publish_contact', 'duration', 'applied_torque_timeout', 'max_applied_torque',
     # motor_driver_node
     'backend', 'transport', 'host', 'port', 'serial_device', 'baudrate', 'motor_port',
     'gear_ratio', 'command_timeout', 'max_torque', 'autostart', 'stall_torque',

@@ -32,7 +32,14 @@ NODE_PARAMETERS: dict[str, tuple[Any, str]] = {
     'rate_factor': (1.0, 'simulated-time mode speed: 1 = real time, 2 = twice as fast, '
                          '0 = as fast as possible'),
     'frame_id': ('world', 'frame_id of every published message'),
+    'applied_torque_timeout': (0.5, 'motor/applied_torque older than this (steady clock) is '
+                               'stale: the torque drops to zero [s] (0 = never stale)'),
+    'max_applied_torque': (10.0, 'motor/applied_torque beyond +-this is refused, counted and '
+                           'logged [N m]'),
 }
+#: Upper bounds of the torque-input parameters (a timeout of a minute, 100 N m: 250 EV3 motors).
+INPUT_TIMEOUT_MAX = 60.0
+INPUT_TORQUE_MAX = 100.0
 RATE_MAX = 10_000.0
 RATE_FACTOR_MAX = 1_000.0
 
@@ -121,6 +128,15 @@ def node_parameter_error(name: str, value: Any) -> str | None:
             return (f'rate_factor: {value!r} is outside [0, {RATE_FACTOR_MAX:g}] '
                     '(0 = as fast as possible)')
         return None
+    if name in ('applied_torque_timeout', 'max_applied_torque'):
+        if isinstance(value, bool) or not isinstance(value, (int, float)) \
+                or not math.isfinite(value):
+            return f'{name}: expected a finite number, got {value!r}'
+        if name == 'applied_torque_timeout' and not 0 <= value <= INPUT_TIMEOUT_MAX:
+            return f'{name}: {value!r} s is outside [0, {INPUT_TIMEOUT_MAX:g}] (0 = never stale)'
+        if name == 'max_applied_torque' and not 0 < value <= INPUT_TORQUE_MAX:
+            return f'{name}: {value!r} N m is outside (0, {INPUT_TORQUE_MAX:g}]'
+        return None
     if name == 'sim_time':
         return None if isinstance(value, bool) else f'sim_time: expected a bool, got {value!r}'
     if name == 'frame_id':
@@ -171,17 +187,29 @@ class Twin:
     Args:
         params: model parameters.
         stepper_factory: builds the stepper from (params, y0 or None); injectable for tests.
+        input_timeout: a topic input older than this [s] (on the clock the caller passes to
+            set_torque_input / expire_input) is stale: the torque command drops to zero until
+            the next valid input. 0 = never stale.
+        max_input: |input| above this [N m] is refused (counted in ``out_of_range_inputs``
+            and ``dropped_inputs``), as non-finite input is: never integrated.
     """
 
     def __init__(self, params: BoardParams, *,
-                 stepper_factory: Callable[[BoardParams, Any], BoardStepper] | None = None
-                 ) -> None:
+                 stepper_factory: Callable[[BoardParams, Any], BoardStepper] | None = None,
+                 input_timeout: float = 0.5, max_input: float = 10.0) -> None:
         self._factory = stepper_factory or (lambda p, y0: BoardStepper(p, y0=y0))
         self._params = params
         self._stepper = self._factory(params, None)
         self._offset = 0.0
         self._input: float | None = None
+        self._input_time = 0.0
+        self.input_timeout = input_timeout
+        self.max_input = max_input
+        self.stale = False
         self.dropped_inputs = 0
+        self.out_of_range_inputs = 0
+        self.stale_inputs = 0
+        self.last_refusal = ''
         self.contact_losses = 0
         self.resets = 0
         self.rebuilds = 0
@@ -201,13 +229,18 @@ class Twin:
 
     @property
     def torque_command(self) -> float:
-        """The commanded torque [N m]: the last topic input, else params.torque."""
-        return self._params.torque if self._input is None else self._input
+        """The commanded torque [N m]: the last topic input (0 when stale), else params.torque."""
+        if self._input is None:
+            return self._params.torque
+        return 0.0 if self.stale else self._input
 
     @property
     def torque_source(self) -> str:
-        """'topic' once a valid input has arrived, else 'parameter'."""
-        return 'parameter' if self._input is None else 'topic'
+        """'topic' once a valid input has arrived ('topic (stale)' when it is), else
+        'parameter'."""
+        if self._input is None:
+            return 'parameter'
+        return 'topic (stale)' if self.stale else 'topic'
 
     @property
     def halted(self) -> bool:
@@ -229,13 +262,36 @@ class Twin:
         return p.torque_gain * self.torque_command - p.motor_torque_speed * self._stepper.omega
 
     # ----------------------------------------------------------------- inputs
-    def set_torque_input(self, value: float) -> bool:
-        """Take a torque input [N m] from the topic; a non-finite one is dropped (False)."""
+    def set_torque_input(self, value: float, now: float = 0.0) -> bool:
+        """Take a torque input [N m] from the topic, received at ``now`` [s].
+
+        A non-finite one or one beyond +-max_input is refused (False, counted in
+        ``dropped_inputs``, why in ``last_refusal``): the torque stays what it was.
+        """
         if isinstance(value, bool) or not isinstance(value, (int, float)) \
                 or not math.isfinite(value):
             self.dropped_inputs += 1
+            self.last_refusal = f'non-finite torque {value!r}'
+            return False
+        if abs(value) > self.max_input:
+            self.dropped_inputs += 1
+            self.out_of_range_inputs += 1
+            self.last_refusal = (f'torque {value!r} N m beyond max_applied_torque '
+                                 f'{self.max_input:g} N m')
             return False
         self._input = float(value)
+        self._input_time = now
+        self.stale = False
+        return True
+
+    def expire_input(self, now: float) -> bool:
+        """Drop the torque to zero when the topic input is older than input_timeout at ``now``
+        [s] (the clock of set_torque_input). True when it has just gone stale."""
+        if (self._input is None or self.stale or self.input_timeout <= 0
+                or now - self._input_time <= self.input_timeout):
+            return False
+        self.stale = True
+        self.stale_inputs += 1
         return True
 
     # ----------------------------------------------------------------- time stepping

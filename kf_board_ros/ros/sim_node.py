@@ -126,7 +126,9 @@ class SimNode(ShellNode, Node):
         except ParameterError:
             self.destroy_node()
             raise
-        self._twin = Twin(params)
+        self._twin = Twin(params,
+                          input_timeout=float(self.get_parameter('applied_torque_timeout').value),
+                          max_input=float(self.get_parameter('max_applied_torque').value))
         self._frame_id: str = self.get_parameter('frame_id').value
         self._sim_time: bool = self.get_parameter('sim_time').value
         self._steady = Clock(clock_type=ClockType.STEADY_TIME)
@@ -205,6 +207,8 @@ class SimNode(ShellNode, Node):
                 desc.dynamic_typing = True
             elif name == 'sim_time':
                 desc.read_only = True
+            elif name in ('applied_torque_timeout', 'max_applied_torque'):
+                desc.dynamic_typing = True      # node_parameter_error checks type and range
             self.declare_parameter(name, default, desc)
 
     def _configure_parameters(self) -> BoardParams:
@@ -272,6 +276,10 @@ class SimNode(ShellNode, Node):
                 f'twin rebuilt at t = {self._twin.t:.3f} s keeping its state')
         if 'frame_id' in names:
             self._frame_id = self.get_parameter('frame_id').value
+        if 'applied_torque_timeout' in names:
+            self._twin.input_timeout = float(self.get_parameter('applied_torque_timeout').value)
+        if 'max_applied_torque' in names:
+            self._twin.max_input = float(self.get_parameter('max_applied_torque').value)
         if names & {'rate', 'rate_factor'}:
             self._start_ticking(self.get_parameter('rate').value,
                                 self.get_parameter('rate_factor').value)
@@ -296,6 +304,7 @@ class SimNode(ShellNode, Node):
     # ----------------------------------------------------------------- ticking
     def realtime_tick_callback(self) -> None:
         """Advance the twin to the node clock's now and publish."""
+        self._expire_input()
         t_target = self._sync.target(self.get_clock().now().nanoseconds, self._twin.t)
         if t_target <= self._twin.t:
             return
@@ -304,6 +313,7 @@ class SimNode(ShellNode, Node):
 
     def sim_tick_callback(self) -> None:
         """Do the sim-time steps that are due (1/rate each), publishing /clock and the state."""
+        self._expire_input()
         wall0 = self._wall()
         step = 1.0 / float(self.get_parameter('rate').value)
         steps = self._pacer.due(wall0, limit=100_000)
@@ -351,11 +361,19 @@ class SimNode(ShellNode, Node):
 
     # ----------------------------------------------------------------- inputs, services
     def applied_torque_callback(self, msg: Float64) -> None:
-        """Take the applied crank torque [N m]; non-finite values are dropped and counted."""
-        if not self._twin.set_torque_input(msg.data):
+        """Take the applied crank torque [N m]; non-finite or out-of-range values
+        (|torque| > max_applied_torque) are refused, counted and logged."""
+        if not self._twin.set_torque_input(msg.data, self._wall()):
             self.get_logger().warning(
-                f'dropped non-finite motor/applied_torque {msg.data!r} '
-                f'({self._twin.dropped_inputs} dropped so far)', throttle_duration_sec=1.0)
+                f'refused motor/applied_torque: {self._twin.last_refusal} '
+                f'({self._twin.dropped_inputs} refused so far)', throttle_duration_sec=1.0)
+
+    def _expire_input(self) -> None:
+        """The torque drops to zero when motor/applied_torque is older than its timeout."""
+        if self._twin.expire_input(self._wall()):
+            self.get_logger().warning(
+                f'motor/applied_torque stale (none for {self._twin.input_timeout:g} s): '
+                'torque set to zero until the next one')
 
     def reset_callback(self, request: Trigger.Request,
                        response: Trigger.Response) -> Trigger.Response:
@@ -377,6 +395,9 @@ class SimNode(ShellNode, Node):
         self._diag_seen = (twin.contact_losses, twin.dropped_inputs)
         if twin.halted:
             status.level, status.message = DiagnosticStatus.ERROR, f'halted: {twin.fault}'
+        elif twin.stale:
+            status.level = DiagnosticStatus.WARN
+            status.message = 'motor/applied_torque stale: torque zero'
         elif new_losses or new_drops:
             status.level = DiagnosticStatus.WARN
             status.message = (f'{new_losses} contact loss(es), {new_drops} dropped torque '
@@ -390,6 +411,8 @@ class SimNode(ShellNode, Node):
             'torque_command': f'{twin.torque_command:.6g}',
             'contact_losses': str(twin.contact_losses),
             'dropped_inputs': str(twin.dropped_inputs), 'resets': str(twin.resets),
+            'out_of_range_inputs': str(twin.out_of_range_inputs),
+            'stale_inputs': str(twin.stale_inputs),
             'clock_jumps': str(self._sync.jumps),
             'pacing_overruns': str(self._pacer.overruns if self._pacer else 0),
         }
