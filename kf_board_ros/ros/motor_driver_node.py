@@ -32,7 +32,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64
 
 from kf_board_ros.ev3.driver import CommandWatchdog, Ev3Driver, SimActuator
-from kf_board_ros.ev3.errors import Ev3Error
+from kf_board_ros.ev3.errors import Ev3Error, LinkError
 from kf_board_ros.ev3.link import Backoff, Ev3Link
 from kf_board_ros.ev3.motor import DcMotorModel
 from kf_board_ros.ev3.transport import hid_available, make_transport
@@ -120,6 +120,8 @@ class MotorDriverNode(ShellNode, LifecycleNode):
         self._exceptions = 0
         self._last_diag = (time.monotonic(), 0, 0)
         self._last_power: int | None = None
+        self._connecting = False
+        self._connects_logged = 0
         self._subs: list[Any] = []
         self._pubs: dict[str, Any] = {}
         self._timers: list[Any] = []
@@ -200,12 +202,9 @@ class MotorDriverNode(ShellNode, LifecycleNode):
                                      self._param('compensate_back_emf'),
                                      self._param('power_dither'))
             self._pubs['joints'] = self.create_publisher(JointState, 'joint_states', 10)
-            if link.connect():
-                self.get_logger().info(f'connected to {transport.describe()}')
-            else:
-                self.get_logger().warning(
-                    f'{transport.describe()} not reachable ({link.stats.last_error}); '
-                    'retrying with backoff')
+            # the control thread opens the link: a connect + unlock can take connect_timeout,
+            # and the executor (callbacks, lifecycle services) must not wait for it
+            self.get_logger().info(f'connecting to {transport.describe()} (control thread)')
             self._stop_thread.clear()
             self._thread = threading.Thread(target=self._control_loop, args=(period,),
                                             name='motor_driver_control', daemon=True)
@@ -239,10 +238,18 @@ class MotorDriverNode(ShellNode, LifecycleNode):
         if self._watchdog is not None:
             self._watchdog.clear()
         if self._sim is not None and 'applied' in self._pubs:
-            self._pubs['applied'].publish(Float64(data=0.0))
+            if self.context.ok():
+                self._pubs['applied'].publish(Float64(data=0.0))
+            else:       # the context went first (a main() without rclpy's signal handling off)
+                self.get_logger().warning(
+                    'ROS context already shut down: could not publish the zero torque; '
+                    "sim_node's applied_torque_timeout stops the twin")
         if self._driver is not None:
+            # the control thread is not holding the lock while it connects: the stop goes out
+            # at once, or (link being opened) its first command on the new link is a stop
             with self._lock:
-                self._driver.stop()
+                if not self._connecting:
+                    self._driver.stop()
 
     def _teardown(self) -> None:
         self._stop_motor()
@@ -296,9 +303,14 @@ class MotorDriverNode(ShellNode, LifecycleNode):
             driver = self._driver
             if driver is None:
                 return
+            if not driver.link.connected:
+                self._connect(driver)
             now = time.monotonic()
             try:
                 with self._lock:
+                    if not driver.link.connected:     # never connect under the lock
+                        raise LinkError(f'{driver.link.transport.describe()} disconnected '
+                                        f'({driver.link.stats.last_error})')
                     sample = driver.tick(now, self._active)
                 self._ticks += 1
                 self._last_power = sample.power
@@ -321,6 +333,25 @@ class MotorDriverNode(ShellNode, LifecycleNode):
                 next_tick = time.monotonic()         # fell behind (slow link): do not burst
             elif delay > 0:
                 self._stop_thread.wait(delay)
+
+    def _connect(self, driver: Ev3Driver) -> None:
+        """Open the link (backoff permitting) without holding the lock: the executor thread
+        (stop, diagnostics) never waits for a connect + unlock."""
+        with self._lock:
+            self._connecting = True
+        try:
+            connected = driver.link.connect()
+        finally:
+            with self._lock:
+                self._connecting = False
+        stats = driver.link.stats
+        if connected and stats.connects != self._connects_logged:
+            self._connects_logged = stats.connects
+            self.get_logger().info(f'connected to {driver.link.transport.describe()}')
+        elif not connected and stats.connect_failures == 1:
+            self.get_logger().warning(
+                f'{driver.link.transport.describe()} not reachable ({stats.last_error}); '
+                'retrying with backoff')
 
     def _publish_joint(self, sample_time: float, angle: float, velocity: float,
                        effort: float) -> None:
