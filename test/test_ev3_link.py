@@ -44,7 +44,7 @@ def tcp_link(endpoint, **kwargs):
     return link
 
 
-# --- motor model -----------------------------------------------------------------------------------
+# --- motor model ---------------------------------------------------------------------------------
 def test_motor_model_curve_and_inverse():
     assert MOTOR.crank_torque(100, 0.0) == pytest.approx(0.4)
     assert MOTOR.crank_torque(100, MOTOR.no_load_speed) == pytest.approx(0.0, abs=1e-12)
@@ -53,7 +53,8 @@ def test_motor_model_curve_and_inverse():
         power = MOTOR.power_for_crank_torque(torque, speed)
         assert MOTOR.crank_torque(power, speed) == pytest.approx(torque)
     assert MOTOR.power_for_crank_torque(1.0, 0.0) == 100.0          # saturates
-    assert MOTOR.power_for_crank_torque(0.1, 10.0, compensate_back_emf=False) == pytest.approx(25.0)
+    assert MOTOR.power_for_crank_torque(0.1, 10.0,
+                                        compensate_back_emf=False) == pytest.approx(25.0)
 
 
 def test_gear_ratio_scales_torque_speed_and_angle():
@@ -67,7 +68,7 @@ def test_gear_ratio_scales_torque_speed_and_angle():
         DcMotorModel(gear_ratio=0.0)
 
 
-# --- sim back end core -----------------------------------------------------------------------------
+# --- sim back end core ---------------------------------------------------------------------------
 def test_sim_actuator_clamps_and_watchdog():
     watchdog = CommandWatchdog(0.2)
     actuator = SimActuator(MOTOR, 0.3, watchdog)
@@ -87,7 +88,8 @@ def test_sim_actuator_torque_speed_curve():
     half = MOTOR.no_load_speed / 2
     assert actuator.applied_torque(0.0, 0.0) == pytest.approx(0.4)
     assert actuator.applied_torque(0.0, half) == pytest.approx(0.2)
-    assert actuator.applied_torque(0.0, 2 * MOTOR.no_load_speed) == pytest.approx(-0.4)  # back-EMF brakes
+    # back-EMF brakes
+    assert actuator.applied_torque(0.0, 2 * MOTOR.no_load_speed) == pytest.approx(-0.4)
     watchdog.update(-0.4, 0.0)
     assert actuator.applied_torque(0.0, half) == pytest.approx(-0.4)   # braking side has headroom
 
@@ -99,7 +101,7 @@ def test_velocity_filter_converges():
     assert value == pytest.approx(3.0, rel=1e-6)
 
 
-# --- link over TCP and pty ---------------------------------------------------------------------------
+# --- link over TCP and pty -----------------------------------------------------------------------
 def test_link_tcp_drives_emulated_motor(endpoints):
     brick = make_brick()
     endpoint = endpoints(TcpEndpoint(brick))
@@ -126,15 +128,23 @@ def test_link_over_pty(endpoints):
 
 
 def test_driver_applies_torque_and_reports_angle(endpoints):
-    brick = VirtualBrick(bench_plant(MOTOR, damping=0.1), MOTOR, time.monotonic)   # steady at 3 rad/s
+    # steady at 3 rad/s
+    brick = VirtualBrick(bench_plant(MOTOR, damping=0.1), MOTOR, time.monotonic)
     endpoint = endpoints(TcpEndpoint(brick))
     watchdog = CommandWatchdog(0.5)
     driver = Ev3Driver(tcp_link(endpoint), MOTOR, 0.3, watchdog)
     watchdog.update(1.0, time.monotonic())                           # clamped to 0.3 N m
+    samples = []
     for _ in range(60):
-        sample = driver.tick(time.monotonic(), drive=True)
+        samples.append(driver.tick(time.monotonic(), drive=True))
         time.sleep(0.005)
-    assert 75 < sample.power < 100 and sample.effort == pytest.approx(0.3, abs=0.025)
+    sample = samples[-1]
+    # one tick's effort uses that tick's raw speed, quantised to a count per tick (a few rad/s
+    # at 5 ms on a busy machine): compare the mean of the last 20 ticks
+    last = samples[-20:]
+    mean_power = sum(s.power for s in last) / len(last)
+    mean_effort = sum(s.effort for s in last) / len(last)
+    assert 75 < mean_power < 100 and mean_effort == pytest.approx(0.3, abs=0.025)
     assert brick.applied_torque == pytest.approx(0.3, abs=0.05)     # back-EMF compensated
     assert sample.angle == pytest.approx(brick.crank_angle(), abs=0.3)
     stopped = driver.tick(time.monotonic() + 1.0, drive=True)        # command now stale
@@ -243,7 +253,7 @@ def test_socket_closed_mid_reply_is_a_transport_error():
         with pytest.raises(TransportError, match='closed'):
             link.exchange(30)
         assert time.monotonic() - t0 < 0.9 and not link.connected and link.stats.drops == 1
-        with pytest.raises(LinkError):                                   # backoff: no instant retry
+        with pytest.raises(LinkError):                            # backoff: no instant retry
             link.exchange(30)
     finally:
         server.close()
@@ -330,11 +340,13 @@ def test_wifi_beacon_discovery_and_unlock(endpoints):
 
 
 def test_beacon_parse():
-    beacon = Beacon.parse(b'Serial-Number: 0016533f0c1e\r\nPort: 5555\r\nName: EV3\r\nProtocol: EV3\r\n',
+    beacon = Beacon.parse(b'Serial-Number: 0016533f0c1e\r\nPort: 5555\r\nName: EV3\r\n'
+                          b'Protocol: EV3\r\n',
                           ('127.0.0.1', 1))
     assert (beacon.serial_number, beacon.port, beacon.name) == ('0016533F0C1E', 5555, 'EV3')
     assert Beacon.parse(beacon.to_bytes()).port == 5555
-    for bad in (b'', b'\xff\xfe', b'Serial-Number: xyz\r\n', b'Serial-Number: 0016533F0C1E\r\nPort: 99999\r\n'
+    for bad in (b'', b'\xff\xfe', b'Serial-Number: xyz\r\n',
+                b'Serial-Number: 0016533F0C1E\r\nPort: 99999\r\n'
                 b'Name: a\r\nProtocol: EV3'):
         with pytest.raises(ProtocolError):
             Beacon.parse(bad)
