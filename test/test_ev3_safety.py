@@ -10,6 +10,7 @@ Timing: bounds are the configured timeout plus generous slack for a busy 2-core 
 each test first shows the torque *held* over a comparable time, so a bound can only pass when
 the safety mechanism acted.
 """
+import importlib.util
 import math
 import os
 import signal
@@ -129,17 +130,26 @@ from std_msgs.msg import Float64  # noqa: E402
 
 from kf_board_ros.ros.sim_node import SimNode  # noqa: E402
 
+#: a namespace of this session only (another session may share the ROS domain)
+NS = f'/ev3_safety_{os.getpid()}'
+#: the shared node shell (ros/_shell.py) runs destroy_node before the context shuts down
+HAVE_SHELL = importlib.util.find_spec('kf_board_ros.ros._shell') is not None
+
 
 class TwinRig:
     """sim_node in this process (its twin inspectable) + a publisher, spun in a thread."""
 
     def __init__(self, ros_context, *overrides):
         self.executor = SingleThreadedExecutor(context=ros_context)
-        self.sim = SimNode(context=ros_context, namespace='kf_board', parameter_overrides=[
+        self.sim = SimNode(context=ros_context, namespace=NS, parameter_overrides=[
             Parameter(k, value=v) for k, v in overrides])
-        self.node = rclpy.create_node('probe', context=ros_context, namespace='kf_board')
+        self.node = rclpy.create_node('probe', context=ros_context, namespace=NS)
         self.applied = self.node.create_publisher(Float64, 'motor/applied_torque', 10)
         self.command = self.node.create_publisher(Float64, 'motor/torque_command', 10)
+        self.zeros = []        # arrival times of zero motor/applied_torque messages
+        self.node.create_subscription(
+            Float64, 'motor/applied_torque',
+            lambda m: self.zeros.append(time.monotonic()) if m.data == 0.0 else None, 50)
         self.executor.add_node(self.sim)
         self.executor.add_node(self.node)
         self._spin = threading.Thread(target=self.executor.spin, daemon=True)
@@ -206,7 +216,7 @@ def _start_driver(env_extra=()):
     env.update(env_extra)
     return subprocess.Popen(
         [sys.executable, '-u', '-m', 'kf_board_ros.ros.motor_driver_node', '--ros-args',
-         '-r', '__ns:=/kf_board', '-p', 'backend:=sim', '-p', 'command_timeout:=0.5'],
+         '-r', f'__ns:={NS}', '-p', 'backend:=sim', '-p', 'command_timeout:=0.5'],
         env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True)
 
 
@@ -234,6 +244,9 @@ def test_stopping_or_killing_the_sim_driver_brings_the_twin_torque_to_zero(twin_
         signalled = time.monotonic()
         assert signalled - held >= 1.5
         assert wait_for(lambda: rig.torque == 0.0, 0.5 + 5.0)
+        if how != signal.SIGKILL and HAVE_SHELL:
+            # with the node shell's signal handling the driver publishes its own zero
+            assert wait_for(lambda: any(t > signalled for t in rig.zeros), 5.0)
         if how != signal.SIGKILL:
             driver.wait(timeout=30)
             out = _kill(driver)
