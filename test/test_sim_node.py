@@ -291,7 +291,8 @@ def test_applied_torque_input_changes_crank_speed(ros_context, executor):
     probe = Probe(ros_context, {'joint_states': JointState})
     executor.add_node(probe.node)
     pub = probe.publisher(Float64, 'motor/applied_torque')
-    node = start(ros_context, executor, SIM_5X)
+    # one input, held for seconds: never stale (the staleness is test_ev3_safety's)
+    node = start(ros_context, executor, [*SIM_5X, ('applied_torque_timeout', 0.0)])
     joint = probe.msgs['joint_states']
 
     def settled_second():  # 1 s of received data after the start transient (t > 1 s)

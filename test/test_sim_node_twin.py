@@ -193,6 +193,10 @@ def test_garbage_node_values_are_refused_by_name_or_valid(name, value):
         assert 0 <= value <= 1_000
     elif name == 'sim_time':
         assert isinstance(value, bool)
+    elif name == 'applied_torque_timeout':
+        assert 0 <= value <= 60
+    elif name == 'max_applied_torque':
+        assert 0 < value <= 100
     else:
         assert isinstance(value, str) and value.strip()
 
