@@ -38,6 +38,9 @@ from kf_board_ros.ev3.motor import DcMotorModel
 from kf_board_ros.ev3.transport import hid_available, make_transport
 from kf_board_ros.ros._shell import run, ShellNode
 
+#: How long stopping waits for subscribers to acknowledge the sim back end's zero torque [s].
+_ZERO_ACK_TIMEOUT = 0.5
+
 _STRING_CHOICES = {
     'backend': ('sim', 'ev3'),
     'transport': ('tcp', 'serial', 'usb'),
@@ -239,7 +242,13 @@ class MotorDriverNode(ShellNode, LifecycleNode):
             self._watchdog.clear()
         if self._sim is not None and 'applied' in self._pubs:
             if self.context.ok():
-                self._pubs['applied'].publish(Float64(data=0.0))
+                publisher = self._pubs['applied']
+                publisher.publish(Float64(data=0.0))
+                # the node may be destroyed right after (shutdown): let the zero reach sim_node
+                if not publisher.wait_for_all_acked(Duration(seconds=_ZERO_ACK_TIMEOUT)):
+                    self.get_logger().warning(
+                        f'the zero torque was not acknowledged within {_ZERO_ACK_TIMEOUT} s; '
+                        "sim_node's applied_torque_timeout stops the twin if it was lost")
             else:       # the context went first (a main() without rclpy's signal handling off)
                 self.get_logger().warning(
                     'ROS context already shut down: could not publish the zero torque; '
