@@ -1,4 +1,5 @@
-"""EV3 direct-command codec: byte-exact frames from the LEGO / ev3_dc documentation, round trips, fuzz."""
+"""EV3 direct-command codec: byte-exact frames from the LEGO / ev3_dc documentation, round trips,
+fuzz, and the emulator's firmware semantics."""
 import math
 import struct
 
@@ -20,7 +21,8 @@ def brick(clock=None):
 
 
 # --- byte-exact frames -------------------------------------------------------------------------
-# ev3_dc docs (examples_ev3.rst, "The art of doing nothing"): Sent 06:00|2A:00|00|00:00|01 Recv 03:00|2A:00|02
+# ev3_dc docs (examples_ev3.rst, "The art of doing nothing"):
+#   Sent 06:00|2A:00|00|00:00|01 Recv 03:00|2A:00|02
 def test_nop_frame_and_reply_byte_exact():
     assert P.build_command(42, P.op_nop()) == hx('06 00 2A 00 00 00 00 01')
     reply = P.parse_reply(hx('03 00 2A 00 02'), expected_counter=42, global_size=0)
@@ -45,7 +47,8 @@ def test_battery_frame_byte_exact():
     assert struct.unpack_from('<f', emulated, 5)[0] == pytest.approx(7.8, abs=1e-6)
 
 
-# ev3_dc docs (touch sensor): Sent 0D:00|2A:00|00|04:00|99:1D:00:00:10:00:01:60 Recv 07:00|2A:00|02|00:00:80:3F
+# ev3_dc docs (touch sensor): Sent 0D:00|2A:00|00|04:00|99:1D:00:00:10:00:01:60
+#                             Recv 07:00|2A:00|02|00:00:80:3F
 def test_ready_si_frame_byte_exact():
     frame = P.build_command(42, P.op_input_ready_si(0, 0, type_=16, mode=0), global_size=4)
     assert frame == hx('0D 00 2A 00 00 04 00 99 1D 00 00 10 00 01 60')
@@ -102,13 +105,13 @@ def test_lc_encodings(value, encoded):
     assert P.decode_param(hx(encoded), 0) == (P.Param('const', value), len(hx(encoded)))
 
 
-@pytest.mark.parametrize('address, g, l', [
+@pytest.mark.parametrize('address, g, loc', [
     (0, '60', '40'), (31, '7F', '5F'), (32, 'E1 20', 'C1 20'), (255, 'E1 FF', 'C1 FF'),
     (256, 'E2 00 01', 'C2 00 01'), (70000, 'E3 70 11 01 00', 'C3 70 11 01 00')])
-def test_variable_encodings(address, g, l):
-    assert P.gv(address) == hx(g) and P.lv(address) == hx(l)
+def test_variable_encodings(address, g, loc):
+    assert P.gv(address) == hx(g) and P.lv(address) == hx(loc)
     assert P.decode_param(hx(g), 0)[0] == P.Param('global', address)
-    assert P.decode_param(hx(l), 0)[0] == P.Param('local', address)
+    assert P.decode_param(hx(loc), 0)[0] == P.Param('local', address)
 
 
 @pytest.mark.parametrize('bad', [2**31, True, 1.5, '3'])
@@ -132,7 +135,8 @@ def test_command_round_trip(counter, ops, global_size, local_size, reply):
 
 @given(st.integers(0, 0xFFFF), st.binary(max_size=300))
 def test_reply_round_trip(counter, data):
-    assert P.parse_reply(P.build_reply(counter, data), counter, len(data)) == P.Reply(counter, True, data)
+    reply = P.parse_reply(P.build_reply(counter, data), counter, len(data))
+    assert reply == P.Reply(counter, True, data)
 
 
 def test_reply_checks():
@@ -170,7 +174,7 @@ def test_splitter_cuts_stream_and_detects_garbage():
         splitter.pop()
 
 
-# --- fuzz: only ProtocolError may escape the codec -------------------------------------------------
+# --- fuzz: only ProtocolError may escape the codec ------------------------------------------
 @settings(max_examples=400, deadline=None)
 @given(st.binary(max_size=64), st.one_of(st.none(), st.integers(0, 0xFFFF)),
        st.one_of(st.none(), st.integers(0, 40)))
@@ -222,7 +226,7 @@ def test_fuzz_emulator_never_crashes(ops, global_size, counter):
     assert reply[:2] == struct.pack('<H', 3 + global_size) and parsed_status in (2, 4)
 
 
-# --- the firmware's VM semantics ------------------------------------------------------------------
+# --- the firmware's VM semantics -------------------------------------------------------------
 def test_failed_command_keeps_the_effect_of_earlier_instructions():
     # lms2012 runs a direct command instruction by instruction; opERROR (unknown opcode) ends it
     # with DIRECT_REPLY_ERROR, the outputs already started stay on, the globals already written
