@@ -4,7 +4,8 @@ Benchmark of the OptiTrack ingest: prints numbers, asserts nothing.
 1. NatNet 4.1 frame parser throughput (frames/s) with 2 and 20 rigid bodies (frames carry
    marker sets and labeled markers like Motive's), parser alone and the full client session
    (source check + parse + stream guard + clock mapping + axis conversion), and how fast the
-   session rejects forged packets.  Goal: >= 50 000 frames/s for 2 bodies.
+   session rejects forged packets, all per second of this process's CPU time (the machine may
+   be shared).  Goal: >= 50 000 frames/s for 2 bodies.
 2. Emulator -> mocap_node (a separate process) -> subscriber latency p50/p99, measured from the
    emulator's transmit time to the subscription callback.  Goal: p99 < 2 ms.
 
@@ -44,26 +45,26 @@ def frame_packet(n_bodies: int) -> bytes:
 def throughput(n_bodies: int, seconds: float) -> tuple[float, float]:
     packet = frame_packet(n_bodies)
     payload = natnet.unpack_packet(packet)[1]
-    count, start = 0, time.perf_counter()
-    while time.perf_counter() - start < seconds:
+    count, start = 0, time.process_time()
+    while time.process_time() - start < seconds:
         for _ in range(1000):
             natnet.unpack_frame(payload, V41)
         count += 1000
-    parser_rate = count / (time.perf_counter() - start)
+    parser_rate = count / (time.process_time() - start)
     session = ready_session(n_bodies)
     raw = bytearray(packet)
     suffix = len(raw) - 4 - 50          # NatNet 4.1 suffix (+ end-of-data marker)
     ticks = [int.from_bytes(raw[suffix + o:suffix + o + 8], 'little') for o in (16, 24, 32)]
     step = 10_000_000 // 120            # 120 Hz on a 10 MHz host clock
-    count, start = 0, time.perf_counter()
-    while time.perf_counter() - start < seconds:
+    count, start = 0, time.process_time()
+    while time.process_time() - start < seconds:
         for _ in range(1000):
             count += 1
             raw[4:8] = (1000 + count).to_bytes(4, 'little')  # fresh frame numbers
             for o, t in zip((16, 24, 32), ticks):             # ... captured one period later
                 raw[suffix + o:suffix + o + 8] = (t + count * step).to_bytes(8, 'little')
             session.handle(bytes(raw), 2000.0 + count / 120, SERVER)
-    session_rate = count / (time.perf_counter() - start)
+    session_rate = count / (time.process_time() - start)
     assert session.stats.rejected_total == 0 and session.stats.frames == count, \
         session.stats.rejected
     return parser_rate, session_rate
@@ -96,12 +97,12 @@ def rejection_rates(seconds: float) -> tuple[float, float]:
     forged = bytes(raw)
     rates = []
     for source in (('127.0.0.2', 1510), SERVER):
-        count, start = 0, time.perf_counter()
-        while time.perf_counter() - start < seconds:
+        count, start = 0, time.process_time()
+        while time.process_time() - start < seconds:
             for _ in range(1000):
                 session.handle(forged, 2000.001, source)
             count += 1000
-        rates.append(count / (time.perf_counter() - start))
+        rates.append(count / (time.process_time() - start))
     assert session.stats.frames == 1
     return rates[0], rates[1]
 
