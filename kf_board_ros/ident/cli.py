@@ -149,6 +149,7 @@ def run(args: argparse.Namespace) -> dict:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``identify``."""
+    __import__('kf_board_ros.threads').threads.limit_blas_threads()   # BLAS off the sim threads
     args = build_parser().parse_args(argv)
     try:
         report = run(args)
