@@ -50,6 +50,8 @@ def _ident():
             'intervals': {'M': [0.11123456789, 0.12512345], 'm': [0.05, 0.06],
                           'mu': [0.13, None], 'torque_gain': [0.98, 1.02],
                           'u': [0.19, 0.2], 'd_c': [0.009, 0.011],
+                          'slider_offset_x': [-0.0341, -0.0339],
+                          'encoder_offset': [-0.009, -0.006],
                           'u_levels': [[0.159, 0.161], [0.199, 0.201]]},
             'u_levels': [0.16, 0.2],
             'command_levels': [{'command': 0.16, 'duration_s': 4.0, 'u': 0.16,
@@ -135,7 +137,9 @@ def test_parameter_table_has_a_unit_for_every_row_and_formatted_intervals():
     assert rows['mu_s'][3] == '0.2'                     # the truth's static coefficient
     assert rows['viscous_friction'][-1] == '-'          # not fitted: no interval
     assert rows['u at 0.16 N m'][1] == 'N m' and rows['u at 0.2 N m'][-1] == '[0.199, 0.201]'
-    assert 'u_levels' not in rows
+    assert 'u_levels' not in rows and 'torque' not in rows     # u is the applied torque
+    assert rows['slider_offset_x'][1] == 'm' and rows['encoder_offset'][1] == 'rad'
+    assert 'marker' in rows['slider_offset_x'][2]
     text = '\n'.join(lines)
     assert 'malformed' not in text
     assert '{' not in text and '"' not in text          # no JSON left in the table
@@ -143,6 +147,8 @@ def test_parameter_table_has_a_unit_for_every_row_and_formatted_intervals():
 
 def test_format_interval_never_dumps_json():
     assert format_interval([0.123456789, 1.0]) == '[0.1235, 1]'
+    assert format_interval([0.12041, 0.12043]) == '[0.12041, 0.12043]'     # ends told apart
+    assert format_interval([0.5, 0.5]) == '[0.5, 0.5]'
     assert format_interval([None, 1.0]) == 'not determined'
     assert format_interval([float('inf'), 1.0]) == 'not determined'
     assert format_interval(None) == '-'

@@ -66,11 +66,12 @@ def _fmt(value: Any, scale: float = 1.0, digits: int = 4) -> str:
 _BASE_UNITS = {'M': 'kg', 'm': 'kg', 'mu': '-', 'u': 'N m', 'torque': 'N m', 'torque_gain': '-',
                'r': 'm', 'l': 'm', 'I': 'kg m^2', 'd_c': 'N m s', 'g': 'm/s^2',
                'slider_angle': 'rad', 'x1_0': 'm', 'theta_0': 'rad', 'v_0': 'm/s',
-               'omega_0': 'rad/s'}
+               'omega_0': 'rad/s',
+               # identify's measurement parameters (marker offsets, encoder zero)
+               'slider_offset_x': 'm', 'slider_offset_z': 'm', 'encoder_offset': 'rad'}
 _MEANINGS = {
     'M': 'board mass', 'm': 'internal (slider) mass', 'mu': 'kinetic friction coefficient',
     'u': "applied crank torque at the take's command level (identify)",
-    'torque': 'constant-torque fallback (the twins are driven by the command log)',
     'torque_gain': 'applied torque / commanded torque',
     'mu_s': 'static friction coefficient', 'viscous_friction': 'board-floor viscous coefficient',
     'mu_backward_delta': 'extra friction coefficient moving backward',
@@ -78,8 +79,11 @@ _MEANINGS = {
     'wheel_inertia': 'horizontal inertia without weight',
     'rod_mass_fraction': 'fraction of m riding on the rod',
     'guide_friction': 'Coulomb coefficient slider-guide',
-    'motor_torque_speed': 'torque-speed slope of the motor'}
-TABLE_KEYS = ('M', 'm', 'mu', 'u', 'torque_gain', 'torque', 'mu_s', 'viscous_friction',
+    'motor_torque_speed': 'torque-speed slope of the motor',
+    'slider_offset_x': 'slider marker x minus board marker x (identify)',
+    'slider_offset_z': 'slider marker height above the crank axis (identify)',
+    'encoder_offset': 'encoder reading minus the true crank angle (identify)'}
+TABLE_KEYS = ('M', 'm', 'mu', 'u', 'torque_gain', 'mu_s', 'viscous_friction',
               'mu_backward_delta', 'floor_slope', 'sensor_latency', 'wheel_inertia',
               'rod_mass_fraction', 'guide_friction', 'motor_torque_speed')
 
@@ -96,8 +100,9 @@ def unit_of(name: str) -> str:
 
 
 def format_interval(interval: Any, digits: int = 4) -> str:
-    """``[lo, hi]`` of a report.json as text: '[0.1102, 0.1157]', 'not determined' when a bound
-    is missing or infinite (JSON null), '-' without an interval."""
+    """``[lo, hi]`` of a report.json as text: '[0.1102, 0.1157]' (more digits where 4 would
+    print both ends alike), 'not determined' when a bound is missing or infinite (JSON null),
+    '-' without an interval."""
     if interval is None:
         return '-'
     try:
@@ -108,6 +113,9 @@ def format_interval(interval: Any, digits: int = 4) -> str:
           for v in (lo, hi)]
     if not all(ok):
         return 'not determined'
+    # a narrow interval gets the digits that tell its ends apart (at most 8)
+    while digits < 8 and lo != hi and f'{lo:.{digits}g}' == f'{hi:.{digits}g}':
+        digits += 1
     return f'[{lo:.{digits}g}, {hi:.{digits}g}]'
 
 
@@ -133,8 +141,6 @@ def parameter_table(truth_params: Any, twins: dict[str, Any], ident: dict[str, A
                                                                 'extended')]
             if key == 'mu_s' and truth_params is not None:
                 row[0] = getattr(truth_params, 'mu_static', row[0])
-            if key == 'torque':
-                row[0] = 'command profile'
         lines.append(f'| {key} | {unit_of(key)} | {_MEANINGS.get(key, "")} | '
                      + ' | '.join(_fmt(v) for v in row)
                      + f' | {format_interval(intervals.get(key))} |')
@@ -149,7 +155,7 @@ def parameter_table(truth_params: Any, twins: dict[str, Any], ident: dict[str, A
                      f'{format_interval(level.get("interval"))} |')
     extra = sorted(k for k in intervals if k not in TABLE_KEYS and k != 'u_levels')
     for key in extra:
-        lines.append(f'| {key} | {unit_of(key)} | (identify) | - | - | '
+        lines.append(f'| {key} | {unit_of(key)} | {_MEANINGS.get(key, "(identify)")} | - | - | '
                      f'{_fmt(ident_params.get(key))} | - | {format_interval(intervals[key])} |')
     return lines
 
