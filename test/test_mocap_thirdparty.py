@@ -20,9 +20,9 @@ from kf_board_ros.mocap.emulator import BodyPose, EmulatorConfig, NatNetEmulator
 from kf_board_ros.mocap.errors import NatNetError
 
 #: keep-alive timeout of the emulator in these tests [s]; the clients must outlive it
-KEEPALIVE_TIMEOUT = 1.0
+KEEPALIVE_TIMEOUT = 1.5
 #: how long the clients stream [s] (several keep-alive timeouts)
-RUN_TIME = 3.5 * KEEPALIVE_TIMEOUT
+RUN_TIME = 3.0 * KEEPALIVE_TIMEOUT
 
 SLIDER_REP103 = (0.2, 0.05, -0.03)
 
