@@ -255,3 +255,21 @@ def test_guard_limits_validate():
     with pytest.raises(ValueError):
         GuardLimits(confirm_frames=1).validate()
 
+
+
+def test_frame_rate_change_is_followed():
+    """Motive switched from 120 to 240 Hz: the frames no longer fit the learnt period; the run
+    of new frames (judged without it) is confirmed and the stream goes on at 240 Hz."""
+    session, _ = run()
+    published = []
+    base = real_frame(N_FRAMES - 1)[0]
+    t0 = arrival(N_FRAMES - 1)
+    for j in range(1, 241):
+        mid = base.mid_exposure_ticks + round(j / 240 * FREQ)
+        frame = base._replace(frame_number=base.frame_number + j, mid_exposure_ticks=mid,
+                              data_received_ticks=mid + 30_000, transmit_ticks=mid + 40_000)
+        published += session.handle(natnet.pack_frame(frame, V41), t0 + j / 240, SERVER_DATA)
+    assert session.stats.stream_resets == 1
+    assert len(published) >= 2 * (240 - 0.3 * 240)
+    assert session.guard.period == pytest.approx(1 / 240, rel=1e-3)
+    assert published[-1].frame == base.frame_number + 240

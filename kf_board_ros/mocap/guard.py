@@ -112,15 +112,15 @@ class StreamGuard:
         self._candidate = None
         self._run = 0
 
-    def _timing(self, ref: FrameFacts, new: FrameFacts) -> str | None:
-        """Reason why new cannot follow ref in time, None if it can."""
+    def _timing(self, ref: FrameFacts, new: FrameFacts, period: float | None) -> str | None:
+        """Reason why new cannot follow ref in time (with this frame period, None: unknown),
+        None if it can."""
         step = new.frame - ref.frame
         if step <= 0:
             return DUPLICATE if step == 0 else FRAME_JUMP
         elapsed = new.capture - ref.capture
         if not elapsed > 0.0:  # a newer number on an old capture: one of the two lies
             return FRAME_JUMP if step > 1 else TICK_JUMP
-        period = self.period
         if period is not None:
             expected = step * period
             if abs(elapsed - expected) <= self.limits.period_tolerance * period + 1e-4 * expected:
@@ -153,7 +153,7 @@ class StreamGuard:
         if ref is None:
             self._adopt(new)
             return ACCEPT
-        reason = self._timing(ref, new)
+        reason = self._timing(ref, new, self.period)
         if reason is None and clock_offset is not None:
             excess = new.arrival - new.transmit - clock_offset
             if not -self.limits.max_clock_step <= excess <= self.limits.max_frame_delay:
@@ -170,7 +170,8 @@ class StreamGuard:
     def _offer(self, new: FrameFacts) -> bool:
         """Extend the run of rejected frames; True (and switch to it) once it is confirmed."""
         cand = self._candidate
-        if cand is not None and self._timing(cand, new) is None:
+        # the run is judged without the learnt period: Motive's frame rate may have changed
+        if cand is not None and self._timing(cand, new, None) is None:
             self._run += 1
         else:
             self._run = 1
