@@ -178,3 +178,49 @@ def test_motor_move_to_and_move_by_reach_the_target(rig):
         done.set()
         assert motor.position == pytest.approx(0, abs=15)
     assert log == [] and brick.errors == 0
+
+
+def _read_until(proc, marker, timeout):
+    """Lines of the child's output up to the one containing ``marker`` (None on timeout)."""
+    import selectors
+    lines = []
+    with selectors.DefaultSelector() as sel:
+        sel.register(proc.stdout, selectors.EVENT_READ)
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if not sel.select(timeout=0.1):
+                continue
+            line = proc.stdout.readline().decode(errors='replace')
+            if not line:
+                return None
+            lines.append(line)
+            if marker in line:
+                return lines
+    return None
+
+
+@pytest.mark.timeout(120)
+def test_ev3_dc_against_the_emulator_process(spawn, monkeypatch):
+    """The CLI as a user starts it, reached over loopback as a brick; its refusals on stderr."""
+    beacon_port = _free_udp_port()
+    monkeypatch.setattr(ev3_dc_ev3, 'socket', _loopback_socket_module(beacon_port))
+    rng = random.Random()
+    for _ in range(20):
+        proc = spawn('kf_board_ros.ev3.emulator_cli', '--plant', 'bench',
+                     '--port', rng.randint(2000, 9999), '--beacon-port', beacon_port,
+                     '--name', 'rig7')
+        lines = _read_until(proc, 'ready', 60.0)
+        if lines is not None:
+            break
+        proc.kill()
+    else:
+        pytest.skip('the emulator found no free 4-digit TCP port')
+    with ev3_dc.EV3(protocol=ev3_dc.WIFI, host=HOST) as ev3:
+        assert ev3.name == 'rig7'
+        with ev3_dc.Motor(ev3_dc.PORT_A, ev3_obj=ev3) as motor:
+            motor.move_to(90, speed=40).start().join()
+            assert motor.position == pytest.approx(90, abs=15)
+        ev3.send_direct_cmd(bytes([0xFE]))                  # refused without reply
+        ev3.send_direct_cmd(P.op_nop(), global_mem=1)
+    lines = _read_until(proc, 'unsupported opcode 0xFE', 10.0)
+    assert lines is not None and 'no reply requested' in lines[-1], lines

@@ -522,7 +522,8 @@ def decode_op(ops: bytes, pos: int) -> Instruction:
     Unknown opcodes and sub codes raise ProtocolError (the firmware's opERROR, which fails the
     command: DIRECT_REPLY_ERROR).
     """
-    ops = bytes(ops)
+    if not isinstance(ops, bytes):
+        ops = bytes(ops)
     if not 0 <= pos < len(ops):
         raise ProtocolError(f'no opcode at byte {pos} of {len(ops)}')
     opcode = ops[pos]
