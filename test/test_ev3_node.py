@@ -48,7 +48,8 @@ class Probe:
         self.joint_pub = self.node.create_publisher(JointState, 'joint_states', 10)
         self.applied, self.joints, self.diagnostics = [], [], []
         self.node.create_subscription(Float64, 'motor/applied_torque',
-                                      lambda m: self.applied.append((time.monotonic(), m.data)), 50)
+                                      lambda m: self.applied.append((time.monotonic(), m.data)),
+                                      50)
         self.node.create_subscription(JointState, 'joint_states',
                                       lambda m: self.joints.append((time.monotonic(), m)), 200)
         self.node.create_subscription(DiagnosticArray, '/diagnostics',
@@ -115,7 +116,10 @@ def test_sim_backend_clamps_and_watchdog_stops(probe):
     t_last = p.silence()
     assert wait_for(lambda: p.applied[-1][1] == 0.0, 2.0)
     first_zero = next(t for t, v in p.applied if t > t_last and v == 0.0)
-    assert first_zero - t_last < 0.3 + 0.2               # timeout + a couple of 20 ms periods + slack
+    # timeout + a 20 ms period + what this machine's delivery hiccups were (relative bound)
+    times = [t for t, _ in p.applied if t <= t_last]
+    worst_gap = max(b - a for a, b in zip(times, times[1:]))
+    assert 0.3 - 0.05 < first_zero - t_last < 0.3 + 0.02 + 3 * worst_gap + 0.2
 
 
 def test_sim_backend_torque_speed_curve(probe):
@@ -124,7 +128,8 @@ def test_sim_backend_torque_speed_curve(probe):
     assert wait_for(lambda: p.applied and p.applied[-1][1] == pytest.approx(0.4), 5.0)
     half = MOTOR.no_load_speed / 2
     for _ in range(20):
-        p.joint_pub.publish(JointState(name=['crank'], position=[0.0], velocity=[half], effort=[0.0]))
+        p.joint_pub.publish(JointState(name=['crank'], position=[0.0], velocity=[half],
+                                       effort=[0.0]))
         time.sleep(0.02)
     assert wait_for(lambda: p.applied[-1][1] == pytest.approx(0.2, abs=1e-6), 2.0)
 
@@ -150,9 +155,10 @@ def test_bad_startup_parameter_fails_configure(probe):
     assert descriptor.description and descriptor.floating_point_range[0].to_value == 10.0
 
 
-# --- hardware in the loop ----------------------------------------------------------------------------
+# --- hardware in the loop ------------------------------------------------------------------------
 def emulated_brick():
-    """The emulator's brick with the twin (BoardStepper) when the model core exists, else a bench crank."""
+    """The emulator's brick with the twin (BoardStepper) when the model core exists, else a
+    bench crank."""
     if HAVE_MODEL:
         from kf_board_ros.ev3.emulator import board_plant
         plant = board_plant(MOTOR)
@@ -175,7 +181,7 @@ def check_follows(p, brick, seconds):
         errors.append(abs(msg.position[0] - truth) - speed * (time.monotonic() - t_msg + 0.05))
     assert len(errors) >= seconds * 5
     assert sorted(errors)[len(errors) // 2] < math.radians(1.5), errors   # median: 1 count + slack
-    assert max(errors) < math.radians(10.0), errors                      # a loaded CI box may stall
+    assert max(errors) < math.radians(10.0), errors          # a loaded CI box may stall
     assert abs(brick.crank_angle()) > 0.5                              # it did turn
 
 
@@ -202,9 +208,11 @@ def test_hil_tcp_follow_stale_and_diagnostics(probe):
         assert wait_for(lambda: p.diag_values().get('power_percent') == 'stopped', 2.0)
         values = p.diag_values()
         assert values['link_state'] == 'connected'
-        assert float(values['rtt_p50_ms']) > 0 and float(values['battery_voltage']) == pytest.approx(7.8)
-        assert int(values['drops']) <= 2 and float(values['loop_rate_hz']) > 30  # loaded CI: rare timeout
-        p.driver.trigger_deactivate()                                     # lifecycle: stop on deactivate
+        assert float(values['rtt_p50_ms']) > 0
+        assert float(values['battery_voltage']) == pytest.approx(7.8)
+        # loaded CI: a rare timeout
+        assert int(values['drops']) <= 2 and float(values['loop_rate_hz']) > 30
+        p.driver.trigger_deactivate()                             # lifecycle: stop on deactivate
         p.drive(0.2)
         time.sleep(0.3)
         assert not brick.outputs[0].running

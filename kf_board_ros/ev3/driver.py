@@ -20,7 +20,7 @@ class CommandWatchdog:
         self.rejected = 0
 
     def update(self, value: float, now: float) -> bool:
-        """Accept a command [N m] received at ``now`` [s]; non-finite values are rejected (False)."""
+        """Accept a command [N m] received at ``now`` [s]; non-finite ones are rejected (False)."""
         if not math.isfinite(value):
             self.rejected += 1
             return False

@@ -10,7 +10,8 @@ class Ev3Error(Exception):
 
 
 class ProtocolError(Ev3Error, ValueError):
-    """A frame or parameter does not follow the EV3 direct-command protocol (length, type, encoding)."""
+    """A frame or parameter does not follow the EV3 direct-command protocol (length, type,
+    encoding)."""
 
 
 class CounterMismatchError(ProtocolError):
@@ -26,7 +27,8 @@ class ReplyStatusError(ProtocolError):
     """The brick answered DIRECT_REPLY_ERROR (0x04) or an unknown status byte."""
 
     def __init__(self, counter: int, status: int) -> None:
-        super().__init__(f'direct command {counter} replied status 0x{status:02X} (not DIRECT_REPLY 0x02)')
+        super().__init__(f'direct command {counter} replied status 0x{status:02X} '
+                         '(not DIRECT_REPLY 0x02)')
         self.counter = counter
         self.status = status
 

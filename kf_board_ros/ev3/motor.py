@@ -63,11 +63,11 @@ class DcMotorModel:
         return self.motor_torque(power, crank_speed / g) / g
 
     def crank_damping(self) -> float:
-        """d(crank torque)/d(crank speed) magnitude, the back-EMF damping seen at the crank [N m s]."""
+        """|d(crank torque)/d(crank speed)|: the back-EMF damping seen at the crank [N m s]."""
         return self.stall_torque / (self.no_load_speed * self.gear_ratio ** 2)
 
     def torque_limits(self, crank_speed: float) -> tuple[float, float]:
-        """Lowest and highest crank torque [N m] reachable with |power| <= 100 at ``crank_speed``."""
+        """Lowest and highest crank torque [N m] with |power| <= 100 at ``crank_speed``."""
         low = self.crank_torque(-100.0, crank_speed)
         high = self.crank_torque(100.0, crank_speed)
         return (min(low, high), max(low, high))

@@ -1,4 +1,5 @@
-"""Byte links to an EV3 brick behind one interface: TCP (WiFi), serial (Bluetooth RFCOMM, pty), USB HID.
+"""Byte links to an EV3 brick behind one interface: TCP (WiFi), serial (Bluetooth RFCOMM, pty),
+USB HID.
 
 All calls take or use finite timeouts; failures raise :class:`TransportError` subclasses only.
 A transport carries whole frames: ``send(frame)`` and ``receive_frame(timeout)``.
@@ -78,7 +79,7 @@ class StreamTransport(Transport):
 
     @abc.abstractmethod
     def _read_some(self, timeout: float) -> bytes:
-        """Read at least one byte within ``timeout``; b'' on timeout; raise TransportError on close."""
+        """Read at least one byte within ``timeout``; b'' on timeout; TransportError on close."""
 
     def receive_frame(self, timeout: float) -> bytes:
         deadline = self._clock() + timeout
@@ -139,7 +140,8 @@ class Beacon:
         port = int(match['port'])
         if not 0 < port < 65536:
             raise ProtocolError(f'beacon announces port {port}')
-        return cls(match['sn'].upper(), port, match['name'].strip(), match['proto'].strip(), address)
+        return cls(match['sn'].upper(), port, match['name'].strip(), match['proto'].strip(),
+                   address)
 
     def to_bytes(self) -> bytes:
         """The datagram as the brick sends it."""
@@ -163,7 +165,8 @@ def listen_for_beacon(bind_host: str, port: int, timeout: float, serial_number: 
                 remaining = deadline - clock()
                 if remaining <= 0:
                     raise TransportTimeoutError(
-                        f'no EV3 beacon{" of " + wanted if wanted else ""} on udp {bind_host}:{port} '
+                        f'no EV3 beacon{" of " + wanted if wanted else ""} on udp '
+                        f'{bind_host}:{port} '
                         f'within {timeout:.1f} s')
                 sock.settimeout(remaining)
                 try:
@@ -288,7 +291,8 @@ class TcpTransport(StreamTransport):
 # serial byte streams: Bluetooth RFCOMM (/dev/rfcomm0), pty (emulator)
 
 class SerialTransport(StreamTransport):
-    """EV3 over a serial device via pyserial: Bluetooth SPP (``rfcomm bind`` -> /dev/rfcomm0) or a pty."""
+    """EV3 over a serial device via pyserial: Bluetooth SPP (``rfcomm bind`` -> /dev/rfcomm0) or
+    a pty."""
 
     def __init__(self, device: str, baudrate: int = 115200, connect_timeout: float = 2.0,
                  clock: Clock = time.monotonic) -> None:
@@ -397,7 +401,8 @@ class HidTransport(Transport):
             else:
                 device.open(self.vendor_id, self.product_id)
         except (OSError, IOError, ValueError) as err:
-            raise TransportError(f'{self.describe()}: no EV3 on USB or no permission: {err}') from err
+            raise TransportError(
+                f'{self.describe()}: no EV3 on USB or no permission: {err}') from err
         self._device = device
 
     def close(self) -> None:
@@ -432,12 +437,14 @@ class HidTransport(Transport):
             self.close()
             raise TransportError(f'{self.describe()}: read failed: {err}') from err
         if not data:
-            raise TransportTimeoutError(f'{self.describe()}: no report within {timeout * 1e3:.1f} ms')
+            raise TransportTimeoutError(
+                f'{self.describe()}: no report within {timeout * 1e3:.1f} ms')
         if len(data) < 2:
             raise ProtocolError(f'HID report of {len(data)} bytes')
         length = int.from_bytes(data[:2], 'little')
         if length < 3 or length + 2 > min(len(data), MAX_FRAME_SIZE):
-            raise ProtocolError(f'HID report with frame length {length} (report {len(data)} bytes)')
+            raise ProtocolError(
+                f'HID report with frame length {length} (report {len(data)} bytes)')
         return data[:length + 2]
 
     def flush_input(self) -> None:
