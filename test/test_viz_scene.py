@@ -203,3 +203,34 @@ def test_a_copy_extended_with_path_since_stays_the_path():
             assert tuple(copy) == drawn.points
             assert {s.name: s for s in scene.shapes(path=False)}['path'].points == ()
     assert seen > 30
+
+
+def test_measured_slider_keeps_a_constant_offset_from_the_drawn_rod_end():
+    """On a synthetic take (a finer truth simulation seen through markers offset from the
+    model points, mocap noise, drops, jitter, a quantised encoder), the rod drawn from the
+    encoder angle ends at the measured slider minus its marker offset: the gap is that
+    offset, constant over the cycle to the sensor noise (a wrong crank sign or slider angle
+    would swing it by ~r)."""
+    from kf_board_ros.ident.synthetic import SensorModel, synthesize
+    sensors = SensorModel()
+    truth = PAPER.replace(M=0.1, m=0.066, torque=0.2, mu=0.07)
+    exp = synthesize(truth, 2.0, np.random.default_rng(11), sensors=sensors).experiment
+    scene = SourceScene('kf_board', Geometry(truth.r, truth.l, truth.slider_angle,
+                                             crank_offset=tuple(-np.asarray(
+                                                 sensors.board_marker_offset))), BLUE)
+    bt, bp = np.asarray(exp.board.stamp), np.asarray(exp.board.position)
+    ct, th = np.asarray(exp.crank.stamp), np.asarray(exp.crank.position)
+    gaps = []
+    for t, p in zip(np.asarray(exp.slider.stamp), np.asarray(exp.slider.position)):
+        i = int(np.argmin(np.abs(bt - t)))
+        if abs(bt[i] - t) > 1e-3 or not ct[0] <= t <= ct[-1]:
+            continue
+        scene.board(t, bp[i], (0, 0, 0, 1))
+        scene.joints(['crank'], [float(np.interp(t, ct, th))])
+        scene.slider(p)
+        gaps.append(np.subtract(p, scene.model_points()[1]))
+    gaps = np.array(gaps)
+    assert len(gaps) > 200 and np.ptp(th) > 4 * math.pi        # the crank turned
+    assert gaps.mean(axis=0) == pytest.approx(sensors.slider_marker_offset, abs=5e-4)
+    print(f'gap mean {gaps.mean(axis=0)} m, std {gaps.std(axis=0)} m over {len(gaps)} frames')
+    assert np.all(gaps.std(axis=0) < 1e-3), gaps.std(axis=0)
