@@ -180,7 +180,10 @@ def test_unknown_and_bad_parameters_are_refused(ros_context):
     for overrides, match in (({'colour': 'red'}, 'colour: unknown parameter'),
                              ({'rate': 0.0}, 'rate'), ({'r': 0.1, 'l': 0.05}, 'r < l'),
                              ({'sources': ['/a', '/a']}, 'twice'),
-                             ({'path_length': 1}, 'path_length')):
+                             ({'path_length': 1}, 'path_length'),
+                             ({'path_length': 2.5}, 'path_length'),
+                             ({'sources': 5}, 'sources'), ({'publish_tf': 'yes'}, 'publish_tf'),
+                             ({'colors': ['#zz0000']}, 'colour')):
         with pytest.raises(VizError, match=match):
             BoardVizNode(context=ros_context, parameter_overrides=[
                 Parameter(k, value=v) for k, v in overrides.items()])

@@ -24,6 +24,7 @@ from typing import Any
 from geometry_msgs.msg import Point, PoseStamped, TransformStamped
 from rcl_interfaces.msg import ParameterDescriptor
 import rclpy
+from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
 from rclpy.executors import ExternalShutdownException
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
@@ -93,8 +94,11 @@ class BoardVizNode(Node):
         super().__init__(NODE_NAME, **kwargs)
         self._check_overrides()
         for name, (default, text) in PARAMETERS.items():
-            self.declare_parameter(name, default, ParameterDescriptor(
-                description=text, read_only=True, dynamic_typing=name in _FLOATS))
+            try:
+                self.declare_parameter(name, default, ParameterDescriptor(
+                    description=text, read_only=True, dynamic_typing=name in _FLOATS))
+            except (InvalidParameterTypeException, InvalidParameterValueException) as err:
+                raise VizError(f'{name}: {err}') from err
         value = {name: self.get_parameter(name).value for name in PARAMETERS}
         rate = _number('rate', value['rate'])
         if not 0.0 < rate <= 200.0:
@@ -135,7 +139,7 @@ class BoardVizNode(Node):
         # path every tick cost ~20 ms of CPU at 2 x 2000 points): [points, path_total seen]
         self._paths: list[list[Any]] = [[[], 0] for _ in self.scenes]
         self._warned = 0
-        self._last_warn = self.get_clock().now()
+        self._last_warn: Any = None
         self._timer = self.create_timer(1.0 / rate, self.timer_callback)
         self.get_logger().info(
             f'drawing {", ".join(s.label for s in self.scenes)} in {self.frame_id} at '
@@ -184,7 +188,8 @@ class BoardVizNode(Node):
         dropped = self.dropped()
         total = sum(dropped.values())
         now = self.get_clock().now()
-        if total > self._warned and (now - self._last_warn).nanoseconds > _WARN_PERIOD * 1e9:
+        if total > self._warned and (self._last_warn is None or (
+                now - self._last_warn).nanoseconds > _WARN_PERIOD * 1e9):
             self._warned = total
             self._last_warn = now
             self.get_logger().warn('refused malformed messages (not drawn): ' + ', '.join(
