@@ -258,7 +258,7 @@ def test_stopping_or_killing_the_sim_driver_brings_the_twin_torque_to_zero(twin_
 @pytest.mark.ros
 @pytest.mark.timeout(60)
 def test_ev3_link_setup_does_not_block_the_executor(ros_context):
-    # a brick that accepts TCP but never answers the unlock: connect_timeout 2 s per attempt
+    # a brick that accepts TCP but never answers the unlock: connect_timeout 5 s per attempt
     from kf_board_ros.ros.motor_driver_node import MotorDriverNode
     server = socket.socket()
     server.bind(('127.0.0.1', 0))
@@ -274,21 +274,28 @@ def test_ev3_link_setup_does_not_block_the_executor(ros_context):
     start = time.monotonic()
     node = MotorDriverNode(context=ros_context, parameter_overrides=[
         Parameter('backend', value='ev3'), Parameter('port', value=port),
-        Parameter('connect_timeout', value=2.0)])
+        Parameter('connect_timeout', value=5.0)])
     configured = time.monotonic() - start
     executor.add_node(node)
     try:
-        time.sleep(3.0)                       # more than one connect attempt
+        time.sleep(1.0)                       # the first unlock attempt is waiting
         ok = time.monotonic()
-        node.trigger_deactivate()             # a lifecycle call while the link is being set up
+        node.trigger_deactivate()             # lifecycle calls while the link is being set up
         deactivate = time.monotonic() - ok
+        link = node._driver.link
+        ok = time.monotonic()
+        node.trigger_cleanup()
+        cleanup = time.monotonic() - ok
         window = [t for t in ticks if t > start + configured]
         gaps = [b - a for a, b in zip(window, window[1:])]
-        # configure (in the constructor: autostart) and deactivate return well before one
-        # connect_timeout; the executor kept ticking (gaps far below the 2 s of an unlock)
-        assert configured < 1.5 and deactivate < 1.5, (configured, deactivate)
-        assert len(window) > 10 and max(gaps) < 1.5, max(gaps)
-        assert node._driver.link.stats.connect_failures >= 1
+        # configure (in the constructor: autostart), deactivate and cleanup return well before
+        # one connect_timeout (5 s); the executor kept ticking (gaps far below an unlock)
+        assert configured < 2.5 and deactivate < 2.5 and cleanup < 2.5, (
+            configured, deactivate, cleanup)
+        assert len(window) > 10 and max(gaps) < 2.5, max(gaps)
+        # the control thread ends its attempt by itself and leaves the link closed
+        assert wait_for(lambda: link.stats.connect_failures >= 1, 10.0)
+        assert not link.connected
     finally:
         executor.shutdown(timeout_sec=2.0)
         node.destroy_node()

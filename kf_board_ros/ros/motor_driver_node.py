@@ -40,6 +40,9 @@ from kf_board_ros.ros._shell import run, ShellNode
 
 #: How long stopping waits for subscribers to acknowledge the sim back end's zero torque [s].
 _ZERO_ACK_TIMEOUT = 0.5
+#: How long cleanup/shutdown waits for the ev3 control thread [s] (a tick is at most a
+#: reply_timeout; a connect in progress is not waited for, the thread finishes it alone).
+_JOIN_TIMEOUT = 1.0
 
 _STRING_CHOICES = {
     'backend': ('sim', 'ev3'),
@@ -208,8 +211,9 @@ class MotorDriverNode(ShellNode, LifecycleNode):
             # the control thread opens the link: a connect + unlock can take connect_timeout,
             # and the executor (callbacks, lifecycle services) must not wait for it
             self.get_logger().info(f'connecting to {transport.describe()} (control thread)')
-            self._stop_thread.clear()
-            self._thread = threading.Thread(target=self._control_loop, args=(period,),
+            self._stop_thread = threading.Event()     # this thread's own: see _teardown
+            self._thread = threading.Thread(target=self._control_loop,
+                                            args=(period, self._driver, self._stop_thread),
                                             name='motor_driver_control', daemon=True)
             self._thread.start()
         self.get_logger().info(f'configured: backend {self._backend}')
@@ -264,11 +268,14 @@ class MotorDriverNode(ShellNode, LifecycleNode):
         self._stop_motor()
         self._stop_thread.set()
         if self._thread is not None:
-            self._thread.join(timeout=5.0)
+            # the thread owns the link and closes it (STOP first) when it ends; a connect +
+            # unlock in progress ends within connect_timeout, which the executor does not wait
+            self._thread.join(timeout=_JOIN_TIMEOUT)
+            if self._thread.is_alive():
+                self.get_logger().info(
+                    'control thread still busy (opening the link or waiting for a reply); it '
+                    'stops the motor and closes the link when that ends')
             self._thread = None
-        if self._driver is not None:
-            with self._lock:
-                self._driver.link.close()
         for timer in self._timers:
             self.destroy_timer(timer)
         for sub in self._subs:
@@ -304,16 +311,23 @@ class MotorDriverNode(ShellNode, LifecycleNode):
         self._ticks += 1
         self._pubs['applied'].publish(Float64(data=torque))
 
-    def _control_loop(self, period: float) -> None:
-        """ev3: fixed-rate tick; the outermost safety boundary of the motor."""
+    def _control_loop(self, period: float, driver: Ev3Driver, stop: threading.Event) -> None:
+        """ev3: fixed-rate tick; the outermost safety boundary of the motor. Runs until
+        ``stop``, then stops the motor and closes the link (STOP first)."""
+        try:
+            self._control_ticks(period, driver, stop)
+        finally:
+            with self._lock:
+                driver.link.close()
+
+    def _control_ticks(self, period: float, driver: Ev3Driver, stop: threading.Event) -> None:
         next_tick = time.monotonic()
         warned = 0.0
-        while not self._stop_thread.is_set():
-            driver = self._driver
-            if driver is None:
-                return
+        while not stop.is_set():
             if not driver.link.connected:
                 self._connect(driver)
+                if stop.is_set():
+                    return
             now = time.monotonic()
             try:
                 with self._lock:
@@ -341,7 +355,7 @@ class MotorDriverNode(ShellNode, LifecycleNode):
             if delay < -period:
                 next_tick = time.monotonic()         # fell behind (slow link): do not burst
             elif delay > 0:
-                self._stop_thread.wait(delay)
+                stop.wait(delay)
 
     def _connect(self, driver: Ev3Driver) -> None:
         """Open the link (backoff permitting) without holding the lock: the executor thread
