@@ -273,3 +273,31 @@ def test_frame_rate_change_is_followed():
     assert len(published) >= 2 * (240 - 0.3 * 240)
     assert session.guard.period == pytest.approx(1 / 240, rel=1e-3)
     assert published[-1].frame == base.frame_number + 240
+
+
+def test_real_stream_with_loss_jitter_and_a_stall_is_not_rejected():
+    """What a real network and Motive do (lost frames, capture timing jitter of +-0.15 of a
+    period, arrival jitter, a 1.5 s outage, a burst read after a 0.3 s stall of the reader)
+    is never taken for a forgery."""
+    rng = random.Random(7)
+    session = NatNetSession(server=SERVER)
+    session.outgoing(0.0)
+    session.handle(natnet.pack_server_info(INFO), 0.001, SERVER)
+    session.outgoing(0.002)
+    session.handle(modeldef(), 0.003, SERVER)
+    published, sent = [], 0
+    for k in range(1200):
+        if rng.random() < 0.05 or 400 <= k < 580:   # loss, and a 1.5 s outage
+            continue
+        frame, _ = real_frame(k)
+        mid = frame.mid_exposure_ticks + round(rng.uniform(-0.15, 0.15) / RATE * FREQ)
+        frame = frame._replace(mid_exposure_ticks=mid, data_received_ticks=mid + 30_000,
+                               transmit_ticks=mid + 40_000 + rng.randrange(20_000))
+        local = arrival(k) + rng.uniform(0.0, 0.004)
+        if 800 <= k < 836:                           # reader stalled: read in one burst
+            local = arrival(836) + 1e-5 * (k - 800)
+        published += session.handle(natnet.pack_frame(frame, V41), local, SERVER_DATA)
+        sent += 1
+    assert session.stats.rejected_total == 0, session.stats.rejected
+    assert len(published) == 2 * sent
+    assert session.stats.stream_resets == 0

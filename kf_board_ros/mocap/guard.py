@@ -55,12 +55,13 @@ class GuardLimits(NamedTuple):
     max_frame_delay [s]: a frame later than this (relative to the mapping) is stale or forged;
     confirm_frames, confirm_time [s]: consecutive self-consistent rejected frames, and the
     arrival time they must span, that prove a new stream;
-    max_first_step: largest frame-number step accepted before the period is known.
+    max_first_step: largest frame-number step accepted before the period is known (it is
+    known after that many frames).
     """
 
     max_speed: float = 5.0
     position_slack: float = 0.02
-    period_tolerance: float = 0.3
+    period_tolerance: float = 0.45
     max_clock_step: float = 0.05
     max_frame_delay: float = 10.0
     confirm_frames: int = 10
@@ -98,6 +99,7 @@ class StreamGuard:
     def __init__(self, limits: GuardLimits | None = None) -> None:
         self.limits = (limits or GuardLimits()).validate()
         self.period: float | None = None
+        self._anchor: FrameFacts | None = None
         self._ref: FrameFacts | None = None
         self._poses: dict[int, tuple[float, Position]] = {}
         self._candidate: FrameFacts | None = None
@@ -107,6 +109,7 @@ class StreamGuard:
     def reset(self) -> None:
         """Forget the stream (new server info)."""
         self.period = None
+        self._anchor = None
         self._ref = None
         self._poses = {}
         self._candidate = None
@@ -185,11 +188,13 @@ class StreamGuard:
         return True
 
     def _adopt(self, new: FrameFacts) -> None:
-        ref = self._ref
-        if ref is not None and 1 <= new.frame - ref.frame <= self.limits.max_first_step:
-            per_frame = (new.capture - ref.capture) / (new.frame - ref.frame)
-            self.period = per_frame if self.period is None else (
-                self.period + 0.05 * (per_frame - self.period))
+        # the period over the longest baseline since the stream (re)started: capture jitter
+        # averages out, so the frame count across a long outage is still predicted exactly
+        anchor = self._anchor
+        if anchor is None:
+            self._anchor = new
+        elif new.frame - anchor.frame >= self.limits.max_first_step:
+            self.period = (new.capture - anchor.capture) / (new.frame - anchor.frame)
         self._ref = new
         self._candidate = None
         self._run = 0
