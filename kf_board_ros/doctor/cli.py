@@ -8,6 +8,8 @@ diagnosis (whatever it found), 2 on unusable inputs.
 from __future__ import annotations
 
 import argparse
+import json
+import math
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -20,8 +22,10 @@ from kf_board_ros.doctor.doctor import DoctorConfig, diagnose
 from kf_board_ros.doctor.errors import DoctorError, ReportWriteError
 from kf_board_ros.doctor.report import write
 from kf_board_ros.ident.calibration import calibrate
-from kf_board_ros.ident.cli import COMMAND_AT_EFFORT_HELP, calibration_arg, positive_float
+from kf_board_ros.ident.cli import (COMMAND_AT_EFFORT_HELP, DROP_OUTLIERS_HELP,
+                                    calibration_arg, positive_float, screened_take)
 from kf_board_ros.ident.errors import IdentError
+from kf_board_ros.ident.pipeline import check, mass_checks
 from kf_board_ros.model.errors import ModelError
 from kf_board_ros.model.params import BoardParams, load_params
 
@@ -54,6 +58,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument('--total-mass', type=positive_float, default=None, metavar='KG',
                     help='weighed total mass M + m [kg]')
     ap.add_argument('--command-at-effort', action='store_true', help=COMMAND_AT_EFFORT_HELP)
+    ap.add_argument('--drop-outliers', action='store_true', help=DROP_OUTLIERS_HELP)
     ap.add_argument('--params', default=None, metavar='FILE',
                     help=f'known constants and starting values (default {DEFAULT_PARAMS})')
     ap.add_argument('--out', default='doctor_out', metavar='DIR', help='output directory')
@@ -68,9 +73,12 @@ def run(args: argparse.Namespace) -> dict:
     log = (lambda _m: None) if args.quiet else (lambda m: print(f'doctor: {m}', flush=True))
     params0 = load_params(args.params) if args.params else default_params()
     experiment = read_experiment(args.bag, args.namespace)
-    check = check_experiment(experiment)
-    if not check.ok:
-        raise DoctorError(f'{args.bag}: unusable recording:\n{check.summary()}')
+    # the same data checks as identify: bag errors, then spikes and jumps per channel (an
+    # error naming channel, time and sample unless --drop-outliers)
+    try:
+        experiment, checks = check(experiment, drop_outliers=args.drop_outliers)
+    except IdentError as err:
+        raise DoctorError(f'{args.bag}: unusable recording: {err}') from err
     calibration = None
     if args.calibration:
         takes = []
@@ -78,17 +86,60 @@ def run(args: argparse.Namespace) -> dict:
             take = read_experiment(path, args.namespace)
             tcheck = check_experiment(take, CALIBRATION_TOPICS)
             if not tcheck.ok:
-                raise DoctorError(f'calibration take {path}: unusable:\n{tcheck.summary()}')
-            takes.append((take, mass))
+                raise DoctorError(f'calibration take {path}: unusable: ' + '; '.join(
+                    line.strip() for line in tcheck.summary().splitlines()))
+            takes.append((screened_take(take, path, args.drop_outliers), mass))
         calibration = calibrate(takes, g=params0.g)
         log(f'calibration: inertial mass {calibration.inertial_mass:.4f} kg, friction '
             f'{calibration.friction_force:.4f} N')
+    notes = mass_checks(params0, {'M': None, 'm': None}, calibration, args.total_mass)
+    for note in notes:
+        print(f'doctor: WARNING: {note}', file=sys.stderr, flush=True)
     diag = diagnose(experiment, params0, calibration=calibration, total_mass=args.total_mass,
                     config=DoctorConfig(), log=log, align_commands=args.command_at_effort)
     rep = write(diag, args.out, plots=not args.no_plots)
+    rep = add_data_checks(rep, checks, notes, args)
     cause = rep['cause'] if rep['discrepancy_detected'] else 'none (model explains the data)'
     gain = f', held-out gain {rep["gain"]:.2f}' if rep.get('gain') is not None else ''
     log(f'cause: {cause}{gain}; report in {args.out}/report.md')
+    return rep
+
+
+def add_data_checks(rep: dict, checks: dict, notes: list[str], args) -> dict:
+    """Put the data checks (bag issues, screening, dropped samples) and the mass cautions
+    into report.json and report.md; a weighed mass the baseline fit did not meet is a
+    warning (it did not anchor the scale)."""
+    warnings = list(notes)
+    base = (rep.get('baseline') or {}).get('params') or {}
+    if args.total_mass is not None and base.get('M') is not None and base.get('m') is not None:
+        got = float(base['M']) + float(base['m'])
+        if math.isfinite(got) and abs(got - args.total_mass) > 0.01 * args.total_mass:
+            warnings.append(f'the weighed total mass was NOT met: baseline M + m = {got:.5g} '
+                            f'kg vs --total-mass {args.total_mass:.5g} kg; it did not anchor '
+                            'the scale')
+    for w in warnings[len(notes):]:
+        print(f'doctor: WARNING: {w}', file=sys.stderr, flush=True)
+    rep = dict(rep)
+    rep['data_checks'] = checks
+    rep['warnings'] = list(rep.get('warnings') or []) + warnings
+    out = Path(args.out)
+    lines = ['', '## Data checks', '']
+    lines += [f'- {i["severity"]} {i["topic"]} {i["kind"]} x{i["count"]} {i["detail"]}'
+              for i in checks['issues']] or ['No issue found.']
+    dropped = checks['screening']['dropped']
+    if dropped:
+        for topic, rows in dropped['samples'].items():
+            lines.append(f'- dropped from {topic}: ' + ', '.join(
+                f'sample {i} (stamp {t:.6f} s)' for i, t in rows))
+        if dropped['span'] is not None:
+            lines.append(f'- cut to the span without a jump: stamps {dropped["span"]}')
+    lines += [f'- WARNING: {w}' for w in warnings]
+    try:
+        (out / 'report.json').write_text(json.dumps(rep, indent=2) + '\n')
+        with (out / 'report.md').open('a') as md:
+            md.write('\n'.join(lines) + '\n')
+    except (OSError, TypeError, ValueError) as err:
+        raise ReportWriteError(f'cannot write the data checks to {out}: {err}') from err
     return rep
 
 

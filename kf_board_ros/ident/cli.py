@@ -2,7 +2,7 @@
 
     identify BAG [--calibration TAKE:HANGING_MASS_KG]... [--total-mass KG] [--params FILE]
              [--out DIR] [--free NAME[=LO:HI]]... [--window S] [--train-fraction F]
-             [--namespace NS] [--workers N] [--no-plots] [--recover]
+             [--namespace NS] [--workers N] [--no-plots] [--recover] [--drop-outliers]
 
 Writes DIR/identified.yaml, DIR/report.json, DIR/report.md, DIR/fit.png, DIR/residuals.png.
 Exit status 0 on success, 1 with a one-line ``identify: error: ...`` on bad data or a failed
@@ -50,6 +50,23 @@ COMMAND_AT_EFFORT_HELP = (
     '(motor_driver_node ev3 back end: effort stamped at the tick that applied it); moves each '
     'command step there')
 
+DROP_OUTLIERS_HELP = (
+    'drop spikes and jumps beyond what the board can do (else they stop the tool, named by '
+    'channel, time and sample): spike samples are removed, the take is cut to the longest '
+    'span without a jump; the report lists what was dropped')
+
+
+def screened_take(take, path: str, drop_outliers: bool):
+    """A pulley take screened like the experiment (board x spikes and jumps): the take, or
+    the take without them with ``drop_outliers``; raises IdentError naming the take."""
+    from kf_board_ros.ident.screen import drop, screen  # noqa: PLC0415
+    screening = screen(take)
+    if screening.ok:
+        return take
+    if not drop_outliers:
+        raise IdentError(f'calibration take {path}: {screening.error_line()}')
+    return drop(take, screening)[0]
+
 
 def _free_arg(text: str) -> tuple[str, tuple[float, float] | None]:
     name, sep, bounds = text.partition('=')
@@ -76,6 +93,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument('--total-mass', type=positive_float, metavar='KG',
                    help='weighed total mass M + m [kg]')
     p.add_argument('--command-at-effort', action='store_true', help=COMMAND_AT_EFFORT_HELP)
+    p.add_argument('--drop-outliers', action='store_true', help=DROP_OUTLIERS_HELP)
     p.add_argument('--params', metavar='FILE',
                    help='ROS 2 parameters YAML with the known constants and starting values '
                         '(default: the paper Sec. 3.2 values, config/paper_experiment.yaml)')
@@ -131,7 +149,7 @@ def run(args: argparse.Namespace) -> dict:
             if not report.ok:
                 raise IdentError('calibration take ' + '; '.join(
                     line.strip() for line in report.summary().splitlines()))
-            takes.append((take, mass))
+            takes.append((screened_take(take, path, args.drop_outliers), mass))
         calibration = calibrate(takes, params0.g)
     experiment = _read(args.bag, args.namespace, args.recover)
     free = dict(args.free) if args.free else None
@@ -141,7 +159,8 @@ def run(args: argparse.Namespace) -> dict:
         ident = identify(experiment, params0, calibration=calibration,
                          total_mass=args.total_mass, free=free,
                          train_fraction=args.train_fraction, window=args.window,
-                         workers=args.workers, align_commands=args.command_at_effort)
+                         workers=args.workers, align_commands=args.command_at_effort,
+                         drop_outliers=args.drop_outliers)
     except ModelError as err:
         raise IdentError(f'{args.bag}: {err}') from err
     return write(ident, args.out, plots=not args.no_plots)
@@ -165,6 +184,14 @@ def main(argv: Sequence[str] | None = None) -> int:
           + f'; wrote {args.out}/identified.yaml, report.json, report.md')
     for d in report['unidentifiable']:
         print(f'identify: not determined by the data: {d["combination"]}')
+    for w in report['warnings']:
+        print(f'identify: WARNING: {w}', file=sys.stderr)
+    dropped = (report['data_checks'].get('screening') or {}).get('dropped')
+    if dropped:
+        n = sum(len(rows) for rows in dropped['samples'].values())
+        print(f'identify: WARNING: dropped {n} spike sample(s)'
+              + (f', cut to stamps {dropped["span"]}' if dropped['span'] else '')
+              + ' (see report.json data_checks.screening)', file=sys.stderr)
     return 0
 
 

@@ -95,6 +95,28 @@ def warnings_for(ident: Identification) -> list[str]:
     at_bound = [n for n in res.names if n in res.values and res.std.get(n, 0) == 0]
     if at_bound:
         out.append(f'parameters with zero variance (at a bound?): {", ".join(at_bound)}')
+    out.extend(ident.notes)
+    out.extend(unmet_anchors(ident))
+    return out
+
+
+def unmet_anchors(ident: Identification) -> list[str]:
+    """Mass information the fit did not meet (it then did not anchor the scale): the weighed
+    M + m or the pulley's inertial mass, off by more than 5 se and 1 %."""
+    res = ident.fit
+    out = []
+    if ident.total_mass is not None:
+        got, want = res.params.M + res.params.m, ident.total_mass
+        if abs(got - want) > max(5e-4 * want, 0.01 * want):
+            out.append(f'the weighed total mass was NOT met: fitted M + m = {got:.5g} kg vs '
+                       f'--total-mass {want:.5g} kg; it did not anchor the scale')
+    cal = ident.calibration
+    if cal is not None and math.isfinite(cal.inertial_mass):
+        got = float(cal.model_estimate(res.params)[0])
+        if abs(got - cal.inertial_mass) > max(5 * cal.inertial_mass_se,
+                                              0.01 * cal.inertial_mass):
+            out.append(f'the pulley inertial mass was NOT met: fitted {got:.5g} kg vs '
+                       f'calibration {cal.inertial_mass:.5g} kg; it did not anchor the scale')
     return out
 
 
@@ -136,6 +158,10 @@ def report_dict(ident: Identification) -> dict:
             break
     if levels:
         intervals['u_levels'] = [level.get('interval', [None, None]) for level in levels]
+    warnings = warnings_for(ident)
+    scale = {k: (_num(v) if isinstance(v, float) else v) for k, v in res.scale.items()}
+    if unmet_anchors(ident):
+        scale['anchors_met'] = False
     heldout_fp = ident.heldout_fit_percent()
     heldout_rmse = ident.heldout_rmse()
     return json_safe({
@@ -159,13 +185,13 @@ def report_dict(ident: Identification) -> dict:
                          'matrix': [[_num(v) for v in row] for row in res.correlations]},
         'unidentifiable': [{'components': d.components, 'sd': _num(d.sd), 'kind': d.kind,
                             'combination': d.text} for d in res.directions],
-        'scale': {k: (_num(v) if isinstance(v, float) else v) for k, v in res.scale.items()},
+        'scale': scale,
         'sigma': res.sigma,
         'priors': list(res.priors),
         'calibration': None if ident.calibration is None else ident.calibration.to_dict(),
         'total_mass': ident.total_mass,
         'data_checks': ident.checks,
-        'warnings': warnings_for(ident),
+        'warnings': warnings,
         'data': {'source': ident.data.source, 't_ref': ident.data.t_ref,
                  'span_s': [ident.data.t_start, ident.data.t_end],
                  'samples': {'board': int(ident.data.tb.size),
@@ -232,6 +258,14 @@ def markdown(ident: Identification, report: dict, plots: list[str]) -> str:
     lines += ['', f'Held-out segment from t = {ident.split:.2f} s (free-run simulation from the '
               'state at the end of the fitted segment).', '', '## Data checks', '']
     issues = ident.checks.get('issues', [])
+    dropped = (ident.checks.get('screening') or {}).get('dropped')
+    if dropped:
+        for topic, rows in dropped['samples'].items():
+            lines.append(f'- dropped from {topic}: ' + ', '.join(
+                f'sample {i} (stamp {t:.6f} s)' for i, t in rows))
+        if dropped['span'] is not None:
+            lines.append(f'- cut to the span without a jump: stamps {dropped["span"]} '
+                         f'(samples outside: {dropped["cut"]})')
     lines += ([f'- {i["severity"]} {i["topic"]} {i["kind"]} x{i["count"]} {i["detail"]}'
                for i in issues] or ['No issue found.'])
     lines += ['', '## Solver', '',
