@@ -119,6 +119,10 @@ def test_unsupported_opcode_answers_direct_reply_error(rig):
     assert brick.no_reply_errors == 1 and len(log) == 2
     assert 'unsupported opcode 0xFE' in log[1] and 'no reply' in log[1]
     assert ev3.name == 'EV3'                                # the link is still in sync
+    # system commands (files) are not emulated: a clear error, not a client waiting forever
+    with pytest.raises(ev3_dc.exceptions.SysCmdError):
+        ev3.send_system_cmd(bytes([0x99, 0x00]))            # LIST_FILES
+    assert 'system command 0x99 refused' in log[-1]
 
 
 def _wait(predicate, timeout):

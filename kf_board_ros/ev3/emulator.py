@@ -345,6 +345,9 @@ class VirtualBrick:
     # commands ----------------------------------------------------------------------------------
     def handle_frame(self, frame: bytes) -> bytes | None:
         """Execute one command frame; return the reply frame (None if no reply is due)."""
+        if len(frame) >= 6 and frame[4] in (protocol.SYSTEM_COMMAND_REPLY,
+                                             protocol.SYSTEM_COMMAND_NO_REPLY):
+            return self._system_command(frame)
         try:
             command = protocol.parse_command(frame)
         except ProtocolError as err:
@@ -364,6 +367,20 @@ class VirtualBrick:
         if not command.reply:
             return None
         return protocol.build_reply(command.counter, bytes(memory), ok)
+
+    def _system_command(self, frame: bytes) -> bytes | None:
+        """System commands (files, mailboxes, firmware) are not emulated: the brick has no file
+        system. One with a reply gets SYSTEM_REPLY_ERROR, the command echoed, status
+        UNKNOWN_ERROR (0x0A), so a client fails at once instead of waiting for an answer."""
+        counter, type_, cmd = struct.unpack_from('<HBB', frame, 2)
+        with self.lock:
+            self.commands += 1
+            self._fail(f'system command 0x{cmd:02X} refused: not emulated',
+                       type_ == protocol.SYSTEM_COMMAND_NO_REPLY)
+        if type_ == protocol.SYSTEM_COMMAND_NO_REPLY:
+            return None
+        body = struct.pack('<HBBB', counter, protocol.SYSTEM_REPLY_ERROR, cmd, 0x0A)
+        return struct.pack('<H', len(body)) + body
 
     def _fail(self, message: str, silent: bool) -> None:
         self.errors += 1
