@@ -10,7 +10,7 @@ from hypothesis import given, settings, strategies as st
 
 from kf_board_ros.lab.compare import RunData, gain, predict
 from kf_board_ros.lab.errors import StageError
-from kf_board_ros.lab.profile import ProfileError, TorqueProfile, profile_arrays
+from kf_board_ros.model.profile import ProfileError, TorqueProfile, profile_arrays
 
 
 def test_profile_zero_order_hold_and_end():
@@ -162,3 +162,16 @@ def test_torque_profile_node_refuses_a_bad_profile(tmp_path):
                         '--ros-args', '--params-file', str(path)], capture_output=True,
                        text=True, timeout=60)
     assert r.returncode == 2 and 'same length' in r.stderr
+
+
+def test_no_ros_node_imports_the_lab_that_starts_it():
+    """The lab starts the ros nodes; a node importing kf_board_ros.lab made a process-level
+    cycle (issue 13): the profile lives in the model core."""
+    code = ('import sys, pkgutil, importlib, kf_board_ros.ros as r\n'
+            'for m in pkgutil.iter_modules(r.__path__):\n'
+            '    importlib.import_module("kf_board_ros.ros." + m.name)\n'
+            'print(sorted(n for n in sys.modules if n.startswith("kf_board_ros.lab")))\n')
+    out = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True,
+                         timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == '[]'

@@ -22,7 +22,7 @@ from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from std_msgs.msg import Float64
 
-from kf_board_ros.lab.profile import ProfileError, TorqueProfile
+from kf_board_ros.model.profile import ProfileError, TorqueProfile
 from kf_board_ros.ros._shell import run, ShellNode
 
 
