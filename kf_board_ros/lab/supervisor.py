@@ -35,6 +35,8 @@ from typing import IO
 
 from kf_board_ros.lab.errors import (
     ChildDiedError, ChildFailedError, ChildStartError, ChildTimeoutError, Interrupted, LabError)
+from kf_board_ros.lab.graph import GraphProbe, tcp_accepts
+from kf_board_ros.lab.processes import Process
 
 Clock = Callable[[], float]
 
@@ -227,7 +229,8 @@ class Supervisor:
                  ring_lines: int = 200, echo: Callable[[str, str], None] | None = None,
                  python: str = sys.executable, clock: Clock = time.monotonic,
                  grace: float = 8.0, base_env: Mapping[str, str] | None = None,
-                 cwd: str | None = None) -> None:
+                 cwd: str | None = None,
+                 probe_factory: Callable[[int], GraphProbe] | None = None) -> None:
         self._lease = DomainLease(domain_id)
         self.domain_id = self._lease.domain_id
         self.env = lab_environment(self.domain_id, base_env)
@@ -242,6 +245,9 @@ class Supervisor:
         self.cwd = cwd
         self.children: dict[str, Child] = {}
         self._interrupt: int | None = None
+        self._probe: GraphProbe | None = None
+        self._probe_factory = probe_factory or (lambda domain: GraphProbe(
+            domain, self.env['ROS_AUTOMATIC_DISCOVERY_RANGE']))
 
     # -- starting -------------------------------------------------------------------------------
     def start(self, name: str, module: str, args: Sequence[str] = (), *,
@@ -264,6 +270,54 @@ class Supervisor:
                       echo=self.echo, cwd=self.cwd, role=role)
         self.children[name] = child
         return child
+
+    def start_process(self, process: Process, *, env: Mapping[str, str] | None = None
+                      ) -> Child:
+        """Start a described process (:mod:`kf_board_ros.lab.processes`) as its own child."""
+        return self.start(process.name, process.module, process.argv(), env=env,
+                          role=process.role)
+
+    @property
+    def probe(self) -> GraphProbe:
+        """The lab's ROS node for readiness checks (created on first use, on the lab's
+        domain; closed with the supervisor)."""
+        if self._probe is None:
+            self._probe = self._probe_factory(self.domain_id)
+        return self._probe
+
+    def wait_ready(self, process: Process, timeout: float, context: str = '') -> None:
+        """Wait until every readiness condition of ``process`` holds, in order.
+
+        Raises ChildDiedError if it (or any other needed child) dies first, ChildTimeoutError
+        naming the condition not met after ``timeout`` [s] (in total).
+        """
+        deadline = self.clock() + timeout
+        child = self._get(process.name)
+        for ready in process.readiness:
+            what = context or f'waiting for {process.name}: {ready.describe()}'
+            while True:
+                self.check(what)
+                if ready.kind == 'tcp':        # a plain server: no ROS node needed
+                    if tcp_accepts(ready.host, int(ready.port)):
+                        break
+                else:
+                    self.probe.poll(0.05)
+                    if self.probe.check(ready):
+                        break
+                if self.clock() > deadline:
+                    tail = '\n'.join(f'    | {line}' for line in child.last_lines()) or \
+                        '    | (no output)'
+                    raise ChildTimeoutError(
+                        f"'{process.name}' ({process.role or process.executable}) not ready "
+                        f'within {timeout:g} s: no {ready.describe()}; last output:\n{tail}')
+                if ready.kind == 'tcp':
+                    time.sleep(0.05)
+
+    def run_process(self, process: Process, *, timeout: float, context: str = '',
+                    on_wait: Callable[[Child], None] | None = None) -> Child:
+        """Run a described process to completion (see :meth:`run`)."""
+        return self.run(process.name, process.module, process.argv(), timeout=timeout,
+                        context=context, role=process.role, on_wait=on_wait)
 
     def _get(self, name: str) -> Child:
         try:
@@ -390,6 +444,9 @@ class Supervisor:
         try:
             self.stop_all()
         finally:
+            if self._probe is not None:
+                self._probe.close()
+                self._probe = None
             self._lease.release()
 
     def __enter__(self) -> Supervisor:
