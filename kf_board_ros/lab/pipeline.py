@@ -23,22 +23,21 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import re
 import signal
 import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from kf_board_ros.lab import processes
 from kf_board_ros.lab.checks import pulley_take_problem, summarize_stream
 from kf_board_ros.lab.errors import StageError
-from kf_board_ros.lab.profile import TorqueProfile
+from kf_board_ros.model.profile import TorqueProfile
 from kf_board_ros.lab.supervisor import Child, Supervisor
 from kf_board_ros.lab.truth import Truth, draw_truth, load_truth, truth_yaml
 
-NAMESPACE = '/kf_board'
+NAMESPACE = processes.NAMESPACE
 TWINS = ('before', 'identified', 'extended')
-ROLE_TRUTH = 'the EV3 emulator + NatNet emulator serving the hidden truth board'
 
 
 @dataclasses.dataclass
@@ -178,45 +177,39 @@ class LabPipeline:
         """Stage 2: truth_board, then motor_driver_node and mocap_node against it."""
         t = self._begin('virtual lab: truth_board (EV3 + NatNet emulators), motor_driver_node, '
                         'mocap_node')
-        from kf_board_ros.lab.netutil import free_udp_port
+        from kf_board_ros.lab.netutil import free_tcp_port, free_udp_port
         truth = self.result.truth
         assert truth is not None
-        data_port = free_udp_port()
         group = '239.255.42.99'
-        self.sup.start('truth_board', 'kf_board_ros.lab.truth_board', [
-            '--truth', self.o.run_dir / 'truth' / 'truth.yaml', '--ev3-port', '0',
-            '--natnet-command-port', '0', '--data-port', str(data_port),
-            '--multicast-group', group, '--truth-log', self.o.run_dir / 'truth' / 'state.csv',
-            '--pulley-masses', ','.join(repr(w) for w in self.o.pulley_masses)],
-            role=ROLE_TRUTH)
-        ev3 = self.sup.wait_for_line('truth_board', r'^ev3 tcp ([0-9.]+):(\d+)', 120,
-                                     'starting the truth board')
-        nat = self.sup.wait_for_line('truth_board', r'^natnet command port (\d+)', 30,
-                                     'starting the truth board')
-        self.sup.wait_for_line('truth_board', r'^ready$', 30, 'starting the truth board')
-        self.ports = {'ev3': int(ev3.group(2)), 'natnet_command': int(nat.group(1)),
-                      'natnet_data': data_port, 'group': group}
+        self.ports = {'ev3': free_tcp_port(), 'natnet_command': free_udp_port(),
+                      'natnet_data': free_udp_port(), 'group': group}
+        rig = processes.truth_board(
+            self.o.run_dir / 'truth' / 'truth.yaml', ev3_port=self.ports['ev3'],
+            natnet_command_port=self.ports['natnet_command'],
+            data_port=self.ports['natnet_data'], multicast_group=group,
+            truth_log=self.o.run_dir / 'truth' / 'state.csv',
+            pulley_masses=self.o.pulley_masses)
+        self.sup.start_process(rig)
+        self.sup.wait_ready(rig, 120, 'starting the truth board')
         self._progress(f'  EV3 brick on tcp 127.0.0.1:{self.ports["ev3"]}, Motive on udp '
-                       f'127.0.0.1:{self.ports["natnet_command"]} (multicast {group}:{data_port})')
+                       f'127.0.0.1:{self.ports["natnet_command"]} (multicast {group}:'
+                       f'{self.ports["natnet_data"]})')
         hw = truth.hardware
-        self.sup.start('motor_driver_node', 'kf_board_ros.ros.motor_driver_node', [
-            '--ros-args', '-r', f'__ns:={NAMESPACE}', '-p', 'backend:=ev3', '-p', 'transport:=tcp',
-            '-p', 'host:=127.0.0.1', '-p', f'port:={self.ports["ev3"]}',
-            '-p', f'stall_torque:={hw.motor_stall_torque!r}',
-            '-p', f'no_load_speed:={hw.motor_no_load_speed!r}', '-p', 'max_torque:=0.4',
-            '-p', 'rate:=100.0'], role='the EV3 bridge, ev3 back end over TCP')
-        self.sup.start('mocap_node', 'kf_board_ros.ros.mocap_node', [
-            '--ros-args', '-r', f'__ns:={NAMESPACE}', '-p', 'server_address:=127.0.0.1',
-            '-p', 'local_address:=127.0.0.1',
-            '-p', f'command_port:={self.ports["natnet_command"]}',
-            '-p', f'data_port:={data_port}', '-p', 'multicast:=true',
-            '-p', f'multicast_group:={group}', '-p', "up_axis:='y'"],
-            role='the OptiTrack/NatNet ingest')
-        self.sup.wait_for_line('motor_driver_node', r'connected to', 60,
-                               'connecting motor_driver_node to the EV3 emulator')
-        self.sup.wait_for_line('mocap_node', r'NatNet client to', 60,
-                               'connecting mocap_node to the NatNet emulator')
-        self._progress('  motor_driver_node connected to the brick, mocap_node to Motive')
+        driver = processes.motor_driver_ev3(
+            namespace=NAMESPACE, transport='tcp', host='127.0.0.1', port=self.ports['ev3'],
+            extra={'stall_torque': float(hw.motor_stall_torque),
+                   'no_load_speed': float(hw.motor_no_load_speed), 'max_torque': 0.4,
+                   'rate': 100.0})
+        mocap = processes.mocap(
+            namespace=NAMESPACE, server_address='127.0.0.1', local_address='127.0.0.1',
+            command_port=self.ports['natnet_command'], data_port=self.ports['natnet_data'],
+            multicast=True, multicast_group=group)
+        self.sup.start_process(driver)
+        self.sup.start_process(mocap)
+        self.sup.wait_ready(driver, 60, 'connecting motor_driver_node to the EV3 emulator')
+        self.sup.wait_ready(mocap, 60, 'connecting mocap_node to the NatNet emulator')
+        self._progress('  motor_driver_node active with the brick\'s crank state, mocap_node '
+                       'active with the board pose')
         self._end('lab', t)
 
     def _profile_file(self, name: str, source: Path) -> tuple[Path, TorqueProfile]:
@@ -238,21 +231,19 @@ class LabPipeline:
         started: dict[str, float] = {}
         last = [0.0]
 
-        def show(child: Child) -> None:
+        def show(child: Child) -> None:       # progress only: from the child's start
             now = self.clock()
-            if 'start' not in started and child.find(re.compile('profile started')):
-                started['start'] = now
-            if 'start' in started and now - last[0] > 2.0:
+            started.setdefault('start', now + self.o.settle)
+            if now >= started['start'] and now - last[0] > 2.0:
                 last[0] = now
                 self._progress(f'  {name} run {min(now - started["start"], profile.duration):5.1f}'
                                f' / {profile.duration:.1f} s')
 
-        self.sup.run(f'experiment_{name}', 'kf_board_ros.ros.torque_profile_node', [
-            '--ros-args', '-r', f'__ns:={NAMESPACE}', '-r', f'__node:=experiment_{name}',
-            '--params-file', params_file, '-p', 'wait_for_subscribers:=2',
-            '-p', f'start_delay:={self.o.settle!r}'], timeout=profile.duration + 90.0,
-            context=f'running the {name} experiment', on_wait=show,
-            role=f'the torque profile of the {name} run')
+        experiment = processes.torque_profile(name, params_file, namespace=NAMESPACE,
+                                              wait_for_subscribers=2,
+                                              start_delay=float(self.o.settle))
+        self.sup.run_process(experiment, timeout=profile.duration + 90.0,
+                             context=f'running the {name} experiment', on_wait=show)
         self.sup.watch(0.5, f'recording the end of the {name} run')
         self._stop_recorder(recorder, name, bag, f'experiment {name}')
         from kf_board_ros.lab.compare import run_data
@@ -299,11 +290,11 @@ class LabPipeline:
             self._progress(f'  pulley take {i}: {mass * 1e3:.0f} g, {bag}: {summary.describe()}')
         self._end('calibration', t)
 
-    def _start_recorder(self, name: str, role: str, topics: str | None = None,
+    def _start_recorder(self, name: str, role: str, topics: tuple[str, ...] = (),
                         wait_for: tuple[str, ...] = ('board/pose', 'joint_states')
                         ) -> tuple[Path, str]:
-        """Start a recorder of the plant topics (and ``topics``, a ROS list literal) into
-        RUN/bags/NAME; returns (bag, child name) once it records each of ``wait_for``.
+        """Start a recorder of the plant topics (and ``topics``) into RUN/bags/NAME; returns
+        (bag, child name) once the graph shows it subscribing each of ``wait_for``.
 
         A new recorder's subscriptions match their publishers one by one after discovery
         (seconds on a loaded machine): without the wait, a run could start before the board
@@ -311,16 +302,12 @@ class LabPipeline:
         3.5 s missing)."""
         bag = self.o.run_dir / 'bags' / name
         bag.parent.mkdir(parents=True, exist_ok=True)
-        recorder = f'recorder_{name}'
-        extra = ['-p', f'topics:={topics}'] if topics else []
-        self.sup.start(recorder, 'kf_board_ros.ros.recorder_node', [
-            '--ros-args', '-r', '__node:=' + recorder, '-p', f'output:={bag}',
-            '-p', f'plant_namespace:={NAMESPACE}', *extra], role=role)
-        self.sup.wait_for_line(recorder, r'recording to', 60, f'starting the {name} recorder')
-        for topic in wait_for:
-            self.sup.wait_for_line(recorder, rf'first message on {NAMESPACE}/{topic}$', 30,
-                                   f'the {name} recorder receiving {NAMESPACE}/{topic}')
-        return bag, recorder
+        proc = processes.recorder(name, bag, plant_namespace=NAMESPACE,
+                                  topics=topics or (), wait_for=wait_for)
+        proc = dataclasses.replace(proc, role=role)
+        self.sup.start_process(proc)
+        self.sup.wait_ready(proc, 60, f'starting the {name} recorder')
+        return bag, proc.name
 
     def _stop_recorder(self, recorder: str, name: str, bag: Path, stage: str) -> None:
         """Stop a recorder; StageError unless it exited cleanly and closed its bag."""
@@ -489,22 +476,21 @@ class LabPipeline:
         theta0 = float(np.interp(0.0, self.validation_data.t_crank, self.validation_data.theta))
         files = {'before': self.o.twin_params, 'identified': self.result.identified_yaml,
                  'extended': self.result.extended_yaml}
-        for name in TWINS:
-            self.sup.start(f'twin_{name}', 'kf_board_ros.ros.sim_node', [
-                '--ros-args', '-r', f'__ns:=/twin/{name}', '-r', f'__node:=twin_{name}',
-                '--params-file', files[name],
-                '-r', f'motor/applied_torque:={NAMESPACE}/motor/torque_command',
-                '-p', 'torque:=0.0', '-p', f'theta_0:={theta0!r}', '-p', 'rate:=120.0'],
-                role=f'the {name} twin')
-        topics = '[' + ', '.join(f'/twin/{n}/board/pose' for n in TWINS) + ']'
-        # (the replayer publishes the plant topics only later: nothing to wait for yet)
-        out, _ = self._start_recorder('replay', 'the recorder of the replay', topics, ())
-        for name in TWINS:
-            self.sup.wait_for_line(f'twin_{name}', r'twin running', 60,
-                                   f'starting the {name} twin')
-        self.sup.run('replayer', 'kf_board_ros.ros.replayer_node', [
-            '--ros-args', '-p', f'bag:={bag}', '-p', 'restamp:=true', '-p', 'delay:=2.0'],
-            timeout=self.validation_data.duration + 120.0, context='replaying the validation run')
+        twins = [processes.sim_node(
+            name=f'twin_{name}', namespace=f'/twin/{name}', params_file=files[name],
+            parameters={'torque': 0.0, 'theta_0': theta0, 'rate': 120.0},
+            remaps={'motor/applied_torque': f'{NAMESPACE}/motor/torque_command'},
+            role=f'the {name} twin') for name in TWINS]
+        for twin in twins:
+            self.sup.start_process(twin)
+        topics = tuple(f'/twin/{n}/board/pose' for n in TWINS)
+        for twin in twins:
+            self.sup.wait_ready(twin, 60, f'starting the {twin.name}')
+        # (the replayer publishes the plant topics only later: the twins' poses are waited for)
+        out, _ = self._start_recorder('replay', 'the recorder of the replay', topics, topics)
+        self.sup.run_process(processes.replayer(bag, restamp=True, delay=2.0),
+                             timeout=self.validation_data.duration + 120.0,
+                             context='replaying the validation run')
         self.sup.watch(0.5, 'recording the end of the replay')
         self.sup.stop('recorder_replay')
         for name in TWINS:
