@@ -13,7 +13,29 @@ from __future__ import annotations
 
 from typing import Any
 
-from kf_board_ros.lab.processes import PACKAGE, Process
+from kf_board_ros.lab.processes import PACKAGE, Process, ros_value
+
+
+def _plain(value: Any) -> bool:
+    if isinstance(value, (list, tuple)):
+        return all(_plain(v) for v in value)
+    return isinstance(value, (bool, int, float, str))
+
+
+def ros_arguments(process: Process) -> list[Any]:
+    """``--params-file F`` and ``-p name:=value`` exactly as the supervisor passes them
+    (:meth:`Process.argv`); a launch substitution's text is placed after ``name:=`` and read
+    by rcl as YAML, as on the command line (``5555`` an int, ``true`` a bool).
+
+    Not launch_ros' ``parameters=``: it writes a YAML file where the string ``y`` comes out
+    unquoted, which rcl reads as a boolean (mocap_node then refused ``up_axis``).
+    """
+    out: list[Any] = []
+    for path in process.params_files:
+        out += ['--params-file', path]
+    for key, value in process.parameters.items():
+        out += ['-p', f'{key}:={ros_value(value)}' if _plain(value) else [f'{key}:=', value]]
+    return out
 
 
 def to_action(process: Process, condition: Any = None) -> Any:
@@ -25,15 +47,8 @@ def to_action(process: Process, condition: Any = None) -> Any:
         return ExecuteProcess(
             cmd=[ExecutableInPackage(process.executable, PACKAGE), *process.arguments],
             name=process.name, output='screen', condition=condition)
-    from launch_ros.parameter_descriptions import ParameterValue
-    parameters: list[Any] = [*process.params_files]
-    if process.parameters:
-        # a plain string stays a string (launch would read 'y' or '1e-3' as YAML); launch
-        # arguments are read as YAML, so '5555' is an int and 'true' a bool as on the command line
-        parameters.append({k: ParameterValue(v, value_type=str) if isinstance(v, str) else v
-                           for k, v in process.parameters.items()})
     common = dict(package=PACKAGE, executable=process.executable,
-                  namespace=process.namespace or '', parameters=parameters,
+                  namespace=process.namespace or '', ros_arguments=ros_arguments(process),
                   remappings=list(process.remaps.items()),
                   arguments=list(process.arguments) or None, output='screen',
                   condition=condition)
