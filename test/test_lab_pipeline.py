@@ -121,7 +121,7 @@ def test_sigint_stops_the_lab_and_every_child(tmp_path):
     proc = _start_lab(tmp_path, '--time-scale', '0.5', '--until', 'experiments')
     seen: list[str] = []
     try:
-        _read_until(proc, r'motor_driver_node connected', 120, seen)
+        _read_until(proc, r'motor_driver_node and mocap_node active', 120, seen)
         children = _children_of(proc.pid)
         assert len(children) >= 3, children
         proc.send_signal(signal.SIGINT)

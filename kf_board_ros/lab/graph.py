@@ -59,7 +59,9 @@ class GraphProbe:
         os.environ.pop('ROS_LOCALHOST_ONLY', None)
         self._rclpy = rclpy
         self.context = Context()
-        rclpy.init(context=self.context, domain_id=domain_id)
+        # no rclpy signal handlers: SIGINT/SIGTERM stay the lab's (Supervisor.signals)
+        rclpy.init(context=self.context, domain_id=domain_id,
+                   signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
         try:
             self.node = rclpy.create_node('lab_supervisor', context=self.context,
                                           start_parameter_services=False)
@@ -117,6 +119,27 @@ class GraphProbe:
         if sub is not None:
             self.node.destroy_subscription(sub)
         self._first.pop(topic, None)
+
+    def stamp_ages(self, topic: str, msg_type: str, seconds: float) -> list[float]:
+        """(receive time - header stamp) [s] of the messages of ``topic`` over ``seconds``,
+        on this process's ROS clock (the clocks check: a node on a machine whose clock is off
+        stamps its poses off by as much)."""
+        from rclpy.qos import qos_profile_sensor_data
+        ages: list[float] = []
+        clock = self.node.get_clock()
+
+        def callback(msg: Any) -> None:
+            stamp = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
+            ages.append(clock.now().nanoseconds * 1e-9 - stamp)
+        sub = self.node.create_subscription(_ros_type(msg_type, 'msg'), topic, callback,
+                                            qos_profile_sensor_data)
+        try:
+            end = clock.now().nanoseconds * 1e-9 + seconds
+            while clock.now().nanoseconds * 1e-9 < end:
+                self.poll(0.05)
+        finally:
+            self.node.destroy_subscription(sub)
+        return ages
 
     def _client(self, service: str, srv_type: str) -> Any:
         if service not in self._clients:

@@ -208,8 +208,8 @@ class LabPipeline:
         self.sup.start_process(mocap)
         self.sup.wait_ready(driver, 60, 'connecting motor_driver_node to the EV3 emulator')
         self.sup.wait_ready(mocap, 60, 'connecting mocap_node to the NatNet emulator')
-        self._progress('  motor_driver_node active with the brick\'s crank state, mocap_node '
-                       'active with the board pose')
+        self._progress('  motor_driver_node and mocap_node active, crank state and board pose '
+                       'arriving')
         self._end('lab', t)
 
     def _profile_file(self, name: str, source: Path) -> tuple[Path, TorqueProfile]:
