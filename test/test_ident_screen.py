@@ -191,3 +191,20 @@ def test_doctor_names_the_spike_and_reports_its_data_checks(bags, tmp_path, caps
         '/kf_board/board/pose': [[300, float(run.experiment.board.stamp[300])]]}
     assert report['baseline']['params']['mu'] == pytest.approx(TRUTH.mu, rel=0.05)
     assert 'Data checks' in (tmp_path / 'dropped' / 'report.md').read_text()
+
+
+def test_extreme_values_are_named_not_crashed_on(bags):
+    _, run = bags
+    for value in (1e300, -1e308, 1e30):
+        def garbage(x, value=value):
+            x[100] = value
+            x[700:] = value
+        exp = _with_board_x(run.experiment, garbage)
+        with np.errstate(all='raise'):                 # no overflow inside the screening
+            s = screen(exp)
+        assert [(a.kind, a.index) for a in s.anomalies] == [('spike', 100), ('jump', 700)]
+        with pytest.raises(DataError, match='sample 100.*sample 700') as err:
+            check(exp)
+        assert '\n' not in str(err.value)
+        cleaned, dropped = drop(exp, s)
+        assert np.all(np.abs(cleaned.board.position[:, 0]) < 10)

@@ -220,9 +220,10 @@ def screen(experiment: Experiment) -> Screening:
         y = np.asarray(series.position if col is None else series.position[:, col], dtype=float)
         if not (np.all(np.isfinite(t)) and np.all(np.isfinite(y)) and np.all(np.diff(t) > 0)):
             continue            # bag.check reports these as errors
-        sigma = _noise(y, floor)
+        with np.errstate(over='ignore', invalid='ignore'):   # 1e300 garbage: flagged
+            sigma = _noise(y, floor)
+            jumps, spikes = _channel(t, y, v_max, a_max, sigma)
         noise[name] = sigma
-        jumps, spikes = _channel(t, y, v_max, a_max, sigma)
         full = experiment.topic(topic)
         for index, size, limit in jumps:
             anomalies.append(Anomaly(name, full, 'jump', index, float(t[index]),
@@ -253,8 +254,9 @@ def _consistent(experiment: Experiment, span: tuple[float, float]) -> bool:
     js = (s.stamp >= span[0]) & (s.stamp < span[1])
     if ib.sum() < 2 or js.sum() < 2:
         return False
-    sep = s.position[js, 0] - np.interp(s.stamp[js], b.stamp[ib], b.position[ib, 0])
-    return bool(abs(float(np.median(sep))) <= MAX_SEPARATION)
+    with np.errstate(over='ignore', invalid='ignore'):
+        sep = s.position[js, 0] - np.interp(s.stamp[js], b.stamp[ib], b.position[ib, 0])
+        return bool(abs(float(np.median(sep))) <= MAX_SEPARATION)
 
 
 def keep_span(experiment: Experiment, screening: Screening) -> tuple[float, float] | None:
