@@ -166,6 +166,10 @@ def test_conflicting_mass_information_is_an_error_or_a_loud_warning(bags, tmp_pa
         mass_checks(START, free, cal, 0.5)
     notes = mass_checks(START, free, cal, 0.9 * (TRUTH.M + TRUTH.m))
     assert any('wheel_inertia' in n for n in notes)
+    assert mass_checks(START, {**free, 'wheel_inertia': None}, cal, 0.9 * (TRUTH.M + TRUTH.m)
+                       ) == []
+    assert any('above the pulley' in n for n in mass_checks(START, free, cal,
+                                                            1.1 * (TRUTH.M + TRUTH.m)))
     assert mass_checks(START, free, cal, TRUTH.M + TRUTH.m) == []
     assert any('far from the params file' in n for n in mass_checks(START, free, None, 2.0))
     rc = identify_main([str(root / 'clean'), '--total-mass', '1e9', '--out',

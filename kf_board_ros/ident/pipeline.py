@@ -95,9 +95,10 @@ def mass_checks(params0: BoardParams, free, calibration: CalibrationResult | Non
     cannot be true.
 
     Errors: the weighed M + m outside what M + m can be in the fit (the bounds of free M and
-    m, the values of fixed ones); a weighed mass above the pulley's inertial mass M_c = M + m +
-    wheel_inertia (>= M + m) beyond 2 % + 5 se, or below half of it. Cautions: below M_c
-    without wheel_inertia free; the params file's M + m (the starting values) a factor 5 away.
+    m, the values of fixed ones); a weighed mass above 1.5 x the pulley's inertial mass M_c =
+    M + m + wheel_inertia (>= M + m), or below half of it. Cautions: above M_c beyond 2 % + 5
+    se; below it without wheel_inertia free; the params file's M + m (the starting values) a
+    factor 5 away.
     """
     if total is None:
         return []
@@ -115,11 +116,15 @@ def mass_checks(params0: BoardParams, free, calibration: CalibrationResult | Non
                        'cannot anchor it (check the value and its unit, kg)')
     if calibration is not None and math.isfinite(calibration.inertial_mass):
         mc, se = calibration.inertial_mass, calibration.inertial_mass_se
-        if total > 1.02 * mc + 5 * se or total < 0.5 * mc:
+        if total > 1.5 * mc + 5 * se or total < 0.5 * mc:
             raise FitError(f'--total-mass {total:g} kg conflicts with the pulley calibration '
                            f'(inertial mass M + m + wheel_inertia = {mc:.4g} +- {se:.2g} kg, '
                            'which is at least M + m): check the mass and the hanging masses')
-        if total < 0.98 * mc - 5 * se and 'wheel_inertia' not in free:
+        if total > 1.02 * mc + 5 * se:
+            notes.append(f'the weighed mass {total:.4g} kg is above the pulley inertial mass '
+                         f'{mc:.4g} +- {se:.2g} kg, which includes M + m: check the hanging '
+                         'masses and the takes (friction the pulley model does not hold?)')
+        elif total < 0.98 * mc - 5 * se and 'wheel_inertia' not in free:
             notes.append(f'the weighed mass {total:.4g} kg is below the pulley inertial mass '
                          f'{mc:.4g} kg: the two priors pull the fit apart; free wheel_inertia '
                          '(--free wheel_inertia) if the board rolls on wheels')
