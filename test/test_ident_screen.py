@@ -52,7 +52,8 @@ def test_clean_takes_give_no_warning_at_all():
     cases = [(START, None), (TRUTH, (np.array([0.0, 0.5]), np.array([0.0, 0.17]))),
              (TRUTH.replace(mu=0.2, torque=0.14), None),            # stick-slip walking
              (TRUTH, staircase([0.12, 0.22, 0.16, 0.25], 5.0)),
-             (TRUTH.replace(sensor_latency=0.006), None)]
+             (TRUTH.replace(sensor_latency=0.006), None),
+             (TRUTH.replace(torque=0.5, d_c=0.008), None)]      # fast crank: ~60 rad/s
     for seed, (params, torque) in enumerate(cases):
         for sensors in (SensorModel(), SensorModel(mocap_drop_fraction=0.01, encoder_jitter=3e-4)):
             run = synthesize(params, 20.0, np.random.default_rng(seed), torque=torque,

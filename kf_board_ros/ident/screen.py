@@ -10,8 +10,9 @@ never trips them:
   returns to where the motion could have gone (the samples between are dropped), else a jump:
   the record itself is displaced from that sample on (a marker swap, a re-zeroed encoder).
 * **acceleration**: a sample off the line through its two neighbours (at the real stamps, so a
-  dropped frame doubles the allowance) by more than ``a_max`` (a pose 100 m/s^2, the crank
-  2e4 rad/s^2) can produce, plus 8 robust noise sd, is a spike.
+  dropped frame doubles the allowance) by more than ``a_max`` (the board 100 m/s^2, the slider
+  200 m/s^2: r omega^2 is 90 m/s^2 at 60 rad/s; the crank 2e4 rad/s^2) can produce, plus 8
+  robust noise sd, is a spike.
 
 What the tools do with them: ``identify`` and ``doctor`` stop with one line naming the channel,
 time and sample of each, unless asked to drop them (``--drop-outliers``): then spike samples
@@ -31,8 +32,8 @@ from kf_board_ros.ident.errors import DataError
 #: channel -> (relative topic, what, column, v_max, a_max, unit, noise floor)
 CHANNEL_LIMITS = {
     'x1': ('board/pose', 'position.x', 0, 5.0, 100.0, 'm', 1e-5),
-    'slider_x': ('slider/pose', 'position.x', 0, 5.0, 100.0, 'm', 1e-5),
-    'slider_z': ('slider/pose', 'position.z', 2, 5.0, 100.0, 'm', 1e-5),
+    'slider_x': ('slider/pose', 'position.x', 0, 5.0, 200.0, 'm', 1e-5),
+    'slider_z': ('slider/pose', 'position.z', 2, 5.0, 200.0, 'm', 1e-5),
     'theta': ('joint_states', 'crank position', None, 500.0, 2.0e4, 'rad', 1e-4),
 }
 NOISE_SIGMAS = 8.0
