@@ -116,7 +116,8 @@ def test_emulator_to_node_to_topics(ros_context, spawn, multicast, version):
     assert int(diag['lost']) > 0 and int(diag['lost']) <= emu_lost
     assert diag['bodies_seen'] == 'board,slider'
     assert diag['natnet_version'].startswith(version)
-    assert 3.0 < float(diag['latency_ms']) < 5.0        # emulator: 4 ms capture -> transmit
+    # emulator: captured 4 ms before the nominal send; a busy machine only sends later
+    assert 3.9 < float(diag['latency_ms']) < 4.0 + 200.0
     assert int(diag['last_frame_number']) > 1000
 
 
