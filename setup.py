@@ -41,6 +41,7 @@ setup(
             'virtual_lab = kf_board_ros.lab.cli:main',
             'torque_profile_node = kf_board_ros.ros.torque_profile_node:main',
             'truth_board = kf_board_ros.lab.truth_board:main',
+            'real_lab = kf_board_ros.lab.real:main',
             'board_viz_node = kf_board_ros.ros.board_viz_node:main',
         ],
     },
