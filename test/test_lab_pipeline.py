@@ -22,7 +22,9 @@ import pytest
 
 from kf_board_ros.lab.truth import EFFECT_IDS
 
-pytestmark = [pytest.mark.ros, pytest.mark.slow]
+# A whole lab run took 6-9 min on 2 cores at load 15-20 (3 min quiet): the suite's 300 s
+# default stopped the run's fixture mid-doctor. The run itself bounds its children's times.
+pytestmark = [pytest.mark.ros, pytest.mark.slow, pytest.mark.timeout(1500)]
 
 ROOT = Path(__file__).resolve().parent.parent
 
