@@ -101,3 +101,43 @@ def test_the_real_experiment_against_the_rig_identifies_and_reports(tmp_path):
                  'identify/identified.yaml', 'doctor/report.json', 'report.md'):
         assert (run / path).exists(), path
     assert 'held-out RMSE of board x' in r.stdout
+
+
+@contextlib.contextmanager
+def _two_emulators(tmp_path, battery):
+    """ev3_emulator and natnet_emulator as two separate processes (two boards: fine for the
+    checks, which look at each instrument alone)."""
+    ev3, command, data = free_tcp_port(), free_udp_port(), free_udp_port()
+    procs = [subprocess.Popen(argv, cwd=ROOT, stdout=subprocess.DEVNULL,
+                              stderr=subprocess.STDOUT, start_new_session=True) for argv in (
+        [sys.executable, '-m', 'kf_board_ros.ev3.emulator_cli', '--port', str(ev3),
+         '--battery', str(battery)],
+        [sys.executable, '-m', 'kf_board_ros.mocap.emulator_cli', '--command-port',
+         str(command), '--data-port', str(data), '--multicast', '--rate', '120'])]
+    try:
+        deadline = time.monotonic() + 90
+        while not tcp_accepts('127.0.0.1', ev3):
+            assert all(p.poll() is None for p in procs) and time.monotonic() < deadline
+            time.sleep(0.2)
+        yield ['--ev3-transport', 'tcp', '--ev3-port', str(ev3), '--command-port',
+               str(command), '--data-port', str(data)]
+    finally:
+        for p in procs:
+            os.killpg(p.pid, signal.SIGINT)
+        for p in procs:
+            try:
+                p.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                os.killpg(p.pid, signal.SIGKILL)
+                p.wait()
+
+
+def test_dry_run_against_ev3_emulator_and_natnet_emulator_processes(tmp_path):
+    with _two_emulators(tmp_path, 6.4) as rig:
+        r = _real_lab(tmp_path, *rig, '--dry-run', '--run-dir', str(tmp_path / 'low'))
+    assert r.returncode == 4
+    assert '[FAIL] battery: 6.40 V (min 7 V) -> charge or replace the batteries' in r.stdout
+    with _two_emulators(tmp_path, 7.9) as rig:
+        r = _real_lab(tmp_path, *rig, '--dry-run', '--run-dir', str(tmp_path / 'ok'))
+    assert r.returncode == 0, r.stderr
+    assert '[ok  ] battery: 7.90 V' in r.stdout and '[ok  ] clocks:' in r.stdout
