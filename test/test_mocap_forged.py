@@ -301,3 +301,16 @@ def test_real_stream_with_loss_jitter_and_a_stall_is_not_rejected():
     assert session.stats.rejected_total == 0, session.stats.rejected
     assert len(published) == 2 * sent
     assert session.stats.stream_resets == 0
+
+
+def test_a_garbage_flood_does_not_flood_motive_with_requests():
+    session, _ = run()
+    garbage = natnet.pack_packet(natnet.MessageId.NAT_FRAMEOFDATA, b'\xff' * 64)
+    t = arrival(N_FRAMES)
+    requests = 0
+    for j in range(10_000):
+        session.handle(garbage, t + j * 1e-5, SERVER_DATA)
+        requests += sum(natnet.unpack_packet(p)[0] == natnet.MessageId.NAT_CONNECT
+                        for p in session.outgoing(t + j * 1e-5))
+    assert session.stats.malformed == 10_000
+    assert requests == 1 and session.stats.server_info_requests == 1  # 0.1 s < retry interval

@@ -231,7 +231,13 @@ class NatNetSession:
         return out
 
     def request_server_description(self) -> None:
-        """Ask again for server info and model definitions (the stream looks inconsistent)."""
+        """Ask again for server info and model definitions (the stream looks inconsistent).
+
+        At most one request per retry interval: a flood of garbage cannot turn the client
+        into a request amplifier against Motive.
+        """
+        if self._want_info:
+            return
         self._want_info = self._want_modeldef = True
         self._next_connect = self._next_modeldef = float('-inf')
         self.stats.server_info_requests += 1
@@ -253,7 +259,8 @@ class NatNetSession:
         """Process one datagram from source that arrived at local time arrival [s].
 
         Returns its poses.  Rejected datagrams (foreign, unsolicited, implausible, malformed)
-        are counted in stats.rejected by reason and yield nothing; they change no state.
+        are counted in stats.rejected by reason, yield nothing and change nothing that is
+        published (a run of malformed frames from the server re-requests its description).
         """
         self.stats.packets += 1
         server = self.server
