@@ -1,8 +1,9 @@
 """Benchmark: EV3 link round-trip time and achieved control-loop rate against the emulator.
 
 Prints, per transport (TCP with the WiFi unlock, pty as a serial port) and per emulated reply
-latency: RTT p50 / p99 / max [ms] of the per-tick combined command in the paced loop, the free-running exchange
-rate, and the rate achieved by a 100 Hz (``--rate``) paced loop like motor_driver_node's.
+latency: RTT p50 / p99 / max [ms] of the per-tick combined command in the paced loop, the
+free-running exchange rate, and the rate achieved by a 100 Hz (``--rate``) paced loop like
+motor_driver_node's.
 Numbers only; nothing is asserted.
 
     python benchmarks/bench_ev3.py [--duration 2] [--rate 100] [--latency 0 0.006]
@@ -86,7 +87,8 @@ def main() -> None:
                 link.stats.rtts.clear()
                 paced_good, paced_bad, paced_elapsed = run(link, args.duration / 2, args.rate)
                 rtts = sorted(link.stats.rtts)      # of the paced loop, as the node sees them
-                print(f'{kind:<10} {latency * 1e3:>6.1f}ms {link.stats.rtt_percentile(0.5) * 1e3:>8.3f} '
+                p50 = link.stats.rtt_percentile(0.5) * 1e3
+                print(f'{kind:<10} {latency * 1e3:>6.1f}ms {p50:>8.3f} '
                       f'{link.stats.rtt_percentile(0.99) * 1e3:>8.3f} {rtts[-1] * 1e3:>8.3f} '
                       f'{free:>9.0f} {paced_good / paced_elapsed:>9.1f} {bad + paced_bad:>6}')
             finally:
