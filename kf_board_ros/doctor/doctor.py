@@ -40,8 +40,8 @@ import numpy as np
 from kf_board_ros.doctor.diagnostics import Diagnostics, describe_unexplained, diagnose_residuals
 from kf_board_ros.doctor.effects import EFFECTS, Effect
 from kf_board_ros.doctor.errors import DiagnosisError
-from kf_board_ros.doctor.shooting import (Linearization, Priors, WindowSet, linearize,
-                                          predict_windows, residual_vector)
+from kf_board_ros.doctor.shooting import (CHANNELS, PRIOR, Linearization, Priors, WindowSet,
+                                          linearize, predict_windows, residual_vector)
 from kf_board_ros.ident.data import FitData, noise_estimate, prepare
 from kf_board_ros.ident.errors import IdentError
 from kf_board_ros.ident.fit import default_free, fit, score
@@ -70,14 +70,16 @@ class DoctorConfig:
     effects whose BIC differ by less than max(tie_bic, tie_fraction x the cause's BIC gain)
     explain the data equally (reported as such);
     bic_min: BIC improvement needed to name a cause; gain_min: held-out gain needed;
-    explains_min, heldout_tolerance: a refit that explains at least ``explains_min`` of the
-    base fit's chi-square excess in-sample may be named although its held-out board RMSE does
-    not improve, if it is at most ``heldout_tolerance`` worse (a measurement effect such as
-    sensor_latency hardly changes the board's free-run prediction);
+    heldout_tolerance: a free run whose held-out RMSE of a channel is this much (relative) and
+    one noise sd worse than the base's counts as worse beyond noise (compare_heldout);
     contender_fraction: refits whose BIC is within this fraction of the best BIC's gain compete
     on the held-out error (1.0: every refit that passes bic_min and gain_min), and one that
     predicts the held-out span better by ``heldout_decides`` (relative RMSE) wins;
     z_max, lb_alpha, prior_max: thresholds of the misfit test (diagnostics.Diagnostics);
+    noise_z: a held-out chi-square change of a channel counts as beyond noise above noise_z
+    sd of its chi-square (sqrt(2 n)); see :func:`compare_heldout`;
+    second_k: other refitted effects tried jointly with the cause when the extended model
+    still misfits beyond noise (the second stage);
     restart_ratio: a base fit whose RSS exceeds this many times the number of residuals is
     redone with the identification fit's warm-up pass (robust start).
     hopeless_ratio: a base fit whose RSS still exceeds this many times the number of residuals
@@ -101,12 +103,13 @@ class DoctorConfig:
     always_refit: tuple[str, ...] = ('static_friction',)
     contender_fraction: float = 1.0
     heldout_decides: float = 0.1
-    explains_min: float = 0.5
     heldout_tolerance: float = 0.25
     restart_ratio: float = 25.0
     hopeless_ratio: float = 1000.0
     bic_min: float = 10.0
     gain_min: float = 0.02
+    noise_z: float = 3.0
+    second_k: int = 1
     z_max: float = 5.0
     lb_alpha: float = 1e-4
     prior_max: float = 4.0
@@ -153,6 +156,35 @@ class Refit:
     lr: float
     heldout_rmse_m: float
     heldout_windowed: float = math.nan
+    heldout: Heldout | None = None
+    channels: dict | None = None
+    effects: tuple[str, ...] = ()
+
+    @property
+    def credible_heldout(self) -> bool:
+        """Improves the held-out prediction beyond noise on one channel, worsens none."""
+        ch = self.channels or {}
+        return any(v['improved'] for v in ch.values()) and \
+            not any(v['worsened'] for v in ch.values())
+
+
+@dataclasses.dataclass
+class Heldout:
+    """Held-out tests of one model: the free run's RMSE per channel (from the end of the
+    training span), and with only the windows' states refitted, the chi-square per channel
+    (whitened), its samples, and the whole tail's chi-square excess over the noise in sd
+    (``excess``: (RSS - dof) / sqrt(2 dof), dof = samples - fitted states and offsets)."""
+
+    free_rmse: dict[str, float]
+    windowed_chi2: dict[str, float]
+    windowed_n: dict[str, int]
+    excess: float
+
+    @property
+    def windowed_total(self) -> float:
+        """Chi-square of the tail, windows refitted (inf when it could not be computed)."""
+        v = sum(self.windowed_chi2.values())
+        return v if self.windowed_chi2 else math.inf
 
 
 @dataclasses.dataclass
@@ -178,6 +210,19 @@ class Diagnosis:
     inputs: dict
     ties: list[str] = dataclasses.field(default_factory=list)
     prediction: object = None
+    base_heldout: Heldout | None = None
+    remaining: bool | None = None
+    remaining_description: str | None = None
+    remaining_tests: dict | None = None
+    second_stage: dict | None = None
+
+    @property
+    def channel_gains(self) -> dict[str, float] | None:
+        """1 - extended / base held-out free-run RMSE per channel (None without a cause)."""
+        if self.extended is None or self.extended.heldout is None or self.base_heldout is None:
+            return None
+        b, e = self.base_heldout.free_rmse, self.extended.heldout.free_rmse
+        return {c: (1.0 - e[c] / b[c] if b.get(c, 0) > 0 else None) for c in CHANNELS}
 
     @property
     def gain(self) -> float | None:
@@ -204,6 +249,7 @@ class Diagnosis:
                     'delta_bic': rf.delta_bic, 'heldout_rmse_m': rf.heldout_rmse_m,
                     'likelihood_ratio': rf.lr,
                     'heldout_windowed_chi2': rf.heldout_windowed,
+                    'heldout_credible': rf.credible_heldout,
                     'heldout_gain': (1.0 - rf.heldout_rmse_m / self.base_heldout_rmse_m
                                      if self.base_heldout_rmse_m > 0 else None)}
                    for rf in sorted(self.refits, key=lambda x: x.delta_bic)]
@@ -214,6 +260,15 @@ class Diagnosis:
                          'heldout_rmse_m': self.base_heldout_rmse_m},
             'extended': ext,
             'gain': self.gain,
+            'channel_gains': self.channel_gains,
+            'remaining_discrepancy': self.remaining,
+            'remaining_description': self.remaining_description,
+            'remaining_tests': self.remaining_tests,
+            'second_stage': self.second_stage,
+            'second_cause': (self.second_stage['effects'][1] if self.second_stage
+                             and self.second_stage.get('accepted') else None),
+            'heldout_tests': ({rf.effect: rf.channels for rf in self.refits}
+                              if self.refits else {}),
             'ranking': ranking,
             'confounded': [{'effect': s.effect, 'absorbed_by': s.absorbed_by,
                             'detectability': s.detectability,
@@ -286,18 +341,99 @@ def _heldout(result, data: FitData) -> float:
 
 
 def _heldout_windowed(params: BoardParams, data: FitData, t_split: float,
-                      sigma: Mapping[str, float], cfg: DoctorConfig) -> float:
+                      sigma: Mapping[str, float], cfg: DoctorConfig
+                      ) -> tuple[dict[str, float], dict[str, int], float]:
     """Chi-square of the held-out tail with the model fixed at ``params`` and only each
     shooting window's initial state (and the marker/encoder offsets) fitted: how well the
     model's dynamics follow data no fit saw, without the free run's drift (a crank phase or
-    board speed error that grows over seconds). inf when it cannot be computed."""
+    board speed error that grows over seconds). Returns (chi-square per channel, samples per
+    channel, excess of the whole tail over the noise in sd); empty dicts and inf when it
+    cannot be computed."""
     try:
         tail = data.segment(t_split, data.t_end + 1.0)
         res = fit(tail, params, free={}, sigma=dict(sigma), window=cfg.window,
                   warmup_window=None, rtol=cfg.rtol, max_nfev=cfg.refit_nfev, workers=cfg.workers)
     except (IdentError, ModelError):
-        return math.inf
-    return 2.0 * float(res.cost)
+        return {}, {}, math.inf
+    chi2, n = {}, {}
+    for c in CHANNELS:
+        tr = res.train[c]
+        chi2[c] = float(np.sum(((tr.yhat - tr.y) / sigma[c]) ** 2))
+        n[c] = int(tr.y.size)
+    dof = max(res.n_data - res.n_params, 1)
+    return chi2, n, (float(res.rss) - dof) / math.sqrt(2.0 * dof)
+
+
+def heldout_tests(result, params: BoardParams, data: FitData, t_split: float,
+                  sigma: Mapping[str, float], cfg: DoctorConfig) -> Heldout:
+    """The free run and the windowed test of a fitted model on the held-out tail."""
+    try:
+        free = {c: float(v) for c, v in score(result, data)['rmse'].items()}
+    except (IdentError, ModelError) as err:
+        raise DiagnosisError(f'held-out prediction failed: {err}') from err
+    chi2, n, excess = _heldout_windowed(params, data, t_split, sigma, cfg)
+    return Heldout(free, chi2, n, excess)
+
+
+def compare_heldout(base: Heldout, ext: Heldout, sigma: Mapping[str, float],
+                    cfg: DoctorConfig) -> dict[str, dict]:
+    """Per channel: does ``ext`` predict the held-out data better / worse than ``base``
+    beyond the noise?
+
+    Windowed test (windows' states refitted on the tail): the chi-square changes by more than
+    noise_z sd of the channel's chi-square (sqrt(2 n)) and by more than gain_min relative.
+    Free run: the RMSE changes by more than the channel's noise sd, and by gain_min (better) or
+    heldout_tolerance (worse) relative (a free run drifts: small relative changes are luck).
+    A windowed test that could not be computed for ``ext`` (but could for ``base``) counts as
+    worse: an extension is not credited with what could not be checked.
+    """
+    out = {}
+    for c in CHANNELS:
+        fb, fe = base.free_rmse.get(c, math.nan), ext.free_rmse.get(c, math.nan)
+        sig = float(sigma[c])
+        f_imp = bool(fe < (1.0 - cfg.gain_min) * fb and fb - fe > sig)
+        f_wor = bool(not fe <= max((1.0 + cfg.heldout_tolerance) * fb, fb + sig))
+        wb, we = base.windowed_chi2.get(c), ext.windowed_chi2.get(c)
+        w_imp = w_wor = False
+        w_gain = None
+        if wb is not None:
+            if we is None:
+                w_wor = True
+            else:
+                noise = cfg.noise_z * math.sqrt(2.0 * max(base.windowed_n.get(c, 1), 1))
+                w_imp = bool(wb - we > noise and we < (1.0 - cfg.gain_min) * wb)
+                w_wor = bool(we - wb > noise and we > (1.0 + cfg.gain_min) * wb)
+                w_gain = 1.0 - we / wb if wb > 0 else None
+        out[c] = {'free_run_gain': 1.0 - fe / fb if fb > 0 else None, 'windowed_gain': w_gain,
+                  'improved': f_imp or w_imp, 'worsened': f_wor or w_wor,
+                  'free_run': {'improved': f_imp, 'worsened': f_wor},
+                  'windowed': {'improved': w_imp, 'worsened': w_wor}}
+    return out
+
+
+def residual_tests(result, params: BoardParams, train: FitData, priors: Priors,
+                   cfg: DoctorConfig) -> tuple[Diagnostics, bool, list[str]]:
+    """The misfit test of the base fit (diagnostics.Diagnostics.detected) applied to another
+    fit: its in-sample residual against the noise. Returns (statistics, beyond noise?,
+    reasons)."""
+    wset = WindowSet.from_fit(result)
+    meas = dict(wset.measurement)
+    try:
+        pred = predict_windows(train, params, wset, meas=meas, rtol=cfg.rtol,
+                               with_states=True)
+    except (ModelError, DiagnosisError) as err:
+        return None, True, [f'the extended model could not be simulated: {err}']
+    r = residual_vector(pred, wset.sigma, params, priors)
+    channel = np.concatenate([np.full(pred.t[c].size, i) for i, c in enumerate(CHANNELS)]
+                             + [np.full(priors.count, PRIOR)])
+    t = np.concatenate([pred.t[c] for c in CHANNELS] + [np.full(priors.count, np.nan)])
+    lin = Linearization(r=r, J=np.zeros((r.size, 0)), names=(), effect_columns={},
+                        effect_steps={}, channel=channel, t=t, prediction=pred,
+                        n_params=int(result.n_params))
+    d = diagnose_residuals(lin, train)
+    detected, reasons = d.detected(z_max=cfg.z_max, lb_alpha=cfg.lb_alpha,
+                                   prior_max=cfg.prior_max)
+    return d, detected, reasons
 
 
 def _absorbed(lin: Linearization, j: np.ndarray, base_names: Sequence[str], step: float,
@@ -428,6 +564,81 @@ def _start_for(e: Effect, base, value: float, mu: float) -> dict[str, float]:
     return start
 
 
+def _channel_text(channels: Mapping[str, dict] | None) -> str:
+    """'x1 +0.12 (free run) / +0.30 (windowed), ...' with the verdicts."""
+    out = []
+    for c, v in (channels or {}).items():
+        fg, wg = v.get('free_run_gain'), v.get('windowed_gain')
+        tag = 'better' if v['improved'] else ('WORSE' if v['worsened'] else 'same')
+        out.append(f'{c} {tag} (free run {"-" if fg is None else f"{fg:+.2f}"}, windowed '
+                   f'{"-" if wg is None else f"{wg:+.2f}"})')
+    return ', '.join(out)
+
+
+def _remaining(rf: Refit, train: FitData, priors: Priors, cfg: DoctorConfig
+               ) -> tuple[bool, str | None, dict]:
+    """Is the extended model's misfit still beyond noise? The base fit's misfit test on its
+    in-sample residual, and the held-out tail's chi-square excess (windows refitted)."""
+    d, detected, why = residual_tests(rf.result, rf.params, train, priors, cfg)
+    ho = rf.heldout.excess if rf.heldout is not None else math.inf
+    held = not ho <= cfg.z_max
+    if held:
+        why = why + [f'held-out chi-square excess {ho:.1f} sd (windows refitted)']
+    tests = {'in_sample_chi2_excess': d.chi2_excess if d is not None else None,
+             'heldout_chi2_excess': ho, 'reasons': why}
+    text = None
+    if detected or held:
+        text = ('extended model residual: ' + describe_unexplained(d)) if d is not None \
+            else 'the extended model could not be simulated on the training span'
+    return bool(detected or held), text, tests
+
+
+def _second_stage(best: Refit, refits: Sequence[Refit], base_free: Mapping, cands, cfg,
+                  refit, say, train: FitData, priors: Priors) -> dict | None:
+    """Refit the cause jointly with each of the next ``second_k`` refitted effects (by BIC);
+    the pair is kept when it fits the training span better than the cause alone (by bic_min)
+    and predicts the held-out data better beyond noise on a channel than the cause alone,
+    worse on none."""
+    others = [rf for rf in sorted(refits, key=lambda x: x.delta_bic)
+              if rf.effect != best.effect and rf.delta_bic < -cfg.bic_min][:cfg.second_k]
+    if not others:
+        return None
+    e1 = cands[best.effect]
+    tried = []
+    for other in others:
+        e2 = cands[other.effect]
+        free = dict(base_free)
+        for e in (e1, e2):
+            name, bounds = _effect_free(e, best.params)
+            free[name] = bounds
+        start = dict(best.result.values)
+        start[e2.param] = e2.value(other.params)
+        if e2.param == 'mu_s':
+            start[e2.param] = max(start[e2.param], start.get('mu', best.params.mu))
+        say(f'second stage: {best.effect} + {other.effect}')
+        rf = refit((best.effect, other.effect), [start], free)
+        if rf is None:
+            continue
+        vs_single = compare_heldout(best.heldout, rf.heldout, best.result.sigma, cfg)
+        ok = rf.delta_bic < best.delta_bic - cfg.bic_min and \
+            any(v['improved'] for v in vs_single.values()) and \
+            not any(v['worsened'] for v in vs_single.values()) and rf.credible_heldout
+        tried.append((ok, rf, vs_single))
+    if not tried:
+        return None
+    tried.sort(key=lambda x: (not x[0], x[1].delta_bic))
+    ok, rf, vs_single = tried[0]
+    out = {'effects': list(rf.effects), 'accepted': bool(ok),
+           'params': {cands[e].param: cands[e].value(rf.params) for e in rf.effects},
+           'delta_bic': rf.delta_bic, 'heldout_rmse_m': rf.heldout_rmse_m,
+           'channel_gains': {c: v['free_run_gain'] for c, v in rf.channels.items()},
+           'versus_cause_alone': vs_single}
+    if ok:
+        out['remaining_discrepancy'], out['remaining_description'], out['remaining_tests'] = \
+            _remaining(rf, train, priors, cfg)
+    return out
+
+
 def diagnose(experiment, params0: BoardParams, *, calibration=None,
              total_mass: float | None = None, config: DoctorConfig | None = None,
              effects: Sequence[str] | None = None, log=None,
@@ -499,7 +710,11 @@ def diagnose(experiment, params0: BoardParams, *, calibration=None,
     screens = screen(lin, base.params, list(base_free), cands, cfg.detect_min,
                      cfg.explained_min, cfg.lm_strong)
     timings['screening'] = time.perf_counter() - t1
-    base_ho = _heldout(base, data)
+    try:
+        base_free_run = {c: float(v) for c, v in score(base, data)['rmse'].items()}
+    except (IdentError, ModelError) as err:
+        raise DiagnosisError(f'held-out prediction failed: {err}') from err
+    base_ho = base_free_run['x1']
     detected, reasons = diag.detected(z_max=cfg.z_max, lb_alpha=cfg.lb_alpha,
                                       prior_max=cfg.prior_max)
     say(f'misfit: {"yes" if detected else "no"} (chi2 excess {diag.chi2_excess:.1f}); '
@@ -519,7 +734,7 @@ def diagnose(experiment, params0: BoardParams, *, calibration=None,
     if not detected:
         timings['total'] = time.perf_counter() - t0
         return Diagnosis(discrepancy_detected=False, cause=None, reasons=reasons, extended=None,
-                         refits=[], description=None, **common)
+                         refits=[], description=None, remaining=False, **common)
     if hopeless:
         # no extension of a model that cannot follow the recording at all can be trusted
         reasons.append(f'the base model cannot follow this recording at all (RSS '
@@ -529,7 +744,7 @@ def diagnose(experiment, params0: BoardParams, *, calibration=None,
         timings['total'] = time.perf_counter() - t0
         return Diagnosis(discrepancy_detected=True, cause='unexplained', reasons=reasons,
                          extended=None, refits=[], description=describe_unexplained(diag),
-                         **common)
+                         remaining=True, **common)
     # refit the strongest identifiable candidates
     ranked = sorted((s for s in screens if s.eligible and s.lm >= cfg.lm_min),
                     key=lambda s: -s.lm)[:cfg.top_k]
@@ -537,10 +752,46 @@ def diagnose(experiment, params0: BoardParams, *, calibration=None,
     # the base fit's window states, where a threshold effect can look absent
     ranked += [s for s in screens if s.effect in cfg.always_refit and s not in ranked]
     n = lin.n
-    base_hw = _heldout_windowed(base_params, data, t_split, sigma, cfg)
+    chi2, nc, ex = _heldout_windowed(base_params, data, t_split, sigma, cfg)
+    base_h = Heldout(base_free_run, chi2, nc, ex)
+    common['base_heldout'] = base_h
+    base_hw = base_h.windowed_total
     inputs['heldout_windowed_base_chi2'] = base_hw
     refits: list[Refit] = []
     t2 = time.perf_counter()
+
+    def refit(effect_ids: tuple[str, ...], starts: list[dict], free: dict) -> Refit | None:
+        """Fit from each start, keep the lowest cost, test it on the held-out tail."""
+        res = None
+        for st in starts:
+            try:
+                trial = fit(train, params0, free=free, start=st, max_nfev=cfg.refit_nfev,
+                            **fit_kw)
+            except (IdentError, ModelError) as err:
+                say(f'  refit of {"+".join(effect_ids)} failed: {err}')
+                continue
+            if res is None or trial.cost < res.cost:
+                res = trial
+        if res is None:
+            return None
+        p_ext = _with_latency(res)
+        try:
+            h = heldout_tests(res, p_ext, data, t_split, sigma, cfg)
+        except DiagnosisError as err:
+            say(f'  refit of {"+".join(effect_ids)}: {err}')
+            return None
+        lr = base_rss - 2.0 * res.cost
+        k = len(effect_ids)
+        rf = Refit(effect_ids[0], res, p_ext, cands[effect_ids[0]].value(p_ext),
+                   -lr + k * math.log(n), lr, h.free_rmse['x1'], h.windowed_total, h,
+                   compare_heldout(base_h, h, sigma, cfg), effect_ids)
+        say(f'  delta BIC {rf.delta_bic:.1f}, held-out RMSE {rf.heldout_rmse_m * 1e3:.3f} mm, '
+            f'held-out chi-square (windows refitted) {rf.heldout_windowed:.0f} (base '
+            f'{base_hw:.0f}); better beyond noise on '
+            f'{[c for c, v in rf.channels.items() if v["improved"]]}, worse on '
+            f'{[c for c, v in rf.channels.items() if v["worsened"]]}')
+        return rf
+
     for s in ranked:
         e = cands[s.effect]
         name, bounds = _effect_free(e, base.params)
@@ -548,45 +799,23 @@ def diagnose(experiment, params0: BoardParams, *, calibration=None,
         free[name] = bounds
         v0, rss0, mu0 = _line_search(e, base, s, train, wset, priors, cfg.rtol)
         say(f'refit {s.effect} (LM {s.lm:.0f}; start {e.param} = {v0:.4g}, RSS {rss0:.0f})')
-        res = None
-        for v, mu in _starts(e, base.params, v0, mu0):
-            try:
-                trial = fit(train, params0, free=free, start=_start_for(e, base, v, mu),
-                            max_nfev=cfg.refit_nfev, **fit_kw)
-            except (IdentError, ModelError) as err:
-                say(f'  refit of {s.effect} from {e.param} = {v:.4g} failed: {err}')
-                continue
-            if res is None or trial.cost < res.cost:
-                res = trial
-        if res is None:
-            continue
-        try:
-            ho = _heldout(res, data)
-        except DiagnosisError as err:
-            say(f'  refit of {s.effect}: {err}')
-            continue
-        rss = 2.0 * res.cost
-        lr = base_rss - rss
-        p_ext = _with_latency(res)
-        hw = _heldout_windowed(p_ext, data, t_split, sigma, cfg)
-        refits.append(Refit(s.effect, res, p_ext, e.value(p_ext), -lr + math.log(n), lr, ho,
-                            hw))
-        say(f'  delta BIC {-lr + math.log(n):.1f}, held-out RMSE {ho * 1e3:.3f} mm, held-out '
-            f'chi-square (windows refitted) {hw:.0f} (base {base_hw:.0f})')
+        rf = refit((s.effect,), [_start_for(e, base, v, mu)
+                                 for v, mu in _starts(e, base.params, v0, mu0)], free)
+        if rf is not None:
+            refits.append(rf)
     timings['refits'] = time.perf_counter() - t2
     best = None
-    excess = max(base_rss - n, 1.0)      # the base fit's chi-square beyond the noise
-
-    def windowed_gain(rf: Refit) -> float:
-        return 1.0 - rf.heldout_windowed / base_hw if 0 < base_hw < math.inf else -math.inf
 
     def credible(rf: Refit) -> bool:
-        if not rf.delta_bic < -cfg.bic_min:
-            return False
-        gain = 1.0 - rf.heldout_rmse_m / base_ho if base_ho > 0 else 0.0
-        if gain > cfg.gain_min or windowed_gain(rf) > cfg.gain_min:
-            return True
-        return rf.lr >= cfg.explains_min * excess and gain > -cfg.heldout_tolerance
+        # no false cause by construction: a significant in-sample gain AND a held-out
+        # prediction better beyond noise on one channel and worse beyond noise on none
+        return rf.delta_bic < -cfg.bic_min and rf.credible_heldout
+    for rf in refits:
+        if rf.delta_bic < -cfg.bic_min and not rf.credible_heldout:
+            reasons.append(f'{rf.effect} fits the training span better (delta BIC '
+                           f'{rf.delta_bic:.0f}) but does not predict the held-out data '
+                           'better beyond noise on any channel without worsening one: '
+                           f'{_channel_text(rf.channels)}')
     good = [rf for rf in sorted(refits, key=lambda x: x.delta_bic) if credible(rf)]
     if good:
         best = good[0]
@@ -608,15 +837,35 @@ def diagnose(experiment, params0: BoardParams, *, calibration=None,
             say(f'{best.effect} fits the training span best (delta BIC {best.delta_bic:.0f} vs '
                 f'{winner.delta_bic:.0f}); both held-out tests favour {winner.effect}')
             best = winner
+    remaining = True
+    remaining_description = None
+    remaining_tests = None
+    second = None
+    if best is not None:
+        remaining, remaining_description, remaining_tests = _remaining(best, train, priors, cfg)
+        say(f'extended with {best.effect}: misfit beyond noise remains: '
+            f'{"yes" if remaining else "no"}')
+        if remaining:
+            # the next stage: the cause jointly with a second effect
+            t3 = time.perf_counter()
+            second = _second_stage(best, refits, base_free, cands, cfg, refit, say, train,
+                                   priors)
+            if second is not None and second['accepted']:
+                remaining = second['remaining_discrepancy']
+                remaining_description = second.get('remaining_description')
+                remaining_tests = second.get('remaining_tests')
+            timings['second_stage'] = time.perf_counter() - t3
+    common.update(remaining=remaining, remaining_description=remaining_description,
+                  remaining_tests=remaining_tests, second_stage=second)
     description = None if best is not None else describe_unexplained(diag)
     ties = []
     if best is None:
-        reasons.append('no candidate effect gives a significant BIC and held-out gain')
+        reasons.append('no candidate effect gives a significant BIC gain and a held-out '
+                       'prediction better beyond noise on a channel (worse on none)')
     else:
         tie = max(cfg.tie_bic, cfg.tie_fraction * abs(best.delta_bic))
-        ties = [rf.effect for rf in refits if rf is not best
-                and abs(rf.delta_bic - best.delta_bic) < tie
-                and rf.delta_bic < -cfg.bic_min]
+        ties = [rf.effect for rf in good if rf is not best
+                and abs(rf.delta_bic - best.delta_bic) < tie]
         if ties:
             reasons.append(f'{", ".join(ties)} explain(s) the data almost as well as '
                            f'{best.effect} (BIC within {tie:.0f}): confounded in this '

@@ -86,6 +86,17 @@ def markdown(diag: Diagnosis, rep: dict, images: list[str]) -> str:
                   f'Held-out RMSE of the board position: base '
                   f'{rep["baseline"]["heldout_rmse_m"] * 1e3:.3f} mm, extended '
                   f'{rep["extended"]["heldout_rmse_m"] * 1e3:.3f} mm (gain {g:.2f}).', '']
+        cg = rep.get('channel_gains') or {}
+        lines += ['Held-out gain per channel (free run): ' + ', '.join(
+            f'{c} {v:+.2f}' for c, v in cg.items() if v is not None) + '.', '']
+        if rep.get('second_cause'):
+            lines += [f'Second stage: jointly with `{rep["second_cause"]}` the model predicts '
+                      'the held-out data better still.', '']
+        if rep.get('remaining_discrepancy'):
+            lines += ['**Not the whole story**: the extended model still misfits beyond the '
+                      f'sensor noise. {rep.get("remaining_description") or ""}', '']
+        else:
+            lines += ['The extended model explains the recording to the sensor noise.', '']
     lines += ['## Evidence', ''] + [f'- {r}' for r in rep['reasons']] + ['']
     lines += ['## Residual statistics (base fit, training span)', '',
               f'- chi-square excess {d.chi2_excess:.1f} sd (RSS {d.rss:.0f}, {d.dof} dof)',
@@ -101,8 +112,8 @@ def markdown(diag: Diagnosis, rep: dict, images: list[str]) -> str:
         lines += ['| gait metric | measured | base model |', '| --- | --- | --- |']
         lines += [f'| {k} | {a:.4g} | {b:.4g} |' for k, a, b in rows] + ['']
     lines += ['## Candidates (score test from the base fit, refits)', '',
-              '| effect | score LM | explained fraction | identifiable | delta BIC | held-out RMSE '
-              '[mm] |', '| --- | --- | --- | --- | --- | --- |']
+              '| effect | score LM | explained fraction | identifiable | delta BIC | '
+              'held-out RMSE [mm] |', '| --- | --- | --- | --- | --- | --- |']
     refit = {r['effect']: r for r in rep['ranking']}
     for s in rep['screening']:
         r = refit.get(s['effect'])
@@ -116,8 +127,9 @@ def markdown(diag: Diagnosis, rep: dict, images: list[str]) -> str:
         lines += ['## Confounded in this recording', '']
         for c in rep['confounded']:
             big = sorted(c['absorbed_by'].items(), key=lambda kv: -abs(kv[1]))[:3]
-            lines.append(f'- `{c["effect"]}`: absorbed by {c["description"]} (a smallest plausible '
-                         f'instance looks like ' + ', '.join(f'{k} {v:+.3g}' for k, v in big)
+            lines.append(f'- `{c["effect"]}`: absorbed by {c["description"]} (a smallest '
+                         'plausible instance looks like '
+                         + ', '.join(f'{k} {v:+.3g}' for k, v in big)
                          + f'). Separate it with: {c["experiment"]}.')
         lines.append('')
     lines += [f'![{name}]({name})' for name in images]
