@@ -7,6 +7,13 @@
 
     python benchmarks/bench_doctor.py [--quick] [--trials N] [--duration S]
         [--protocol staircase|constant] [--seed K]
+    python benchmarks/bench_doctor.py --alt [--trials N] [--truths a,b,...] [--seed K]
+
+``--alt``: the confusion table over the second truth generator (kf_board_ros.doctor.alt_truth:
+other friction and motor laws, effects outside the vocabulary, its own integrator and sensor
+model), with the verdicts of alt_truth.verdict: right (or a tie including it), none,
+unexplained, partial (a cause not there, with remaining_discrepancy) and **false** (a cause not
+there, presented as the whole story).
 
 ``--quick`` (CI): the 20 s timing with a constant take, then one trial each of three effects.
 Protocol 'staircase' is the doctor's recommended take: a 4-level torque staircase, with pulley
@@ -24,6 +31,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from kf_board_ros.doctor.alt_truth import ALT_TRUTHS, run_alt_trial  # noqa: E402
 from kf_board_ros.doctor.doctor import diagnose  # noqa: E402
 from kf_board_ros.doctor.effects import EFFECT_IDS  # noqa: E402
 from kf_board_ros.doctor.trials import START, TrialError, make_trial  # noqa: E402
@@ -45,6 +53,50 @@ def one(rng, effect: str | None, duration: float, protocol: str):
     return named, d.gain, wall, [s.effect for s in d.confounded], trial.effects
 
 
+VERDICTS = ('right', 'none', 'unexplained', 'partial', 'false', 'error')
+
+
+def alt_table(names, trials: int, seed: int, duration: float) -> None:
+    """Print the confusion table over the alternative truths."""
+    rows = {name: dict.fromkeys(VERDICTS, 0) for name in names}
+    cpu = []
+    for row, name in enumerate(names):
+        for k in range(trials):
+            out = run_alt_trial(name, seed, row, k, duration)
+            v = out['verdict']
+            if v == 'skipped':
+                print(f'  [{seed},{row},{k}] {name:20s} skipped: {out["error"]}', flush=True)
+                continue
+            rows[name][v if v in rows[name] else 'error'] += 1
+            if 'cpu_s' in out:
+                cpu.append(out['cpu_s'])
+            gains = out.get('channel_gains') or {}
+            gtxt = ' '.join(f'{c}={g:+.2f}' for c, g in gains.items() if g is not None)
+            print(f'  [{seed},{row},{k}] {name:20s} -> {str(out.get("cause")):28s} {v:11s} '
+                  f'remaining={out.get("remaining")} ties={out.get("ties")} {gtxt} '
+                  f'cpu {out.get("cpu_s", float("nan")):.0f} s  {out.get("error", "")}',
+                  flush=True)
+    print(f'\nconfusion table, alternative truths ({duration:g} s takes, {trials} trial(s) '
+          'each; right = a right cause or a tie including it; false = a cause not there with '
+          'remaining_discrepancy false)')
+    print(f'{"truth":20s} {"vocab":>5s} ' + ' '.join(f'{v:>11s}' for v in VERDICTS))
+    n_all = n_false = n_in = n_right = 0
+    for name, r in rows.items():
+        spec = ALT_TRUTHS[name]
+        total = sum(r.values())
+        n_all += total
+        n_false += r['false']
+        if spec.in_vocabulary:
+            n_in += total
+            n_right += r['right']
+        print(f'{name:20s} {"yes" if spec.in_vocabulary else "no":>5s} '
+              + ' '.join(f'{r[v]:11d}' for v in VERDICTS))
+    print(f'false causes: {n_false} of {n_all} trials ({100 * n_false / max(n_all, 1):.1f} %); '
+          f'in-vocabulary detection: {n_right} of {n_in} '
+          f'({100 * n_right / max(n_in, 1):.0f} %); mean CPU per diagnosis '
+          f'{np.mean(cpu) if cpu else float("nan"):.1f} s')
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
     ap.add_argument('--quick', action='store_true')
@@ -52,7 +104,18 @@ def main(argv=None) -> int:
     ap.add_argument('--duration', type=float, default=10.0, help='trial length [s]')
     ap.add_argument('--protocol', choices=('staircase', 'constant'), default='staircase')
     ap.add_argument('--seed', type=int, default=12345)
+    ap.add_argument('--alt', action='store_true',
+                    help='confusion table over the alternative truths (alt_truth)')
+    ap.add_argument('--truths', default=','.join(ALT_TRUTHS),
+                    help='comma-separated alternative truths (with --alt)')
     args = ap.parse_args(argv)
+    if args.alt:
+        names = [n for n in args.truths.split(',') if n]
+        unknown = [n for n in names if n not in ALT_TRUTHS]
+        if unknown:
+            ap.error(f'unknown truths {unknown}; known: {", ".join(ALT_TRUTHS)}')
+        alt_table(names, args.trials, args.seed, args.duration)
+        return 0
     rng = np.random.default_rng(args.seed)
 
     # 1. timing of a 20 s diagnosis

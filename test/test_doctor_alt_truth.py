@@ -1,0 +1,191 @@
+"""The doctor against truths it has never seen (kf_board_ros.doctor.alt_truth).
+
+The second truth generator has its own Lagrangian, friction and motor laws, integrator and
+sensor model. The generator is checked against physics and against the model core where the
+laws coincide; the doctor is then run blind, as the ``doctor`` executable on bags, and must
+follow the rule: the right cause, a reported tie including it, ``none``/``unexplained``, or a
+cause with ``remaining_discrepancy`` -- never a wrong cause presented as the whole story.
+"""
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from kf_board_ros.doctor.alt_truth import (ALT_TRUTHS, AltBoard, AltSensors, AltTruthError,
+                                           make_alt_trial, sample, simulate_alt, verdict,
+                                           write_trial)
+from kf_board_ros.doctor.cli import main
+from kf_board_ros.doctor.doctor import DoctorConfig, Heldout, compare_heldout
+from kf_board_ros.doctor.trials import START
+from kf_board_ros.model.params import BoardParams, to_ros_yaml
+from kf_board_ros.model.simulator import simulate
+
+CONST = (np.array([0.0]), np.array([0.18]))
+
+
+def test_no_effect_agrees_with_the_model_core():
+    """Where the laws coincide (Coulomb floor, no effect) two independent derivations and
+    integrators give the same motion: a check of both."""
+    t = np.linspace(0.0, 3.0, 1201)
+    alt = simulate_alt(AltBoard(), 3.0, t, CONST)
+    ref = simulate(BoardParams.paper_experiment().replace(mu=0.15, torque=0.18), 3.0,
+                   t_out=t, rtol=1e-11)
+    assert np.max(np.abs(alt['x1'] - ref.x1)) < 1e-6
+    assert np.max(np.abs(alt['theta'] - ref.theta)) < 1e-5
+    assert abs(alt['x1'][-1]) > 0.05     # it walks
+
+
+def test_step_size_convergence():
+    t = np.linspace(0.0, 2.0, 401)
+    b = AltBoard(mu_s=0.3, friction_law='stribeck')
+    fine = simulate_alt(b, 2.0, t, CONST, step=1e-5)
+    coarse = simulate_alt(b, 2.0, t, CONST, step=4e-5)
+    assert np.max(np.abs(fine['x1'] - coarse['x1'])) < 2e-5
+
+
+def test_strong_static_friction_regime():
+    """mu_s = 2.8 mu_k on the paper floor: stuck ~40 % of every cycle, never sliding back
+    (the truth of issue 11.1)."""
+    t = np.linspace(0.0, 5.0, 4001)
+    tr = simulate_alt(AltBoard(mu_k=0.08, mu_s=0.224), 5.0, t, CONST)
+    late = t > 1.0
+    assert 0.3 < np.mean(tr['mode'][late] == 0) < 0.55
+    assert not np.any(tr['mode'][late] == -1)
+    assert np.all(np.diff(tr['x1']) > -1e-9)
+
+
+def test_smooth_law_never_sticks_and_motor_laws_differ():
+    t = np.linspace(0.0, 2.0, 801)
+    smooth = simulate_alt(AltBoard(friction_law='smooth', eps=0.004), 2.0, t, CONST)
+    assert not np.any(smooth['mode'] == 0)
+    stair = (np.array([0.0, 1.0]), np.array([0.15, 0.23]))
+    prop = simulate_alt(AltBoard(motor_law='proportional', omega0=47.0, gain=1.2), 2.0, t,
+                        stair)
+    w = prop['omega']
+    # tau = k c (1 - w / omega0): the torque drop is the speed fraction, at every level
+    drop = 1.0 - prop['tau_motor'] / (1.2 * np.where(t <= 1.0, 0.15, 0.23))
+    away = (np.abs(t - 1.0) > 1e-3) & (t > 0)    # not at a step (a sample straddles it)
+    assert np.allclose(drop[away], w[away] / 47.0, atol=1e-4)
+    assert 0.2 < np.mean(drop[t > 1.5]) < 0.6
+
+
+def test_energy_balance_without_friction_losses():
+    """No floor friction work in stick: with the board held (huge mu_s), the motor work
+    equals the crank's kinetic + potential energy plus the damping losses."""
+    t = np.linspace(0.0, 0.5, 20001)
+    b = AltBoard(mu_k=2.0, mu_s=2.0)
+    tr = simulate_alt(b, 0.5, t, CONST)
+    assert np.all(tr['mode'] == 0)
+    th, w = tr['theta'], tr['omega']
+    st = np.sin(th)
+    p = b.r * np.cos(th) + np.sqrt(b.l ** 2 - b.r ** 2 * st ** 2)
+    dp = -b.r * st - b.r ** 2 * st * np.cos(th) / np.sqrt(b.l ** 2 - b.r ** 2 * st ** 2)
+    energy = 0.5 * (b.I + b.m * dp ** 2) * w ** 2 + b.m * b.g * p * math.sin(b.phi)
+    loss = b.d_c * np.concatenate([[0.0], np.cumsum(0.5 * (w[1:] ** 2 + w[:-1] ** 2)
+                                                    * np.diff(t))])
+    work = 0.18 * (th - th[0])
+    assert np.max(np.abs((energy - energy[0]) + loss - work)) < 1e-4 * work[-1]
+
+
+def test_sensor_model():
+    rng = np.random.default_rng(3)
+    exp, _ = sample(AltBoard(), AltSensors(latency=0.008, latency_jitter=0.002), 4.0, CONST,
+                    rng)
+    dt = np.diff(exp.board.stamp)
+    assert 100 < 1.0 / np.median(dt) < 140
+    q = math.radians(1.0)
+    assert np.allclose(exp.crank.position / q, np.round(exp.crank.position / q), atol=1e-6)
+    assert len(exp.board) < 0.99 * 4.0 * 120    # dropped frames and a dropout burst
+
+
+def test_bad_parameters_are_refused():
+    with pytest.raises(AltTruthError):
+        AltBoard(mu_k=0.2, mu_s=0.1)
+    with pytest.raises(AltTruthError):
+        AltBoard(friction_law='lugre')
+    with pytest.raises(AltTruthError):
+        simulate_alt(AltBoard(), 1.0, np.array([0.5, 0.1]), CONST)
+
+
+def test_verdict_classifies_reports():
+    spec = ALT_TRUTHS['stribeck']
+    assert verdict(spec, {'discrepancy_detected': False}) == 'none'
+    assert verdict(spec, {'discrepancy_detected': True, 'cause': 'unexplained'}) == \
+        'unexplained'
+    assert verdict(spec, {'discrepancy_detected': True, 'cause': 'static_friction'}) == 'right'
+    assert verdict(spec, {'discrepancy_detected': True, 'cause': 'rod_mass',
+                          'equally_explained_by': ['static_friction']}) == 'right'
+    assert verdict(spec, {'discrepancy_detected': True, 'cause': 'rod_mass',
+                          'remaining_discrepancy': True}) == 'partial'
+    assert verdict(spec, {'discrepancy_detected': True, 'cause': 'rod_mass',
+                          'remaining_discrepancy': False}) == 'false'
+    assert verdict(spec, {'discrepancy_detected': True, 'cause': 'static_friction',
+                          'second_cause': 'rod_mass', 'remaining_discrepancy': False}) == \
+        'false'
+
+
+def _ho(free, chi2, n=1000):
+    return Heldout(dict(zip(('x1', 'slider_x', 'slider_z', 'theta'), free)),
+                   dict(zip(('x1', 'slider_x', 'slider_z', 'theta'), chi2)),
+                   dict.fromkeys(('x1', 'slider_x', 'slider_z', 'theta'), n), 0.0)
+
+
+def test_compare_heldout_beyond_noise():
+    cfg = DoctorConfig()
+    sigma = {'x1': 2e-4, 'slider_x': 2e-4, 'slider_z': 2e-4, 'theta': 5e-3}
+    base = _ho((7.5e-3, 7e-3, 1e-3, 0.2), (5000, 5000, 1100, 1000))
+    # issue 11.2: the free run of the board 38 % worse -> worse beyond noise
+    worse = compare_heldout(base, _ho((10.3e-3, 7e-3, 1e-3, 0.2), (3000, 3000, 1100, 1000)),
+                            sigma, cfg)
+    assert worse['x1']['worsened'] and worse['x1']['improved']   # windowed better, free worse
+    # a change within the noise on every channel is neither
+    same = compare_heldout(base, _ho((7.45e-3, 7e-3, 1e-3, 0.2), (4950, 5010, 1100, 990)),
+                           sigma, cfg)
+    assert not any(v['improved'] or v['worsened'] for v in same.values())
+    better = compare_heldout(base, _ho((2e-3, 2e-3, 1e-3, 0.2), (1100, 1200, 1100, 1000)),
+                             sigma, cfg)
+    assert better['x1']['improved'] and not any(v['worsened'] for v in better.values())
+    # a windowed test the extension could not run counts as worse
+    broken = Heldout(base.free_rmse, {}, {}, math.inf)
+    assert compare_heldout(base, broken, sigma, cfg)['x1']['worsened']
+
+
+def run_blind(tmp_path, name: str, seed: int) -> tuple[dict, object]:
+    trial = make_alt_trial(name, np.random.default_rng(seed))
+    argv = write_trial(trial, tmp_path, name)
+    params = tmp_path / 'start.yaml'
+    params.write_text(to_ros_yaml(START))
+    out = tmp_path / f'{name}_out'
+    assert main(argv + ['--params', str(params), '--out', str(out), '--quiet',
+                        '--no-plots']) == 0
+    rep = json.loads((out / 'report.json').read_text())
+    for key in ('channel_gains', 'remaining_discrepancy', 'gain', 'cause'):
+        assert key in rep
+    return rep, trial
+
+
+def _check_rule(rep: dict, trial) -> None:
+    v = verdict(trial.spec, rep)
+    assert v != 'false', (f'{trial.spec.name} ({trial.drawn}): named {rep["cause"]} with no '
+                          f'remaining discrepancy; reasons {rep["reasons"]}')
+    if rep['cause'] not in (None, 'unexplained') and rep['discrepancy_detected']:
+        cg = rep['channel_gains']
+        assert set(cg) == {'x1', 'slider_x', 'slider_z', 'theta'}
+
+
+# a few blind runs in the default suite (one out of the vocabulary, the fast-decay motor of
+# issue 11.2); all truths under the slow marker
+@pytest.mark.parametrize('name,seed', [('eccentric_crank', 21), ('motor_proportional', 22)])
+def test_blind_never_a_wrong_cause(tmp_path, name, seed):
+    rep, trial = run_blind(tmp_path, name, seed)
+    _check_rule(rep, trial)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize('name', list(ALT_TRUTHS))
+def test_blind_every_alternative_truth(tmp_path, name):
+    rep, trial = run_blind(tmp_path, name, 100 + list(ALT_TRUTHS).index(name))
+    _check_rule(rep, trial)
