@@ -138,9 +138,19 @@ def test_compare_heldout_beyond_noise():
     sigma = {'x1': 2e-4, 'slider_x': 2e-4, 'slider_z': 2e-4, 'theta': 5e-3}
     base = _ho((7.5e-3, 7e-3, 1e-3, 0.2), (5000, 5000, 1100, 1000))
     # issue 11.2: the free run of the board 38 % worse -> worse beyond noise
-    worse = compare_heldout(base, _ho((10.3e-3, 7e-3, 1e-3, 0.2), (3000, 3000, 1100, 1000)),
+    worse = compare_heldout(base, _ho((10.3e-3, 7e-3, 1e-3, 0.2), (5050, 5000, 1100, 1000)),
                             sigma, cfg)
-    assert worse['x1']['worsened'] and worse['x1']['improved']   # windowed better, free worse
+    assert worse['x1']['worsened'] and not worse['x1']['improved']
+    # ... unless the windowed test (windows' states refitted on the tail) finds it better:
+    # a free run through stick-slip drifts with any small error of the stick timing
+    drift = compare_heldout(base, _ho((10.3e-3, 7e-3, 1e-3, 0.2), (1200, 1300, 1100, 1000)),
+                            sigma, cfg)
+    assert drift['x1']['improved'] and not drift['x1']['worsened']
+    assert drift['x1']['free_run']['worsened']
+    # windowed worse beyond noise vetoes whatever the free run says
+    veto = compare_heldout(base, _ho((2e-3, 7e-3, 1e-3, 0.2), (9000, 5000, 1100, 1000)),
+                           sigma, cfg)
+    assert veto['x1']['worsened'] and not veto['x1']['improved']
     # a change within the noise on every channel is neither
     same = compare_heldout(base, _ho((7.45e-3, 7e-3, 1e-3, 0.2), (4950, 5010, 1100, 990)),
                            sigma, cfg)
@@ -176,9 +186,9 @@ def _check_rule(rep: dict, trial) -> None:
         assert set(cg) == {'x1', 'slider_x', 'slider_z', 'theta'}
 
 
-# a few blind runs in the default suite (one out of the vocabulary, the fast-decay motor of
-# issue 11.2); all truths under the slow marker
-@pytest.mark.parametrize('name,seed', [('eccentric_crank', 21), ('motor_proportional', 22)])
+# one blind run in the default suite (the fast-decay motor of issue 11.2, a law the effect
+# family does not have); every truth under the slow marker
+@pytest.mark.parametrize('name,seed', [('motor_proportional', 22)])
 def test_blind_never_a_wrong_cause(tmp_path, name, seed):
     rep, trial = run_blind(tmp_path, name, seed)
     _check_rule(rep, trial)

@@ -353,7 +353,7 @@ def _heldout_windowed(params: BoardParams, data: FitData, t_split: float,
         tail = data.segment(t_split, data.t_end + 1.0)
         res = fit(tail, params, free={}, sigma=dict(sigma), window=cfg.window,
                   warmup_window=None, rtol=cfg.rtol, max_nfev=cfg.refit_nfev, workers=cfg.workers)
-    except (IdentError, ModelError):
+    except (IdentError, ModelError, np.linalg.LinAlgError, ValueError):
         return {}, {}, math.inf
     chi2, n = {}, {}
     for c in CHANNELS:
@@ -384,6 +384,9 @@ def compare_heldout(base: Heldout, ext: Heldout, sigma: Mapping[str, float],
     noise_z sd of the channel's chi-square (sqrt(2 n)) and by more than gain_min relative.
     Free run: the RMSE changes by more than the channel's noise sd, and by gain_min (better) or
     heldout_tolerance (worse) relative (a free run drifts: small relative changes are luck).
+    A channel is better if the windowed test says so, or the free run does and the windowed
+    test does not say worse; worse if the windowed test says so, or the free run does and the
+    windowed test does not say better.
     A windowed test that could not be computed for ``ext`` (but could for ``base``) counts as
     worse: an extension is not credited with what could not be checked.
     """
@@ -404,8 +407,14 @@ def compare_heldout(base: Heldout, ext: Heldout, sigma: Mapping[str, float],
                 w_imp = bool(wb - we > noise and we < (1.0 - cfg.gain_min) * wb)
                 w_wor = bool(we - wb > noise and we > (1.0 + cfg.gain_min) * wb)
                 w_gain = 1.0 - we / wb if wb > 0 else None
+        # the windowed test decides where it is clear: a free run over seconds of stick-slip
+        # drifts with any small error of the stick timing (a Stribeck static friction refit:
+        # windowed chi-square 2798 vs 12593, free run 7.6 vs 1.6 mm), so it vetoes only a
+        # channel the windowed test does not find better (issue 11.2's refit: free run 38 %
+        # worse, named on a small windowed gain)
         out[c] = {'free_run_gain': 1.0 - fe / fb if fb > 0 else None, 'windowed_gain': w_gain,
-                  'improved': f_imp or w_imp, 'worsened': f_wor or w_wor,
+                  'improved': w_imp or (f_imp and not w_wor),
+                  'worsened': w_wor or (f_wor and not w_imp),
                   'free_run': {'improved': f_imp, 'worsened': f_wor},
                   'windowed': {'improved': w_imp, 'worsened': w_wor}}
     return out
