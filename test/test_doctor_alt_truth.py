@@ -199,3 +199,26 @@ def test_blind_never_a_wrong_cause(tmp_path, name, seed):
 def test_blind_every_alternative_truth(tmp_path, name):
     rep, trial = run_blind(tmp_path, name, 100 + list(ALT_TRUTHS).index(name))
     _check_rule(rep, trial)
+
+
+@pytest.mark.slow
+def test_strong_static_refit_reaches_the_truths_likelihood():
+    """Issue 11.1: with mu_s = 2.8 mu_k the board is stuck ~43 % of every cycle; the doctor's
+    static-friction refit must end at least as low as a fit started at the truth's own
+    parameters (its likelihood compared with the truth's), and be named."""
+    from kf_board_ros.doctor.doctor import diagnose  # noqa: PLC0415
+    from kf_board_ros.ident.fit import default_free, fit  # noqa: PLC0415
+    trial = make_alt_trial('strong_static', np.random.default_rng(7))
+    d = diagnose(trial.experiment, START)
+    refit = {rf.effect: rf for rf in d.refits}['static_friction']
+    b = trial.board
+    truth = START.replace(M=b.M, m=b.m, mu=b.mu_k, torque_gain=b.gain)
+    free = dict(default_free(d.train, START))
+    free['mu_s'] = (0.0, max(2.0 * b.mu_k, 0.3))
+    at_truth = fit(d.train, truth, free=free, start={'mu_s': b.mu_s, 'mu': b.mu_k,
+                                                     'torque_gain': b.gain},
+                   sigma=d.inputs['sigma'], rtol=1e-7, warmup_window=None, window=1.5,
+                   max_nfev=40)
+    assert refit.result.cost <= 1.02 * at_truth.cost + 25.0, (refit.result.cost, at_truth.cost)
+    assert d.cause == 'static_friction'
+    assert abs(refit.params.mu_static / refit.params.mu - 2.8) < 0.3
