@@ -47,8 +47,10 @@ def one(rng, effect: str | None, duration: float, protocol: str):
                        pulley=stair and effect in NEEDS_PULLEY)
     cal = calibrate(trial.takes) if trial.takes else None
     t = time.perf_counter()
+    c = time.process_time()
     d = diagnose(trial.experiment, START, calibration=cal, total_mass=trial.total_mass)
     wall = time.perf_counter() - t
+    one.cpu = time.process_time() - c      # CPU seconds of the last diagnosis (all threads)
     named = d.cause if d.discrepancy_detected else 'none'
     return named, d.gain, wall, [s.effect for s in d.confounded], trial.effects
 
@@ -121,8 +123,9 @@ def main(argv=None) -> int:
     # 1. timing of a 20 s diagnosis
     t = time.perf_counter()
     named, gain, wall, conf, eff = one(rng, 'viscous_friction', 20.0, 'constant')
-    print(f'full diagnosis of a 20 s constant-torque experiment ({eff}): {wall:.1f} s '
-          f'(goal < 120 s); named {named}, gain {gain if gain is None else round(gain, 3)}; '
+    print(f'full diagnosis of a 20 s constant-torque experiment ({eff}): {wall:.1f} s wall, '
+          f'{one.cpu:.1f} s CPU (goal < 60 s); named {named}, gain '
+          f'{gain if gain is None else round(gain, 3)}; '
           f'generation + diagnosis {time.perf_counter() - t:.1f} s', flush=True)
 
     # 2. confusion table
