@@ -40,9 +40,9 @@ from kf_board_ros.ros._shell import run, ShellNode
 
 #: How long stopping waits for subscribers to acknowledge the sim back end's zero torque [s].
 _ZERO_ACK_TIMEOUT = 0.5
-#: How long cleanup/shutdown waits for the ev3 control thread [s] (a tick is at most a
-#: reply_timeout; a connect in progress is not waited for, the thread finishes it alone).
-_JOIN_TIMEOUT = 1.0
+#: Cleanup/shutdown wait for the ev3 control thread a tick (at most reply_timeout) plus this
+#: [s]; a connect in progress is not waited for, the thread finishes it alone.
+_JOIN_SLACK = 0.2
 
 _STRING_CHOICES = {
     'backend': ('sim', 'ev3'),
@@ -270,7 +270,7 @@ class MotorDriverNode(ShellNode, LifecycleNode):
         if self._thread is not None:
             # the thread owns the link and closes it (STOP first) when it ends; a connect +
             # unlock in progress ends within connect_timeout, which the executor does not wait
-            self._thread.join(timeout=_JOIN_TIMEOUT)
+            self._thread.join(timeout=self._param('reply_timeout') + _JOIN_SLACK)
             if self._thread.is_alive():
                 self.get_logger().info(
                     'control thread still busy (opening the link or waiting for a reply); it '
