@@ -26,4 +26,21 @@ if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
   "$venv/bin/python" -m pip install -q -r "$root/requirements.txt" 2> >(grep -v "is ignored: it is neither a file" >&2)
   echo "$want" > "$stamp"
 fi
+# The package itself, so that its console scripts (identify, doctor, sim_node, ev3_emulator,
+# ...) are in $venv/bin as the README writes them. A regular (not editable) install: the venv
+# does not point into a checkout; it is redone whenever a source file of the package changes.
+pkg_stamp="$venv/.kf_package.sha"
+pkg_want=$(cd "$root" && find kf_board_ros resource config setup.py setup.cfg package.xml \
+  -type f ! -name '*.pyc' ! -path '*/__pycache__/*' -print0 | sort -z | xargs -0 sha256sum \
+  | sha256sum | cut -d' ' -f1)
+if [ ! -f "$pkg_stamp" ] || [ "$(cat "$pkg_stamp")" != "$pkg_want" ]; then
+  echo "[bootstrap] installing kf_board_ros and its commands into $venv/bin" >&2
+  build=$(mktemp -d)
+  trap 'rm -rf "$build"' EXIT
+  # built from a copy: setuptools would leave build/ and *.egg-info in the checkout
+  (cd "$root" && tar -cf - --exclude=__pycache__ --exclude='*.pyc' kf_board_ros resource \
+    config setup.py setup.cfg package.xml README.md) | tar -xf - -C "$build"
+  "$venv/bin/python" -m pip install -q --no-deps --force-reinstall "$build" >&2
+  echo "$pkg_want" > "$pkg_stamp"
+fi
 echo "$venv"
