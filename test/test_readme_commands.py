@@ -230,16 +230,35 @@ def test_node_command_runs(command, ros_context, tmp_path):
     proc = start(argv, cwd=tmp_path if (BIN / name).exists() else ROOT)
     try:
         seen = wait_for_node(ros_context, proc, name)
-        if emulator is not None and seen:
-            time.sleep(1.0)
+        linked = emulator is None or (seen and link_connected(ros_context, proc))
     finally:
         text = stop(proc)
         if emulator is not None:
             stop(emulator)
     assert seen, text
     assert proc.returncode == 0 and 'Traceback' not in text, text
-    if emulator is not None:
-        assert 'connected to' in text, text
+    assert linked, text
+
+
+def link_connected(ros_context, proc, timeout=60.0):
+    """The driver's /diagnostics say its EV3 link is connected (it retries with backoff)."""
+    import rclpy
+    from diagnostic_msgs.msg import DiagnosticArray
+    states = []
+    node = rclpy.create_node('readme_diagnostics', context=ros_context)
+    node.create_subscription(DiagnosticArray, '/diagnostics', lambda m: states.extend(
+        kv.value for st in m.status for kv in st.values if kv.key == 'link_state'), 10)
+    executor = rclpy.executors.SingleThreadedExecutor(context=ros_context)
+    executor.add_node(node)
+    try:
+        end = time.monotonic() + timeout
+        while time.monotonic() < end and proc.poll() is None and 'connected' not in states:
+            executor.spin_once(timeout_sec=0.1)
+        return 'connected' in states
+    finally:
+        executor.remove_node(node)
+        node.destroy_node()
+        executor.shutdown()
 
 
 @pytest.mark.parametrize('command', TOOL_COMMANDS)
