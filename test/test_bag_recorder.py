@@ -1,4 +1,4 @@
-"""recorder node in a child process: clean stop, hard kill with bounded loss, refusals, disk full."""
+"""recorder in a child process: clean stop, hard kill, refusals, disk full, offered QoS."""
 import os
 import resource
 import signal
@@ -26,7 +26,8 @@ class Plant:
         self.rclpy = rclpy
         self.node = rclpy.create_node('test_plant', context=ros_context)
         self.types = PoseStamped, JointState, Float64, String
-        self.pose = self.node.create_publisher(PoseStamped, '/kf_board/board/pose', qos_profile_sensor_data)
+        self.pose = self.node.create_publisher(PoseStamped, '/kf_board/board/pose',
+                                               qos_profile_sensor_data)
         self.joint = self.node.create_publisher(JointState, '/kf_board/joint_states', 10)
         self.torque = self.node.create_publisher(Float64, '/kf_board/motor/torque_command', 10)
         self.extra = self.node.create_publisher(String, '/extra', 10)
@@ -152,7 +153,8 @@ def _limit_file_size(limit):
 
 def test_disk_full_at_start_is_a_clear_error(spawn, tmp_path):
     """RLIMIT_FSIZE = 0: the very first write (MCAP magic) fails with EFBIG."""
-    proc = spawn(REC, '--ros-args', '-p', f'output:={tmp_path / "bag"}', preexec_fn=_limit_file_size(0))
+    proc = spawn(REC, '--ros-args', '-p', f'output:={tmp_path / "bag"}',
+                 preexec_fn=_limit_file_size(0))
     out, _ = proc.communicate(timeout=20)
     text = out.decode(errors='replace')
     assert proc.returncode == 1, text
@@ -179,3 +181,70 @@ def test_disk_full_while_recording_stops_cleanly(ros_context, spawn, tmp_path, s
     n = len(exp.torque_command)
     assert n > 0
     np.testing.assert_array_equal(exp.torque_command.value, np.arange(n, dtype=float))
+    # 12.7: a metadata.yaml left behind never claims more messages than the storage holds
+    meta_file = bag / 'metadata.yaml'
+    if meta_file.exists():
+        import yaml
+        info = yaml.safe_load(meta_file.read_text())['rosbag2_bagfile_information']
+        held = {}
+        for message in read_raw(bag, recover=True).messages:
+            held[message.topic] = held.get(message.topic, 0) + 1
+        claimed = {t['topic_metadata']['name']: t['message_count']
+                   for t in info['topics_with_message_count']}
+        assert claimed == {t: held.get(t, 0) for t in claimed}, (claimed, held)
+        assert info['message_count'] == sum(held.values())
+
+
+def test_recorded_qos_is_what_the_publishers_offer(ros_context, spawn, tmp_path):
+    """rosbag2 keeps each publisher's offered QoS: a reliable pose publisher (sim_node) is
+    recorded reliable, a best-effort one (mocap_node) best effort, and a replay of the reliable
+    one reaches a reliable subscriber (a best-effort replay would give it nothing)."""
+    import rclpy
+    from geometry_msgs.msg import PoseStamped
+    from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+    node = rclpy.create_node('qos_plant', context=ros_context)
+    board = node.create_publisher(PoseStamped, '/kf_board/board/pose', 10)     # as sim_node
+    slider = node.create_publisher(PoseStamped, '/kf_board/slider/pose', qos_profile_sensor_data)
+    bag = tmp_path / 'bag'
+    proc = spawn(REC, '--ros-args', '-p', f'output:={bag}')
+    end = time.monotonic() + 30
+    while min(board.get_subscription_count(), slider.get_subscription_count()) == 0:
+        assert time.monotonic() < end and proc.poll() is None, 'recorder did not subscribe'
+        time.sleep(0.05)
+    time.sleep(0.3)
+    for i in range(50):
+        msg = PoseStamped()
+        msg.header.stamp = node.get_clock().now().to_msg()
+        msg.pose.position.x = float(i)
+        board.publish(msg)
+        slider.publish(msg)
+        time.sleep(0.005)
+    time.sleep(0.5)
+    code, out = stop(proc)
+    assert code == 0, out
+    qos = read_raw(bag).qos
+    assert [q.reliability.name for q in qos['/kf_board/board/pose']] == ['RELIABLE']
+    assert [q.reliability.name for q in qos['/kf_board/slider/pose']] == ['BEST_EFFORT']
+    node.destroy_node()
+
+    listener = rclpy.create_node('reliable_listener', context=ros_context)
+    got = []
+    listener.create_subscription(
+        PoseStamped, '/kf_board/board/pose', lambda m: got.append(m.pose.position.x),
+        QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE))
+    executor = rclpy.executors.SingleThreadedExecutor(context=ros_context)
+    executor.add_node(listener)
+    rep = spawn('kf_board_ros.ros.replayer_node', '--ros-args', '-p', f'bag:={bag}',
+                '-p', "topics:=['/kf_board/board/pose']", '-p', 'delay:=20.0',
+                '-p', 'wait_for_subscribers:=1')
+    end = time.monotonic() + 40
+    while rep.poll() is None and time.monotonic() < end:
+        executor.spin_once(timeout_sec=0.05)
+    for _ in range(20):
+        executor.spin_once(timeout_sec=0.02)
+    text = rep.stdout.read().decode()
+    assert rep.returncode == 0, text
+    executor.remove_node(listener)
+    listener.destroy_node()
+    executor.shutdown()
+    assert got == [float(i) for i in range(len(got))] and len(got) >= 45, (len(got), text)

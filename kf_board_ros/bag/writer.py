@@ -53,7 +53,7 @@ def jazzy_typestore():
 
 
 def make_qos(reliable: bool = True, depth: int = 10, transient_local: bool = False):
-    """A rosbags ``Qos`` for metadata ``offered_qos_profiles`` (keep_last, automatic liveliness)."""
+    """A rosbags ``Qos`` for ``offered_qos_profiles`` (keep_last, automatic liveliness)."""
     interfaces, _, _ = _rosbags()
     zero = interfaces.QosTime(0, 0)
     return interfaces.Qos(
@@ -81,15 +81,19 @@ def check_target(path: Path, min_free_bytes: int = DEFAULT_MIN_FREE_BYTES) -> No
         raise BagWriteError(errno.EEXIST, f'bag path {path} exists already, not overwriting')
     parent = path.parent
     if not parent.exists():
-        raise BagWriteError(errno.ENOENT, f'cannot create bag {path}: directory {parent} does not exist')
+        raise BagWriteError(errno.ENOENT,
+                            f'cannot create bag {path}: directory {parent} does not exist')
     if not parent.is_dir():
-        raise BagWriteError(errno.ENOTDIR, f'cannot create bag {path}: {parent} is not a directory')
+        raise BagWriteError(errno.ENOTDIR,
+                            f'cannot create bag {path}: {parent} is not a directory')
     if not os.access(parent, os.W_OK | os.X_OK):
-        raise BagWriteError(errno.EACCES, f'cannot create bag {path}: directory {parent} is not writable')
+        raise BagWriteError(errno.EACCES,
+                            f'cannot create bag {path}: directory {parent} is not writable')
     free = shutil.disk_usage(parent).free
     if free < min_free_bytes:
         raise BagWriteError(
-            errno.ENOSPC, f'cannot create bag {path}: only {free} bytes free on the disk of {parent}, '
+            errno.ENOSPC,
+            f'cannot create bag {path}: only {free} bytes free on the disk of {parent}, '
             f'need at least {min_free_bytes} (parameter min_free_bytes)')
 
 
@@ -111,7 +115,8 @@ class BagSink:
                  typestore=None) -> None:
         _, rosbag2, _ = _rosbags()
         if storage not in STORAGES:
-            raise BagWriteError(errno.EINVAL, f'unknown bag storage {storage!r}, expected one of {STORAGES}')
+            raise BagWriteError(errno.EINVAL,
+                                f'unknown bag storage {storage!r}, expected one of {STORAGES}')
         self.path = Path(path)
         self.storage = storage
         self.fsync = fsync
@@ -122,6 +127,7 @@ class BagSink:
         self._connections: dict[str, object] = {}
         self.counts: dict[str, int] = {}
         self._open = False
+        self._failed = False     # a write or flush failed: the counts may exceed the storage
         try:
             self._writer.open()
         except (*_IO_ERRORS, rosbag2.WriterError) as err:
@@ -164,8 +170,10 @@ class BagSink:
         try:
             self._writer.write(self._connections[topic], int(timestamp_ns), data)
         except KeyError as err:
-            raise BagWriteError(errno.EINVAL, f'bag {self.path}: topic {topic} was not added') from err
+            raise BagWriteError(errno.EINVAL,
+                                f'bag {self.path}: topic {topic} was not added') from err
         except _IO_ERRORS as err:
+            self._failed = True
             raise self._io_error(err) from err
         self.counts[topic] += 1
 
@@ -188,13 +196,36 @@ class BagSink:
             else:
                 storage.conn.commit()
         except _IO_ERRORS as err:
+            self._failed = True
             raise self._io_error(err) from err
+
+    def _count_what_sqlite_holds(self) -> None:
+        """After a failed write or commit: the counts and time span of what the database holds.
+
+        A size-capped (disk full) sqlite3 recording rolls back the transaction that failed, yet
+        the writer counted its messages: metadata.yaml would claim more messages than the
+        storage holds. The pending rows are rolled back and the counts taken from the table.
+        """
+        conn = self._writer.storage.conn
+        try:
+            conn.rollback()
+            rows = conn.execute('SELECT topic_id, COUNT(*), MIN(timestamp), MAX(timestamp) '
+                                'FROM messages GROUP BY topic_id').fetchall()
+        except sqlite3.Error:
+            return       # close() fails on the same error and the bag is aborted
+        held = {topic_id: count for topic_id, count, _, _ in rows}
+        for topic, connection in self._connections.items():
+            self.counts[topic] = self._writer.counts[connection.id] = held.get(connection.id, 0)
+        self._writer.min_timestamp = min((r[2] for r in rows), default=2**63 - 1)
+        self._writer.max_timestamp = max((r[3] for r in rows), default=0)
 
     def close(self) -> None:
         """Write index, footer and metadata.yaml. Idempotent."""
         if not self._open:
             return
         self._open = False
+        if self._failed and self.storage == 'sqlite3':
+            self._count_what_sqlite_holds()
         try:
             self._writer.close()
         except _IO_ERRORS as err:
@@ -256,7 +287,8 @@ def _joint_messages(ts, series: JointSeries) -> Iterable[tuple[float, object]]:
     # a field that is NaN over the whole series was absent: write it as an empty array
     present = {k: not np.all(np.isnan(v)) for k, v in series.values().items()}
     for i in range(len(series)):
-        arrays = {k: (np.array([v[i]], dtype=np.float64) if present[k] else np.empty(0, np.float64))
+        arrays = {k: (np.array([v[i]], dtype=np.float64) if present[k]
+                      else np.empty(0, np.float64))
                   for k, v in series.values().items()}
         yield float(series.recv[i]), cls(
             header=_header(ts, float(series.stamp[i]), ''), name=[series.name], **arrays)
@@ -290,7 +322,7 @@ def experiment_messages(experiment: Experiment, typestore=None
 
 
 def topic_qos(relative_topic: str):
-    """The QoS profile the plant publishes a topic with (sensor data for poses, else reliable 10)."""
+    """The QoS the plant publishes a topic with (sensor data for poses, else reliable 10)."""
     return sensor_data_qos() if relative_topic in SENSOR_DATA_TOPICS else make_qos(True, 10)
 
 

@@ -29,6 +29,7 @@ import sys
 
 from rcl_interfaces.msg import (
     FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult)
+from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
 from rclpy.qos import (
     DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy)
@@ -49,11 +50,30 @@ def message_class(msgtype: str):
     return getattr(importlib.import_module(f'{parts[0]}.{parts[1]}'), parts[2])
 
 
-def _bag_qos_of(profile) -> object:
-    """An rclpy QoS profile (publisher's) as a rosbags Qos for the metadata."""
-    return make_qos(reliable=profile.reliability == ReliabilityPolicy.RELIABLE,
-                    depth=max(1, int(profile.depth)),
-                    transient_local=profile.durability == DurabilityPolicy.TRANSIENT_LOCAL)
+def _bag_time(duration) -> object:
+    from rosbags.interfaces import QosTime  # noqa: PLC0415 -- rosbags is imported lazily
+    return QosTime(*divmod(int(duration.nanoseconds), 1_000_000_000))
+
+
+def bag_qos_of(profile) -> object:
+    """A publisher's rclpy QoS profile, every policy, as the rosbags Qos of bag metadata.
+
+    rosbag2 writes the publishers' offered profiles (``offered_qos_profiles``); a replay uses
+    them, so a reliable publisher is replayed reliable (a reliable subscriber gets nothing from
+    a best-effort replay).
+    """
+    from rosbags import interfaces as bag  # noqa: PLC0415
+
+    def policy(enum, value):
+        return getattr(enum, value.name, enum.UNKNOWN)
+    return bag.Qos(
+        history=policy(bag.QosHistory, profile.history), depth=int(profile.depth),
+        reliability=policy(bag.QosReliability, profile.reliability),
+        durability=policy(bag.QosDurability, profile.durability),
+        deadline=_bag_time(profile.deadline), lifespan=_bag_time(profile.lifespan),
+        liveliness=policy(bag.QosLiveliness, profile.liveliness),
+        liveliness_lease_duration=_bag_time(profile.liveliness_lease_duration),
+        avoid_ros_namespace_conventions=bool(profile.avoid_ros_namespace_conventions))
 
 
 class RecorderNode(ShellNode, Node):
@@ -97,13 +117,15 @@ class RecorderNode(ShellNode, Node):
                             fsync=bool(gp('fsync').value))
         self.get_logger().info(f'recording to {self.sink.path} ({storage})')
         self._topic_subs = []
-        self._seen: set[str] = set()     # topics with a message recorded (logged once each)
+        # topic -> (type, profile for the metadata if no publisher shows its own): a topic goes
+        # into the bag with its publishers' offered QoS when its first message arrives
+        self._subscribed: dict[str, tuple[str, object]] = {}
         namespace = gp('plant_namespace').value
         for rel, msgtype in TOPIC_TYPES.items():
             sensor = rel in SENSOR_DATA_TOPICS
             self._subscribe(full_topic(namespace, rel), msgtype, best_effort=sensor,
-                            offered=[sensor_data_qos() if sensor else make_qos(True, 10)])
-        self._pending = [t for t in gp('topics').value if t and not self.sink.has_topic(t)]
+                            fallback=sensor_data_qos() if sensor else make_qos(True, 10))
+        self._pending = [t for t in gp('topics').value if t and t not in self._subscribed]
         self._discovery_timer = self.create_timer(0.25, self.discovery_callback)
         self._flush_timer = self.create_timer(gp('flush_period').value, self.flush_callback)
 
@@ -118,15 +140,26 @@ class RecorderNode(ShellNode, Node):
                 self._flush_timer.timer_period_ns = int(float(p.value) * 1e9)
         return SetParametersResult(successful=True)
 
-    def _subscribe(self, topic: str, msgtype: str, best_effort: bool, offered) -> None:
+    def _subscribe(self, topic: str, msgtype: str, best_effort: bool, fallback) -> None:
         qos = QoSProfile(
             history=HistoryPolicy.KEEP_LAST, depth=self._depth,
             reliability=(ReliabilityPolicy.BEST_EFFORT if best_effort
                          else ReliabilityPolicy.RELIABLE),
             durability=DurabilityPolicy.VOLATILE)
-        self.sink.add_topic(topic, msgtype, offered)
-        self._topic_subs.append(self.create_subscription(
-            message_class(msgtype), topic, self._make_callback(topic), qos, raw=True))
+        sub = self.create_subscription(message_class(msgtype), topic,
+                                       self._make_callback(topic), qos, raw=True)
+        self._subscribed[topic] = (msgtype, fallback)
+        self._topic_subs.append(sub)
+
+    def _add_to_bag(self, topic: str) -> None:
+        """Register a topic in the bag with the QoS its publishers offer now."""
+        msgtype, fallback = self._subscribed[topic]
+        try:
+            infos = self.get_publishers_info_by_topic(topic)
+        except _rclpy.RCLError:      # the context is gone (shut down from outside)
+            infos = []
+        offered = [bag_qos_of(i.qos_profile) for i in infos]
+        self.sink.add_topic(topic, msgtype, offered or [fallback])
 
     def _make_callback(self, topic: str):
         clock = self.get_clock()
@@ -137,10 +170,10 @@ class RecorderNode(ShellNode, Node):
             stamp = info.get('received_timestamp') or 0
             if stamp <= 0 or clock.ros_time_is_active:
                 stamp = clock.now().nanoseconds
-            self.sink.write(topic, stamp, raw)
-            if topic not in self._seen:
-                self._seen.add(topic)
+            if not self.sink.has_topic(topic):
+                self._add_to_bag(topic)
                 self.get_logger().info(f'first message on {topic}')
+            self.sink.write(topic, stamp, raw)
         return message_callback
 
     def discovery_callback(self) -> None:
@@ -154,11 +187,10 @@ class RecorderNode(ShellNode, Node):
                 continue
             msgtype = types[topic][0]
             infos = self.get_publishers_info_by_topic(topic)
-            offered = [_bag_qos_of(i.qos_profile) for i in infos]
             best_effort = any(i.qos_profile.reliability == ReliabilityPolicy.BEST_EFFORT
                               for i in infos)
             try:
-                self._subscribe(topic, msgtype, best_effort, offered or [make_qos()])
+                self._subscribe(topic, msgtype, best_effort, make_qos())
             except (ImportError, AttributeError, ValueError) as err:
                 self.get_logger().error(f'cannot record {topic} ({msgtype}): {err}')
             self._pending.remove(topic)
@@ -170,6 +202,10 @@ class RecorderNode(ShellNode, Node):
     def close(self) -> None:
         """Finish the bag (idempotent); log what was written."""
         if self.sink.is_open:
+            # topics that got no message are in the bag too (with no messages), as before
+            for topic in self._subscribed:
+                if not self.sink.has_topic(topic):
+                    self._add_to_bag(topic)
             self.sink.close()
             counts = ', '.join(f'{t}: {n}' for t, n in self.sink.counts.items())
             self.get_logger().info(f'closed bag {self.sink.path} ({counts})')
