@@ -30,8 +30,19 @@
   <exec_depend>python3-yaml</exec_depend>
   <exec_depend>python3-matplotlib</exec_depend>
   <exec_depend>python3-serial</exec_depend>
+  <exec_depend>ament_index_python</exec_depend>
+  <exec_depend>python3-numba</exec_depend>
+  <!-- bags: rosbags is on PyPI only (rosdep pip key); the bag code also imports ruamel.yaml and
+       lz4 (MCAP chunks) directly, and zstd through rosbags' own backports.zstd dependency -->
+  <exec_depend>python3-rosbags-pip</exec_depend>
+  <exec_depend>python3-ruamel.yaml</exec_depend>
+  <exec_depend>python3-lz4</exec_depend>
+  <!-- optional imports, used when present: apsw (rosbags' sqlite3 errors), hid (EV3 over USB,
+       pip install hidapi), dask (distributed sweeps) -->
 
   <test_depend>python3-pytest</test_depend>
+  <test_depend>python3-pytest-timeout</test_depend>
+  <test_depend>python3-hypothesis</test_depend>
 
   <export>
     <build_type>ament_python</build_type>
