@@ -28,7 +28,7 @@ ROOT = Path(__file__).resolve().parents[1]
 README = (ROOT / 'README.md').read_text()
 BIN = Path(sys.executable).parent
 SHELL_WORDS = {'mkdir', 'cd', 'git', 'source', 'export', 'colcon'}
-STARTUP_TIMEOUT = 90.0
+STARTUP_TIMEOUT = 120.0   # a fresh install compiles the numba kernels on first start
 
 
 def entry_points():
@@ -151,7 +151,7 @@ def free_port():
         return s.getsockname()[1]
 
 
-def wait_for_port(port, proc, timeout=30.0):
+def wait_for_port(port, proc, timeout=STARTUP_TIMEOUT):
     """Wait until something accepts TCP connections on port (False if proc died first)."""
     end = time.monotonic() + timeout
     while time.monotonic() < end and proc.poll() is None:
