@@ -32,6 +32,10 @@
   <exec_depend>python3-serial</exec_depend>
   <exec_depend>ament_index_python</exec_depend>
   <exec_depend>python3-numba</exec_depend>
+  <exec_depend>python3-threadpoolctl</exec_depend>
+  <!-- the launch files (launch/*.launch.py, kf_board_ros/lab/launching.py) -->
+  <exec_depend>launch</exec_depend>
+  <exec_depend>launch_ros</exec_depend>
   <!-- bags: rosbags is on PyPI only (rosdep pip key); the bag code also imports ruamel.yaml and
        lz4 (MCAP chunks) directly, and zstd through rosbags' own backports.zstd dependency -->
   <exec_depend>python3-rosbags-pip</exec_depend>

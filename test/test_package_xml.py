@@ -8,7 +8,8 @@ ROOT = Path(__file__).resolve().parents[1]
 #: import name -> rosdep key, where they differ (ROS packages are imported by their name)
 KEYS = {'numpy': 'python3-numpy', 'scipy': 'python3-scipy', 'yaml': 'python3-yaml',
         'matplotlib': 'python3-matplotlib', 'serial': 'python3-serial',
-        'numba': 'python3-numba', 'rosbags': 'python3-rosbags-pip',
+        'numba': 'python3-numba', 'threadpoolctl': 'python3-threadpoolctl',
+        'rosbags': 'python3-rosbags-pip',
         'ruamel': 'python3-ruamel.yaml', 'lz4': 'python3-lz4',
         'backports': 'python3-rosbags-pip',      # backports.zstd, a dependency of rosbags
         'pytest': 'python3-pytest', 'hypothesis': 'python3-hypothesis'}
@@ -42,7 +43,7 @@ def declared(*tags):
 
 def test_every_import_of_the_package_is_an_exec_depend():
     deps = declared('exec_depend', 'depend')
-    found = imported((ROOT / 'kf_board_ros').rglob('*.py'))
+    found = imported([*(ROOT / 'kf_board_ros').rglob('*.py'), *(ROOT / 'launch').glob('*.py')])
     missing = {name: where for name, where in found.items()
                if name not in OPTIONAL and KEYS.get(name, name) not in deps}
     assert not missing, f'imported but not in package.xml: {missing}'
