@@ -7,6 +7,7 @@ sends) is taken for the declared double. A lifecycle node whose autostart config
 exits 1 without a traceback. Params files shared by several nodes (``/**``) still work.
 """
 import os
+from pathlib import Path
 import signal
 import socket
 import time
@@ -280,4 +281,38 @@ def test_autostart_configure_failure_exits_nonzero(module, given, reason, spawn)
     assert proc.returncode == 1, text
     assert reason in text and 'Traceback' not in text, text
     lines = [line for line in text.splitlines() if line.strip()]
-    assert len(lines) <= 2, text     # the reason, and why the process ends
+    assert len(lines) == 1, text     # the node's reason, then exit status 1
+
+
+RAISING_NODE = '''
+import sys
+from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
+from kf_board_ros.ros._shell import run, ShellNode
+
+
+class Raising(ShellNode, LifecycleNode):
+    def __init__(self, **kwargs):
+        super().__init__('raising_node', **kwargs)
+        self.declare_parameter('autostart', True)
+        self.refuse_unknown_parameters()
+        if self.trigger_configure() == TransitionCallbackReturn.SUCCESS:
+            self.trigger_activate()
+
+    def on_configure(self, state):
+        raise RuntimeError('a bug in configure')
+
+
+sys.exit(run(Raising, name='raising_node'))
+'''
+
+
+def test_autostart_configure_that_raises_exits_nonzero_saying_so(tmp_path):
+    """rclpy swallows an exception in a transition callback without a word: the shell says it."""
+    import subprocess
+    import sys
+    r = subprocess.run([sys.executable, '-c', RAISING_NODE], capture_output=True, text=True,
+                       timeout=STARTUP_TIMEOUT, cwd=tmp_path,
+                       env={**os.environ, 'PYTHONPATH': str(Path(__file__).parents[1])})
+    text = r.stdout + r.stderr
+    assert r.returncode == 1, text
+    assert 'not running unconfigured' in text and 'Traceback' not in text, text

@@ -18,7 +18,8 @@ the spin loop checks between callbacks, so ``destroy_node`` runs while the conte
 valid (a driver can still publish its zero torque; no "context is invalid" tracebacks); a
 second signal interrupts at once. Start-up errors (bad arguments, parameters, files) are one
 line and exit status 1; so is a lifecycle node with ``autostart`` true whose configure or
-activate failed (it does not keep running unconfigured).
+activate failed (it does not keep running unconfigured): the node's own line saying why, or,
+when a transition callback raised (rclpy logs nothing then), the shell's.
 """
 from __future__ import annotations
 
@@ -33,7 +34,7 @@ from rclpy.exceptions import (InvalidParameterTypeException, InvalidParameterVal
                               NameValidationException, ParameterException)
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
-from rclpy.lifecycle import LifecycleNode
+from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
 from rclpy.parameter import Parameter
 from rclpy.signals import SignalHandlerOptions
 import yaml
@@ -92,6 +93,8 @@ class ShellNode:
     """
 
     exit_code = 0
+    #: result of the last trigger_configure/trigger_activate (lifecycle nodes)
+    last_transition: TransitionCallbackReturn | None = None
 
     def __init__(self, *args: Any, strict_parameters: Iterable[str] = (), **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
@@ -99,6 +102,16 @@ class ShellNode:
             p.name for p in kwargs.get('parameter_overrides') or ()} | given_parameter_names(
             kwargs.get('cli_args') or [])
         self.add_pre_set_parameters_callback(self.coerce_parameters_callback)
+
+    def trigger_configure(self) -> TransitionCallbackReturn:
+        """LifecycleNode's, remembering the result (for run()'s autostart check)."""
+        self.last_transition = super().trigger_configure()
+        return self.last_transition
+
+    def trigger_activate(self) -> TransitionCallbackReturn:
+        """LifecycleNode's, remembering the result (for run()'s autostart check)."""
+        self.last_transition = super().trigger_activate()
+        return self.last_transition
 
     def declare_parameters(self, namespace: str, parameters: list, ignore_override: bool = False
                            ) -> list[Parameter]:
@@ -252,8 +265,11 @@ def run(factory: Callable[..., Any], args: list[str] | None = None, *, name: str
         try:
             node = factory(strict_parameters=given_parameter_names(args))
             if autostart_failed(node):
-                logger.fatal('refusing to run unconfigured: autostart is true and the '
-                             'configure/activate transition failed (reason above)')
+                # FAILURE: the node said why (one line, then exit 1); ERROR: a callback raised,
+                # which rclpy swallows without a word
+                if node.last_transition != TransitionCallbackReturn.FAILURE:
+                    logger.fatal('autostart: the configure/activate transition failed with '
+                                 f'{node.last_transition}; not running unconfigured')
                 return 1
             spinner = executor() if executor is not None else SingleThreadedExecutor()
             spinner.add_node(node)
