@@ -130,7 +130,7 @@ def mass_checks(params0: BoardParams, free, calibration: CalibrationResult | Non
                          '(--free wheel_inertia) if the board rolls on wheels')
     start = params0.M + params0.m
     if not (0.2 <= total / start <= 5.0):
-        notes.append(f'the weighed mass {total:.4g} kg is far from the params file\'s M + m = '
+        notes.append(f"the weighed mass {total:.4g} kg is far from the params file's M + m = "
                      f'{start:.4g} kg (the starting values): check --params and --total-mass')
     return notes
 
