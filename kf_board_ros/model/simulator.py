@@ -47,9 +47,10 @@ EV_BREAKAWAY = 1
 EV_CONTACT_LOST = 2
 EV_TOUCHDOWN = 3
 EVENT_NAMES = ('velocity_zero', 'breakaway', 'contact_lost', 'touchdown')
-# Default relative tolerance of simulate() and BoardStepper: x1 after 10 s of the Sec. 3.1 case
-# within 0.2 um of a rtol 1e-12 run (benchmarks/bench_sim.py prints it), 1000x below the mocap's
-# 0.2 mm resolution, and a smooth function of the parameters for the fits' finite differences.
+# Default relative tolerance of simulate(): x1 after 10 s of the Sec. 3.1 case within 0.16 um of
+# a rtol 1e-12 run (benchmarks/bench_sim.py prints it; 0.08 um at u = 0.4, 1.2 um with
+# mu_s = 0.4), >= 150x below the mocap's 0.2 mm resolution. The fits (ident, doctor) pass their
+# own rtol; BoardStepper (sim_node, emulators, the lab's truth board) keeps 1e-8.
 DEFAULT_RTOL = 1e-7
 # state scales for the absolute tolerance: atol_i = rtol * scale_i
 _SCALE = np.array([1e-2, 1.0, 1e-1, 10.0, 1e-2, 1e-2])
@@ -655,7 +656,8 @@ def simulate(params: BoardParams, t_end: float, *, dt_out: float = 1e-3,
         torque: commanded crank torque: None (params.torque), a constant [N m], a callable
             u(t) (sampled at 1 kHz, linear), or a table (times [s], values [N m]).
         interp: 'zoh' (steps, e.g. a staircase) or 'linear' for a table.
-        rtol: relative tolerance of the integrator (absolute: rtol times state scales).
+        rtol: relative tolerance of the integrator (absolute: rtol times state scales);
+            default DEFAULT_RTOL (1e-7).
         y0: initial state (x1, theta, v, omega, 0, 0); default from params.
         t_out: explicit output times in [0, t_end], increasing.
     """
