@@ -39,6 +39,7 @@ from typing import Any
 AUTO_CLUSTER_TASKS = 256
 LOCAL_SCHEDULERS = ('auto', 'serial', 'threads', 'local')
 CHUNKS_PER_WORKER = 4
+CONNECT_TIMEOUT = 10.0  # [s] to reach a scheduler at an address
 
 
 class EngineError(RuntimeError):
@@ -117,7 +118,7 @@ def map_tasks(fn: Callable[[Any], Any], items: Iterable[Any], *, scheduler: str 
                           silence_logs=logging.ERROR) as cluster, Client(cluster) as client:
             return _dask_map(client, fn, tasks, n)
     try:
-        client = Client(name, timeout=10)
+        client = Client(name, timeout=CONNECT_TIMEOUT)
     except (OSError, TimeoutError) as err:
         raise EngineError(f'cannot reach the Dask scheduler at {name}: {err}') from err
     with client:

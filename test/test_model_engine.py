@@ -45,7 +45,9 @@ def test_local_scheduler_starts_processes_and_keeps_order():
     assert map_tasks(math.sqrt, [], scheduler='local') == []
 
 
-def test_bad_scheduler_and_workers_are_errors():
+def test_bad_scheduler_and_workers_are_errors(monkeypatch):
+    import kf_board_ros.engine as engine
+    monkeypatch.setattr(engine, 'CONNECT_TIMEOUT', 1.0)
     with pytest.raises(EngineError, match='scheduler'):
         check_scheduler('cluster-please')
     with pytest.raises(EngineError, match='workers'):
