@@ -105,6 +105,13 @@ def source_experiment(duration=1.5):
     return Experiment(board=board, crank=crank, torque_command=torque)
 
 
+def replay_lateness(text):
+    """The replayer's own measure of how late it published at worst [s] (its last line)."""
+    found = re.search(r'max lateness ([0-9.]+) ms', text)
+    assert found, f'the replayer did not report its lateness:\n{text}'
+    return float(found.group(1)) * 1e-3
+
+
 def _spin_until(executor, proc, timeout):
     end = time.monotonic() + timeout
     while proc.poll() is None and time.monotonic() < end:
@@ -145,7 +152,7 @@ def test_record_replay_record_reproduces_messages_and_timing(ros_context, spawn,
     # what the machine allowed: the replayer reports how late it published at worst (a busy
     # machine delays it by tens or hundreds of ms); delivery adds a few ms. A replay that
     # ignored the timing or the rate would be off by up to the bag's length (1.5 s).
-    late = float(re.search(r'max lateness ([0-9.]+) ms', out.decode()).group(1)) * 1e-3
+    late = replay_lateness(out.decode())
     for a, b in [(again.crank.recv, src.crank.recv),
                  (again.torque_command.recv, src.torque_command.recv)]:
         err = (a - a[0]) - (b - b[0])
@@ -188,7 +195,7 @@ def test_replayer_rate_offset_clock_restamp_loop(ros_context, spawn, tmp_path):
         executor.spin_once(timeout_sec=0.02)
     rep_text = rep.stdout.read().decode()
     assert rep.returncode == 0, rep_text
-    late = float(re.search(r'max lateness ([0-9.]+) ms', rep_text).group(1)) * 1e-3
+    late = replay_lateness(rep_text)
     expected = src.torque_command.value[src.torque_command.recv >= src.board.recv[0] + 0.5 - 1e-9]
     # torque messages are the part after the offset (the offset counts from the first message)
     first_bag = min(src.board.recv[0], src.crank.recv[0], src.torque_command.recv[0])
