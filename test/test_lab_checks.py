@@ -43,3 +43,23 @@ def test_too_few_poses_and_empty_streams():
     assert 'too few' in pulley_take_problem(summarize_stream(*_take(seconds=0.2)))
     empty = summarize_stream(np.array([]), np.array([]))
     assert empty.count == 0 and 'too few' in pulley_take_problem(empty)
+
+
+def test_a_motion_is_settled_only_after_it_moved_and_stopped():
+    from kf_board_ros.lab.checks import motion_settled
+    t, x = _take()                       # rest, pull to 0.8-1.2 s, then held (0.2 mm noise)
+    upto = lambda end: (t[t <= end], x[t <= end])   # noqa: E731
+    assert not motion_settled(*upto(0.7))           # at rest, never moved
+    assert not motion_settled(*upto(1.15))          # still being pulled
+    assert motion_settled(*upto(1.6))               # pulled and still for > 0.3 s
+    assert not motion_settled(*_take(pull=0.0))     # never moved: not a finished take
+    assert not motion_settled([0.0, 0.1], [0.0, 1.0])
+
+
+def test_a_gap_in_the_coast_is_harmless_one_in_the_pull_is_not():
+    # 0.15 s gaps happen on a loaded machine: one in the coast (t = 1.5 s) passes
+    t, x = _take(gap=(1.5, 1.65))
+    assert pulley_take_problem(summarize_stream(t, x)) is None
+    # one across the pull's onset (the board moves from 0.8 s) is named, with its time
+    problem = pulley_take_problem(summarize_stream(*_take(gap=(0.85, 1.0))))
+    assert problem is not None and 'during the pull' in problem and 'gap of 0.15 s' in problem
