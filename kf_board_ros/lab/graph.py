@@ -141,6 +141,10 @@ class GraphProbe:
             self.node.destroy_subscription(sub)
         return ages
 
+    def watch_motion(self, topic: str) -> MotionWatch:
+        """Start watching the x position of a PoseStamped topic (see :class:`MotionWatch`)."""
+        return MotionWatch(self, topic)
+
     def _client(self, service: str, srv_type: str) -> Any:
         if service not in self._clients:
             self._clients[service] = self.node.create_client(_ros_type(srv_type, 'srv'),
@@ -176,6 +180,39 @@ class GraphProbe:
         self.executor.shutdown(timeout_sec=1.0)
         self.node.destroy_node()
         self.context.try_shutdown()
+
+
+class MotionWatch:
+    """The x positions [m] of a PoseStamped topic with their stamps [s], as they arrive.
+
+    ``settled()``: the board moved at least ``moved`` [m] from its first pose and its speed,
+    the slope of a line through the last ``hold`` seconds, is below ``speed`` [m/s], i.e. a
+    motion (a pulley take) is over, as an experimenter watching the poses would judge it.
+    Close with :meth:`close`.
+    """
+
+    def __init__(self, probe: GraphProbe, topic: str) -> None:
+        from rclpy.qos import qos_profile_sensor_data
+        self.probe = probe
+        self.t: list[float] = []
+        self.x: list[float] = []
+        self._sub = probe.node.create_subscription(
+            _ros_type('geometry_msgs/msg/PoseStamped', 'msg'), topic, self.pose_callback,
+            qos_profile_sensor_data)
+
+    def pose_callback(self, msg: Any) -> None:
+        """Keep the stamp and x."""
+        self.t.append(msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9)
+        self.x.append(msg.pose.position.x)
+
+    def settled(self, moved: float = 5e-3, speed: float = 5e-3, hold: float = 0.3) -> bool:
+        """Whether the motion is over (:func:`kf_board_ros.lab.checks.motion_settled`)."""
+        from kf_board_ros.lab.checks import motion_settled
+        return motion_settled(self.t, self.x, moved=moved, speed=speed, hold=hold)
+
+    def close(self) -> None:
+        """Stop watching."""
+        self.probe.node.destroy_subscription(self._sub)
 
 
 ProbeFactory = Callable[[int], GraphProbe]

@@ -275,10 +275,18 @@ class LabPipeline:
         for i, mass in enumerate(self.o.pulley_masses, start=1):
             name = f'pulley_{i}'
             bag, recorder = self._start_recorder(name, f'the recorder of pulley take {i}')
-            self.sup.watch(0.5, f'recording the rest before pulley take {i}')
-            self.sup.children['truth_board'].signal_group(signal.SIGUSR1)
-            self.sup.wait_for_line('truth_board', rf'^pulley take {i} done$', 30,
-                                   f'pulley take {i} ({mass:g} kg)')
+            motion = self.sup.probe.watch_motion(f'{NAMESPACE}/board/pose')
+            try:
+                self.sup.watch(0.5, f'recording the rest before pulley take {i}',
+                               until=self.sup.probe.poll)
+                self.sup.children['truth_board'].signal_group(signal.SIGUSR1)
+                # the take is over when the poses show the board pulled and at rest again (as
+                # an experimenter judges it); a board that never moves is named by the checks
+                # below after the wait
+                self.sup.watch(20.0, f'pulley take {i} ({mass:g} kg)',
+                               until=lambda: self.sup.probe.poll(0.02) or motion.settled())
+            finally:
+                motion.close()
             self.sup.watch(0.3, f'recording the end of pulley take {i}')
             self._stop_recorder(recorder, name, bag, f'pulley take {i}')
             poses = self._read_bag(bag, f'pulley take {i}').series('board/pose')
