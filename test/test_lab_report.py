@@ -253,3 +253,15 @@ def test_report_without_pipeline_or_stage_reports(tmp_path):
     md = Path(write_report(result, None)).read_text()
     assert 'identification report (`identify/report.md` not written)' in md
     assert '## Figures' not in md and '| M | kg |' in md
+
+
+def test_report_of_a_real_rig_gives_no_verdict(tmp_path):
+    """real_lab has no hidden truth: the doctor's cause is reported, never MATCH/MISMATCH."""
+    run = tmp_path / 'r'
+    run.mkdir()
+    result = LabResult(run, identify_report=_ident(), doctor_report=_doctor())
+    md = Path(write_report(result, None)).read_text()
+    assert md.startswith('# Lab report')
+    assert 'Cause named by the doctor: **static_friction**' in md
+    assert 'Hidden cause' not in md and 'MATCH' not in md and 'hidden truth' not in md
+    assert json.loads((run / 'report.json').read_text())['match'] is None

@@ -122,9 +122,10 @@ def format_interval(interval: Any, digits: int = 4) -> str:
 def parameter_table(truth_params: Any, twins: dict[str, Any], ident: dict[str, Any]
                     ) -> list[str]:
     """Markdown table: parameter, unit, meaning, hidden truth, the three twins, identify's 95 %
-    interval. ``truth_params``: the truth's BoardParams-like (or None); ``twins``: name ->
-    BoardParams of before/identified/extended (missing ones shown '-'); ``ident``: identify's
-    report.json (its ``params`` give ``u``, its ``intervals`` the last column)."""
+    interval. ``truth_params``: the truth's BoardParams-like (None: a real rig, no truth
+    column); ``twins``: name -> BoardParams of before/identified/extended (missing ones shown
+    '-'); ``ident``: identify's report.json (its ``params`` give ``u``, its ``intervals`` the
+    last column)."""
     conf = ident.get('confidence', 0.95)
     conf_text = f'{conf * 100:g} %' if isinstance(conf, (int, float)) else str(conf)
     lines = [f'| parameter | unit | meaning | hidden truth | twin before | identified | '
@@ -157,6 +158,8 @@ def parameter_table(truth_params: Any, twins: dict[str, Any], ident: dict[str, A
     for key in extra:
         lines.append(f'| {key} | {unit_of(key)} | {_MEANINGS.get(key, "(identify)")} | - | - | '
                      f'{_fmt(ident_params.get(key))} | - | {format_interval(intervals[key])} |')
+    if truth_params is None:          # a real rig: no hidden truth, no column for it
+        lines = ['|'.join(cells[:4] + cells[5:]) for cells in (ln.split('|') for ln in lines)]
     return lines
 
 
@@ -370,24 +373,28 @@ def write_report(result: Any, options: Any, pipeline: Any | None = None) -> Path
     ties = list(doctor.get('equally_explained_by') or [])
     # a hidden effect the doctor reports as explaining the data equally well (BIC within its
     # tie margin: e.g. floor_slope and direction_dependent_friction at one operating point)
-    verdict = 'MATCH' if cause in hidden else \
+    # a real rig (real_lab) has no hidden truth: the doctor's cause is reported, no verdict
+    verdict = None if truth is None else 'MATCH' if cause in hidden else \
         'MATCH (equally explained)' if set(ties) & set(hidden) else 'MISMATCH'
     s = result.scores
     gain_total = gain(s.get('before', float('nan')), s.get('extended', float('nan')))
     gain_ext = gain(s.get('identified', float('nan')), s.get('extended', float('nan')))
     take = take_of(result, options, doctor)
+    named = (f'- Cause named by the doctor: **{cause}** '
+             f'(discrepancy detected: {doctor.get("discrepancy_detected")})'
+             + (f', equally explained by {", ".join(ties)}' if ties else ''))
+    verdict_lines = [named] if verdict is None else [
+        f'- Hidden cause (the lab\'s truth): **{", ".join(hidden) or "none"}**',
+        named + f' -> **{verdict}**']
     lines = [
-        '# Virtual lab report', '',
+        '# Virtual lab report' if truth is not None else '# Lab report', '',
         f'Run: `{run}`, {datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M:%S} UTC.',
         '', 'Stage reports: ' + _link(run, 'identify/report.md', 'identification report')
         + ', ' + _link(run, 'doctor/report.md', 'model doctor report') + '.',
         '',
         '## Verdict', '',
         f'- Identification take: {take.describe()}.',
-        f'- Hidden cause (the lab\'s truth): **{", ".join(hidden) or "none"}**',
-        f'- Cause named by the doctor: **{cause}** '
-        f'(discrepancy detected: {doctor.get("discrepancy_detected")})'
-        + (f', equally explained by {", ".join(ties)}' if ties else '') + f' -> **{verdict}**',
+        *verdict_lines,
         f'- Held-out RMSE of board x (validation run, open loop): before '
         f'{_fmt(s.get("before"), 1e3)} mm, identified {_fmt(s.get("identified"), 1e3)} mm, '
         f'identified + extended {_fmt(s.get("extended"), 1e3)} mm',
@@ -437,7 +444,7 @@ def write_report(result: Any, options: Any, pipeline: Any | None = None) -> Path
                         ('extended parameters', result.extended_yaml),
                         ('identification report (JSON)', run / 'identify' / 'report.json'),
                         ('doctor report (JSON)', run / 'doctor' / 'report.json'),
-                        ('hidden truth', run / 'truth' / 'truth.yaml'),
+                        ('hidden truth', run / 'truth' / 'truth.yaml' if truth else None),
                         ('child logs', run / 'logs')):
         if path is not None:
             lines.append(f'- {label}: `{path}`')
@@ -448,7 +455,7 @@ def write_report(result: Any, options: Any, pipeline: Any | None = None) -> Path
     md.write_text('\n'.join(lines) + '\n')
     summary = {
         'hidden_effects': hidden, 'cause': cause, 'equally_explained_by': ties,
-        'match': verdict.startswith('MATCH'),
+        'match': None if verdict is None else verdict.startswith('MATCH'),
         'heldout_rmse_m': s, 'heldout_cycle_rmse_m': result.cycle_scores, 'gain': gain_total,
         'gain_definition': '1 - heldout_rmse_m.extended / heldout_rmse_m.before',
         'gain_extension': gain_ext, 'doctor_gain': doctor.get('gain'),
