@@ -18,6 +18,7 @@ Usage: python benchmarks/bench_sim.py [--quick] [--sweep-sets N] [--repeats R]
 CI: bench_sim.py --quick --sweep-sets 1000 (budget 240 s on 2 shared cores).
 """
 import argparse
+import functools
 import os
 import statistics
 import sys
@@ -28,7 +29,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), '..'))
 import numpy as np  # noqa: E402
 from numba import njit  # noqa: E402
 
-from kf_board_ros.engine import default_workers, map_tasks  # noqa: E402
+from kf_board_ros import engine  # noqa: E402
 from kf_board_ros.model.dynamics import pack, rhs, SLIP_NEG, SLIP_POS  # noqa: E402
 from kf_board_ros.model.params import BoardParams  # noqa: E402
 from kf_board_ros.model.reference import simulate_reference  # noqa: E402
@@ -73,13 +74,6 @@ def timed(fn):
     w0 = time.perf_counter()
     out = fn()
     return time.process_time() - c0, time.perf_counter() - w0, out
-
-
-def _timed_task(params):
-    """A sweep task that also reports its CPU time (its thread's: right on threads too)."""
-    c0 = time.thread_time()
-    res = run_one(params, T_END, None, DEFAULT_RTOL, 2e-3)
-    return res, time.thread_time() - c0
 
 
 def main():
@@ -156,13 +150,16 @@ def main():
     sets = [p.replace(torque=float(rng.uniform(0.15, 0.6)), mu=float(rng.uniform(0.1, 0.5)),
                       slider_angle=float(rng.uniform(0.2, 1.2)))
             for _ in range(args.sweep_sets)]
-    n_w = default_workers()
+    n_w = engine.default_workers()
     print(f'\nsweep of {len(sets)} sets x {T_END:.0f} s (rtol {DEFAULT_RTOL:.0e}), once each '
-          f'in this order; CPU = sum over tasks')
+          f'in this order; CPU = sum over tasks; local includes its cluster start-up')
     results = {}
+    # importable task (workers are spawned and unpickle it by reference); CPU per task
+    task = engine.timed(functools.partial(run_one, t_end=T_END, settle=None, rtol=DEFAULT_RTOL,
+                                   dt_out=2e-3))
     for sched in ('serial', 'local', 'threads'):
         w0 = time.perf_counter()
-        out = map_tasks(_timed_task, sets, scheduler=sched, workers=n_w)
+        out = engine.map_tasks(task, sets, scheduler=sched, workers=n_w)
         w = time.perf_counter() - w0
         results[sched] = [r for r, _ in out]
         c = sum(t for _, t in out)

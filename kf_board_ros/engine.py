@@ -23,15 +23,19 @@ with SSH or a batch system (dask-jobqueue), and tasks are plain picklable functi
 C++ runtime, an object store and version-locked wheels for the same map-and-gather.
 
 Items and results must be picklable and ``fn`` importable (a module-level function or a
-``functools.partial`` of one). Tasks are sent in chunks (several per worker) so that the per-task
-overhead of the scheduler (~1 ms) stays small against simulations of a few milliseconds.
+``functools.partial`` of one). Worker processes are spawned: a script that uses 'local' needs
+the ``if __name__ == '__main__':`` guard. Tasks are sent in chunks (several per worker) so
+that the per-task overhead of the scheduler (~1 ms) stays small against simulations of a few
+milliseconds.
 Determinism is the caller's: a task must not depend on which process runs it (seed each trial
 from its key, not from a shared generator).
 """
 from __future__ import annotations
 
+import functools
 import logging
 import os
+import time
 from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any
@@ -61,6 +65,18 @@ def check_scheduler(scheduler: str | None) -> str:
         return name
     raise EngineError(f'scheduler must be one of {LOCAL_SCHEDULERS} or a Dask address like '
                       f'tcp://host:8786, got {scheduler!r}')
+
+
+def _timed_call(fn: Callable[[Any], Any], item: Any) -> tuple[Any, float]:
+    t0 = time.thread_time()
+    out = fn(item)
+    return out, time.thread_time() - t0
+
+
+def timed(fn: Callable[[Any], Any]) -> Callable[[Any], tuple[Any, float]]:
+    """``fn`` as a task that returns (result, CPU seconds of the thread that ran it): the CPU
+    time of a distributed run is the sum over its tasks (benchmarks)."""
+    return functools.partial(_timed_call, fn)
 
 
 def _run_chunk(fn: Callable[[Any], Any], items: Sequence[Any]) -> list[Any]:
