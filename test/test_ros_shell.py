@@ -61,11 +61,12 @@ def nodes(tmp_path, bag):
         'torque_profile_node': ('kf_board_ros.ros.torque_profile_node',
                                 ['wait_for_subscribers:=0', 'torque_profile_times:=[0, 1]',
                                  'torque_profile_values:=[0, 0]'], 'duration', 2),
+        'board_viz_node': ('kf_board_ros.ros.board_viz_node', [], 'spacing', 1),
     }
 
 
 NODE_NAMES = ('sim_node', 'motor_driver_node', 'mocap_node', 'recorder', 'replayer',
-              'identification_node', 'torque_profile_node')
+              'identification_node', 'torque_profile_node', 'board_viz_node')
 
 
 def ros_args(extra):

@@ -177,7 +177,10 @@ def test_unknown_and_bad_parameters_are_refused(ros_context):
 
     from kf_board_ros.ros.board_viz_node import BoardVizNode
     from kf_board_ros.viz.errors import VizError
-    for overrides, match in (({'colour': 'red'}, 'colour: unknown parameter'),
+    from kf_board_ros.ros._shell import UnknownParameterError
+    with pytest.raises(UnknownParameterError, match="unknown parameter 'colour'"):
+        BoardVizNode(context=ros_context, parameter_overrides=[Parameter('colour', value='red')])
+    for overrides, match in (
                              ({'rate': 0.0}, 'rate'), ({'r': 0.1, 'l': 0.05}, 'r < l'),
                              ({'sources': ['/a', '/a']}, 'twice'),
                              ({'path_length': 1}, 'path_length'),
@@ -187,10 +190,9 @@ def test_unknown_and_bad_parameters_are_refused(ros_context):
         with pytest.raises(VizError, match=match):
             BoardVizNode(context=ros_context, parameter_overrides=[
                 Parameter(k, value=v) for k, v in overrides.items()])
-    # a params file of the model (and of other nodes) is accepted: the rest is ignored
-    node = BoardVizNode(context=ros_context, parameter_overrides=[
-        Parameter('M', value=0.1), Parameter('mu', value=0.2), Parameter('backend', value='ev3'),
-        Parameter('slider_angle', value=0)])
+    # a params file shared with the model and other nodes (/**) is accepted: the rest is ignored
+    node = BoardVizNode(context=ros_context, cli_args=[
+        '--ros-args', '--params-file', 'config/paper_experiment.yaml', '-p', 'slider_angle:=0'])
     assert node.scenes[0].geometry.slider_angle == 0.0
     node.destroy_node()
 

@@ -23,16 +23,14 @@ from typing import Any
 
 from geometry_msgs.msg import Point, PoseStamped, TransformStamped
 from rcl_interfaces.msg import ParameterDescriptor
-import rclpy
 from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
-from rclpy.executors import ExternalShutdownException
-from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
 from rclpy.qos import qos_profile_sensor_data
 from sensor_msgs.msg import JointState
 from visualization_msgs.msg import Marker, MarkerArray
 
-from kf_board_ros.model.params import BoardParams, field_names, NODE_PARAMETER_NAMES
+from kf_board_ros.model.params import BoardParams
+from kf_board_ros.ros._shell import run, ShellNode
 from kf_board_ros.viz.errors import VizError
 from kf_board_ros.viz.scene import build_sources, Geometry, SHAPE_NAMES, SourceScene, TOPICS
 
@@ -87,18 +85,18 @@ def _tf_broadcaster(node: Node) -> Any | None:
     return TransformBroadcaster(node)
 
 
-class BoardVizNode(Node):
+class BoardVizNode(ShellNode, Node):
     """Subscribes each source's plant topics; publishes MarkerArray (and /tf) at ``rate``."""
 
     def __init__(self, **kwargs: Any) -> None:
         super().__init__(NODE_NAME, **kwargs)
-        self._check_overrides()
         for name, (default, text) in PARAMETERS.items():
             try:
                 self.declare_parameter(name, default, ParameterDescriptor(
                     description=text, read_only=True, dynamic_typing=name in _FLOATS))
             except (InvalidParameterTypeException, InvalidParameterValueException) as err:
                 raise VizError(f'{name}: {err}') from err
+        self.refuse_unknown_parameters()
         value = {name: self.get_parameter(name).value for name in PARAMETERS}
         rate = _number('rate', value['rate'])
         if not 0.0 < rate <= 200.0:
@@ -145,16 +143,6 @@ class BoardVizNode(Node):
             f'drawing {", ".join(s.label for s in self.scenes)} in {self.frame_id} at '
             f'{rate:g} Hz on {self._pub.topic_name} (r={geometry.r}, l={geometry.l}, '
             f'slider_angle={geometry.slider_angle:.4f})')
-
-    def _check_overrides(self) -> None:
-        # a key no parameter of this node (nor of the model / the other nodes sharing a params
-        # file) takes is a typo: refused by name, as sim_node refuses it
-        allowed = set(PARAMETERS) | set(field_names()) | set(NODE_PARAMETER_NAMES)
-        for name in sorted(getattr(self, '_parameter_overrides', {})):
-            if name not in allowed and name != 'use_sim_time' \
-                    and not name.startswith('qos_overrides.'):
-                raise VizError(f'{name}: unknown parameter (not one of {NODE_NAME}, the model '
-                               'or another kf_board_ros node)')
 
     # -- callbacks (each converts the message and hands it to the scene) -----------------------
     @staticmethod
@@ -248,28 +236,7 @@ class BoardVizNode(Node):
 
 def main(args: list[str] | None = None) -> int:
     """Draw until Ctrl-C; exit status 1 when the arguments or parameters are invalid."""
-    try:
-        rclpy.init(args=args)
-    except _rclpy.RCLError as err:   # e.g. a params file that is missing or not YAML
-        print(f'{NODE_NAME}: refusing to start: {err}', file=sys.stderr)
-        return 1
-    try:
-        node = BoardVizNode()
-    except VizError as err:
-        rclpy.logging.get_logger(NODE_NAME).fatal(f'refusing to start: invalid parameter {err}')
-        rclpy.try_shutdown()
-        return 1
-    except KeyboardInterrupt:      # Ctrl-C while starting: a stop, not a crash
-        rclpy.try_shutdown()
-        return 0
-    try:
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+    return run(BoardVizNode, args, name=NODE_NAME, errors=(VizError,))
 
 
 if __name__ == '__main__':
