@@ -114,7 +114,7 @@ def main():
             break
     method, s_rtol, _ = chosen or ('DOP853', 1e-10, float('nan'))
     print(f'solve_ivp at equal accuracy: {method} rtol {s_rtol:.0e} (the loosest of 1e-6..1e-10 '
-          f'with |x1 error| <= the twin\'s {twin_err:.1e} m)')
+          f"with |x1 error| <= the twin's {twin_err:.1e} m)")
 
     n_rk = int(round(T_END / 1e-3))
     runs = {

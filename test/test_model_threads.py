@@ -7,13 +7,13 @@ import pytest
 
 from kf_board_ros.threads import limit_blas_threads
 
-CHILD = '''
+CHILD = """
 import numpy, scipy.linalg
 from threadpoolctl import threadpool_info
 from kf_board_ros.threads import limit_blas_threads
 print(limit_blas_threads())
 print(sorted({i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"}))
-'''
+"""
 
 
 def _run(env_extra):

@@ -10,7 +10,8 @@ class ParameterError(ModelError):
 
 
 class SimulationError(ModelError):
-    """The simulation cannot continue (inconsistent friction mode, contact lost in 'stop' mode...)."""
+    """The simulation cannot continue (inconsistent friction mode, contact lost in 'stop'
+    mode...)."""
 
 
 class ContactLostError(SimulationError):

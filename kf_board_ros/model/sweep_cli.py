@@ -213,7 +213,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument('--points', type=int, default=19, help='points per figure sweep')
     ap.add_argument('--out', default='out/figures', help='output directory')
     ap.add_argument('--scheduler', default='auto',
-                    help="auto, serial, threads, local, or a Dask address (tcp://host:8786)")
+                    help='auto, serial, threads, local, or a Dask address (tcp://host:8786)')
     ap.add_argument('--workers', type=int, default=None,
                     help='threads / local worker processes (default: cores)')
     args = ap.parse_args(argv)
