@@ -509,10 +509,17 @@ def _line_search(e: Effect, base, s: Screen, train: FitData, wset: WindowSet, pr
     null = tau0 if e.param == 'sensor_latency' else e.null_value(p)
     lo, hi = e.plausible
     mags = [0.5 * lo, lo, 0.5 * (lo + hi), hi, 2.0 * hi]
+    wsets = [wset]
     if e.param == 'mu_s':
-        # the base fit has raised mu to imitate the stick phases: try a lower kinetic part too
+        # the base fit has raised mu to imitate the stick phases: try a lower kinetic part too,
+        # and where stick phases dominate (mu_s up to ~3 mu_k: the base mu then sits near
+        # mu_s) a kinetic part far below the base mu with mu_s near it
         values = [(mk, mk * (1.0 + m)) for mk in (p.mu, p.mu * (1 - 0.5 * lo), p.mu * (1 - lo))
                   for m in mags]
+        values += [(p.mu / k, p.mu * f) for k in (1.5, 2.2, 3.0) for f in (0.9, 1.0, 1.2)]
+        stuck = _stuck_states(train, wset)
+        if stuck is not None:
+            wsets.append(stuck)
     else:
         signs = (1.0,) if e.one_sided else (1.0, -1.0)
         values = [null + sg * m for m in mags for sg in signs] + [null + s.delta]
@@ -532,14 +539,39 @@ def _line_search(e: Effect, base, s: Screen, train: FitData, wset: WindowSet, pr
                 q = p.replace(mu=mk, mu_s=max(v, mk))
             else:
                 q = p.replace(**{e.param: v})
-            pred = predict_windows(train, q, wset, meas=meas, rtol=rtol)
-        except (ModelError, DiagnosisError):
+        except ModelError:
             continue
-        r = residual_vector(pred, wset.sigma, q, priors)
-        rss = float(r @ r)
-        if rss < best[1]:
-            best = (v, rss, mk)
+        for ws in wsets:
+            try:
+                pred = predict_windows(train, q, ws, meas=meas, rtol=rtol)
+            except (ModelError, DiagnosisError):
+                continue
+            r = residual_vector(pred, ws.sigma, q, priors)
+            rss = float(r @ r)
+            if rss < best[1]:
+                best = (v, rss, mk)
     return best
+
+
+def _stuck_states(train: FitData, wset: WindowSet, half: float = 0.04,
+                  v_stuck: float = 3e-3) -> WindowSet | None:
+    """The base fit's window states with the board velocity taken from the data (a line
+    through the board samples within +-half [s] of the window start) and set to exactly 0
+    where the board is stuck there (|v| < v_stuck [m/s]): windows that start in a stick phase
+    start stuck. The base fit's states suit the base model, which has no stick phases; a
+    static friction judged with them looks worse than it is. None if nothing changes."""
+    states = wset.states.copy()
+    changed = False
+    for k, w in enumerate(wset.windows):
+        sel = np.abs(train.tb - w[0]) <= half
+        if np.count_nonzero(sel) < 4:
+            continue
+        v = float(np.polyfit(train.tb[sel] - w[0], train.x1[sel], 1)[0])
+        states[k, 2] = 0.0 if abs(v) < v_stuck else v
+        changed = True
+    if not changed:
+        return None
+    return dataclasses.replace(wset, states=states)
 
 
 def _starts(e: Effect, p: BoardParams, value: float, mu: float) -> list[tuple[float, float]]:
