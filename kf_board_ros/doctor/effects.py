@@ -57,7 +57,8 @@ class Effect:
         """params with the effect at ``magnitude`` (static friction: relative excess)."""
         if self.param == 'mu_s':
             if magnitude < 0:
-                raise EffectError(f'{self.id}: mu_s below mu (magnitude {magnitude}) is unphysical')
+                raise EffectError(f'{self.id}: mu_s below mu (magnitude {magnitude}) is '
+                                  'unphysical')
             return params.replace(mu_s=params.mu * (1.0 + magnitude))
         if self.one_sided and magnitude < 0:
             raise EffectError(f'{self.id}: {self.param} must be >= 0, got {magnitude}')

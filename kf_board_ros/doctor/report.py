@@ -75,7 +75,7 @@ def markdown(diag: Diagnosis, rep: dict, images: list[str]) -> str:
     d = diag.diagnostics
     lines = [f'# Model doctor: {rep["inputs"].get("source") or "recording"}', '']
     if not rep['discrepancy_detected']:
-        lines += ['**No discrepancy beyond the sensor noise**: the paper\'s model, fitted, '
+        lines += ["**No discrepancy beyond the sensor noise**: the paper's model, fitted, "
                   'explains this recording (cause: none).', '']
     elif rep['cause'] == 'unexplained':
         lines += ['**Discrepancy detected, cause unexplained** by the candidate effects.', '',
