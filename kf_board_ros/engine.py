@@ -11,8 +11,9 @@ every item and returns the results in input order, whatever ran where:
     ``'local'``    a Dask ``LocalCluster`` of worker processes (one thread each) started for this
                    call on 127.0.0.1 (dashboard on a free loopback port): no set-up, no GIL;
                    start-up ~2-4 s (processes import the package and load the numba cache);
-    ``'auto'``     (default) ``'local'`` when there are at least ``AUTO_CLUSTER_TASKS`` tasks and
-                   more than one worker, else ``'threads'``;
+    ``'auto'``     (the default of map_tasks) ``'local'`` when there are at least
+                   ``AUTO_CLUSTER_TASKS`` tasks and more than one worker, else ``'threads'``
+                   (the sweeps default to 'threads', the doctor trials to 'local': see there);
     an address     (``tcp://host:8786``) an existing Dask cluster (``dask scheduler`` +
                    ``dask worker ADDRESS --nthreads 1`` on each machine; the workers need this
                    package installed).

@@ -41,11 +41,14 @@ def run_one(params: BoardParams, t_end: float, settle: float | None, rtol: float
 
 def run_batch(param_sets: Iterable[BoardParams], *, t_end: float = 10.0,
               settle: float | None = None, rtol: float = DEFAULT_RTOL, dt_out: float = 2e-3,
-              workers: int | None = None, scheduler: str | None = None) -> list[SweepResult]:
+              workers: int | None = None, scheduler: str | None = 'threads'
+              ) -> list[SweepResult]:
     """Gait metrics of every parameter set, in order.
 
-    ``scheduler``/``workers``: see :func:`kf_board_ros.engine.map_tasks` (default 'auto':
-    threads for small batches, a local cluster of one process per core for large ones).
+    ``scheduler``/``workers``: see :func:`kf_board_ros.engine.map_tasks`. Default 'threads': a
+    sweep task holds the GIL for ~5 % of its time, so on one machine threads beat processes
+    (1000 x 10 s on 2 cores: 4.4 s on threads, 9.9 s on a local cluster including its start-up,
+    6.8 s serial; benchmarks/bench_sim.py); 'local' or an address for more cores than that.
     """
     sets = list(param_sets)
     if not sets:

@@ -7,9 +7,10 @@ Examples::
     gait_sweep --params config/paper_experiment.yaml --sweep torque --values 0.1:0.4:16
     gait_sweep --sweep mu --values 0.1:0.5:2000 --scheduler tcp://10.0.0.5:8786
 
-The runs of a sweep go through kf_board_ros.engine: --scheduler auto (default: threads for
-small sweeps, a local Dask cluster of one process per core for >= 256 runs), serial, threads,
-local, or the address of a Dask scheduler (``dask scheduler`` + ``dask worker ADDRESS``).
+The runs of a sweep go through kf_board_ros.engine: --scheduler threads (default: the compiled
+simulator releases the GIL, no start-up), serial, local (a Dask cluster of one process per core
+started for the run), auto (local for >= 256 runs), or the address of a Dask scheduler
+(``dask scheduler`` + ``dask worker ADDRESS --nthreads 1`` on each machine).
 """
 from __future__ import annotations
 
@@ -212,8 +213,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument('--t-end', type=float, default=10.0, help='simulated seconds per run')
     ap.add_argument('--points', type=int, default=19, help='points per figure sweep')
     ap.add_argument('--out', default='out/figures', help='output directory')
-    ap.add_argument('--scheduler', default='auto',
-                    help='auto, serial, threads, local, or a Dask address (tcp://host:8786)')
+    ap.add_argument('--scheduler', default='threads',
+                    help='threads, serial, local, auto, or a Dask address (tcp://host:8786)')
     ap.add_argument('--workers', type=int, default=None,
                     help='threads / local worker processes (default: cores)')
     args = ap.parse_args(argv)
