@@ -107,7 +107,8 @@ def magnitude_text(effects: Mapping[str, float]) -> str:
     return ', '.join(f'{k}={v:.3g}' for k, v in effects.items()) or 'none'
 
 
-def run_trials(fn, keys, *, scheduler: str | None = None, workers: int | None = None) -> list:
-    """``[fn(key) for key in keys]`` through kf_board_ros.engine (threads, a local cluster of
-    processes, or a Dask cluster at an address); seed each trial from its key."""
+def run_trials(fn, keys, *, scheduler: str | None = 'local', workers: int | None = None) -> list:
+    """``[fn(key) for key in keys]`` through kf_board_ros.engine: by default a local cluster of
+    one process per core (a diagnosis is mostly Python: threads would share one GIL), or a
+    Dask cluster at an address; seed each trial from its key."""
     return map_tasks(fn, keys, scheduler=scheduler, workers=workers)
