@@ -25,9 +25,12 @@ def experiment(duration: float) -> Experiment:
     t0 = 1_765_000_000.0
     tp = t0 + np.arange(0, duration, 1 / 120)
     tj = t0 + np.arange(0, duration, 1 / 100)
-    pos = np.c_[0.01 * (tp - t0), np.zeros_like(tp), np.zeros_like(tp)] + rng.normal(0, 2e-4, (tp.size, 3))
-    return Experiment(board=PoseSeries.from_arrays(tp, pos), slider=PoseSeries.from_arrays(tp, pos),
-                      crank=JointSeries.from_arrays(tj, tj - t0, np.ones_like(tj), np.ones_like(tj)),
+    pos = (np.c_[0.01 * (tp - t0), np.zeros_like(tp), np.zeros_like(tp)]
+           + rng.normal(0, 2e-4, (tp.size, 3)))
+    return Experiment(board=PoseSeries.from_arrays(tp, pos),
+                      slider=PoseSeries.from_arrays(tp, pos),
+                      crank=JointSeries.from_arrays(tj, tj - t0, np.ones_like(tj),
+                                                    np.ones_like(tj)),
                       torque_command=ScalarSeries.from_arrays(tj, np.full_like(tj, 0.18)))
 
 
@@ -65,9 +68,9 @@ def main() -> None:
                 check_experiment(back)
                 t_check = time.perf_counter() - t
                 label = f'flush every {flush_every} msgs' if flush_every else 'no flush'
-                print(f'{storage:8s} {label:22s} write {n / t_write:9,.0f} msg/s ({t_write:.3f} s)  '
-                      f'read+decode {n / t_read:9,.0f} msg/s ({t_read:.3f} s)  check {t_check:.3f} s  '
-                      f'size {size / 1e6:.2f} MB')
+                print(f'{storage:8s} {label:22s} write {n / t_write:9,.0f} msg/s '
+                      f'({t_write:.3f} s)  read+decode {n / t_read:9,.0f} msg/s '
+                      f'({t_read:.3f} s)  check {t_check:.3f} s  size {size / 1e6:.2f} MB')
 
 
 if __name__ == '__main__':

@@ -131,21 +131,23 @@ def test_rclpy_serialized_bag_reads_the_same(tmp_path):
     path = tmp_path / 'rclpy_bag'
     lens = set()
     with BagSink(path, 'mcap', min_free_bytes=0) as sink:
-        for rel, topic, msgtype in [('board', '/kf_board/board/pose', 'geometry_msgs/msg/PoseStamped'),
-                                    ('crank', '/kf_board/joint_states', 'sensor_msgs/msg/JointState'),
-                                    ('torque_command', '/kf_board/motor/torque_command',
-                                     'std_msgs/msg/Float64')]:
+        for rel, topic, msgtype in [
+                ('board', '/kf_board/board/pose', 'geometry_msgs/msg/PoseStamped'),
+                ('crank', '/kf_board/joint_states', 'sensor_msgs/msg/JointState'),
+                ('torque_command', '/kf_board/motor/torque_command', 'std_msgs/msg/Float64')]:
             sink.add_topic(topic, msgtype, [make_qos()])
             s = getattr(exp, rel)
             for i in range(len(s)):
+                stamp = divmod(int(round(s.stamp[i] * 1e9)), 10**9)
                 if rel == 'board':
                     m = PoseStamped()
-                    m.header.stamp.sec, m.header.stamp.nanosec = divmod(int(round(s.stamp[i] * 1e9)), 10**9)
+                    m.header.stamp.sec, m.header.stamp.nanosec = stamp
                     m.header.frame_id = 'world'
-                    m.pose.position.x, m.pose.position.y, m.pose.position.z = map(float, s.position[i])
+                    pos = m.pose.position
+                    pos.x, pos.y, pos.z = map(float, s.position[i])
                 elif rel == 'crank':
                     m = JointState()
-                    m.header.stamp.sec, m.header.stamp.nanosec = divmod(int(round(s.stamp[i] * 1e9)), 10**9)
+                    m.header.stamp.sec, m.header.stamp.nanosec = stamp
                     m.name = ['crank']
                     m.position, m.velocity = [float(s.position[i])], [float(s.velocity[i])]
                     m.effort = []  # empty last array: rclpy adds 4 bytes rosbags rejects
@@ -155,7 +157,8 @@ def test_rclpy_serialized_bag_reads_the_same(tmp_path):
                 lens.add((rel, len(raw)))
                 sink.write(topic, int(round(s.recv[i] * 1e9)), raw)
     ts = jazzy_typestore()
-    crank_raw = serialization.serialize_message(JointState(name=['crank'], position=[1.0], velocity=[2.0]))
+    crank_raw = serialization.serialize_message(
+        JointState(name=['crank'], position=[1.0], velocity=[2.0]))
     with pytest.raises(Exception, match='size mismatch'):   # the gotcha this reader handles
         ts.deserialize_cdr(crank_raw, 'sensor_msgs/msg/JointState')
     back = read_experiment(path)
@@ -188,14 +191,16 @@ def test_missing_and_empty_topics_are_named(tmp_path):
     exp = Experiment(board=exp.board, crank=exp.crank)
     path = tmp_path / 'b'
     with BagSink(path, 'mcap', min_free_bytes=0) as sink:
-        sink.add_topic('/kf_board/slider/pose', 'geometry_msgs/msg/PoseStamped', [sensor_data_qos()])
+        sink.add_topic('/kf_board/slider/pose', 'geometry_msgs/msg/PoseStamped',
+                       [sensor_data_qos()])
         from kf_board_ros.bag.writer import experiment_messages
         for t_ns, topic, msgtype, raw in experiment_messages(exp):
             sink.add_topic(topic, msgtype)
             sink.write(topic, t_ns, raw)
     _, report = check_bag(path)
     kinds = {(i.topic, i.kind) for i in report.errors}
-    assert kinds == {('/kf_board/slider/pose', 'empty'), ('/kf_board/motor/torque_command', 'missing')}
+    assert kinds == {('/kf_board/slider/pose', 'empty'),
+                     ('/kf_board/motor/torque_command', 'missing')}
     with pytest.raises(BagCheckError, match='torque_command missing') as info:
         read_checked(path)
     assert info.value.report is not None
@@ -214,7 +219,8 @@ def test_nan_unsorted_duplicates_gaps_outliers(tmp_path, storage):
     pos[150, 0] += 0.05                            # a 5 cm mocap glitch
     pos[170, 2] = np.inf
     board = PoseSeries.from_arrays(stamp[keep], pos[keep], recv=b.recv[keep])
-    bad = Experiment(board=board, slider=exp.slider, crank=exp.crank, torque_command=exp.torque_command)
+    bad = Experiment(board=board, slider=exp.slider, crank=exp.crank,
+                     torque_command=exp.torque_command)
     write_experiment(tmp_path / 'b', bad, storage)
     _, report = check_bag(tmp_path / 'b')
     t = '/kf_board/board/pose'
@@ -252,9 +258,11 @@ def test_undecodable_messages_are_counted(tmp_path):
         sink.add_topic('/kf_board/motor/torque_command', 'std_msgs/msg/Float64')
         sink.add_topic('/kf_board/board/pose', 'std_msgs/msg/Float64')   # wrong type
         for i in range(5):
-            sink.write('/kf_board/motor/torque_command', i, bytes(ts.serialize_cdr(good, 'std_msgs/msg/Float64')))
+            sink.write('/kf_board/motor/torque_command', i,
+                       bytes(ts.serialize_cdr(good, 'std_msgs/msg/Float64')))
         sink.write('/kf_board/motor/torque_command', 9, b'\x00\x01\x00\x00\x01')
-        sink.write('/kf_board/board/pose', 10, bytes(ts.serialize_cdr(good, 'std_msgs/msg/Float64')))
+        sink.write('/kf_board/board/pose', 10,
+                   bytes(ts.serialize_cdr(good, 'std_msgs/msg/Float64')))
     exp, report = check_bag(path)
     assert len(exp.torque_command) == 5
     assert report.count('motor/torque_command', 'undecodable') == 1
@@ -329,8 +337,10 @@ def small_mcap(tmp_path_factory):
     return path, (path / 'b.mcap').read_bytes()
 
 
-@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
-@given(cut=st.floats(0.0, 1.0), flips=st.lists(st.tuples(st.floats(0, 1), st.integers(0, 255)), max_size=4))
+@settings(max_examples=60, deadline=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(cut=st.floats(0.0, 1.0),
+       flips=st.lists(st.tuples(st.floats(0, 1), st.integers(0, 255)), max_size=4))
 def test_fuzzed_mcap_never_crashes(tmp_path, small_mcap, cut, flips):
     src, data = small_mcap
     data = bytearray(data[:int(len(data) * cut)])
@@ -367,7 +377,8 @@ def test_sink_refuses_bad_targets(tmp_path):
     assert info.value.errno == errno.ENOSPC and not (tmp_path / 'big').exists()
     with pytest.raises(BagWriteError, match='storage'):
         BagSink(tmp_path / 'x', storage='rosbag1')
-    with pytest.raises(BagWriteError, match='not writable|Read-only|Permission|not a directory|bag'):
+    with pytest.raises(BagWriteError,
+                       match='not writable|Read-only|Permission|not a directory|bag'):
         BagSink(Path('/proc/kf_board_bag_test'))
 
 
@@ -379,7 +390,8 @@ def test_flush_bounds_the_loss_of_a_hard_kill(tmp_path, storage):
     path = tmp_path / 'live'
     sink = BagSink(path, storage, min_free_bytes=0)
     sink.add_topic('/kf_board/motor/torque_command', 'std_msgs/msg/Float64')
-    raw = [bytes(ts.serialize_cdr(ts.types['std_msgs/msg/Float64'](data=float(i)), 'std_msgs/msg/Float64'))
+    float64 = ts.types['std_msgs/msg/Float64']
+    raw = [bytes(ts.serialize_cdr(float64(data=float(i)), 'std_msgs/msg/Float64'))
            for i in range(300)]
     for i in range(200):
         sink.write('/kf_board/motor/torque_command', 10**9 + i * 10**7, raw[i])
@@ -423,7 +435,8 @@ def test_scanner_agrees_with_rosbags_on_a_closed_file(small_mcap):
     assert scan.complete and not scan.problem
     raw = read_raw(path)
     assert len(scan.messages) == len(raw.messages)
-    assert sorted((t, d) for t, _, d in scan.messages) == sorted((m.timestamp, m.data) for m in raw.messages)
+    assert sorted((t, d) for t, _, d in scan.messages) == \
+        sorted((m.timestamp, m.data) for m in raw.messages)
     assert {c[0] for c in scan.channels.values()} == set(raw.topics)
 
 

@@ -202,7 +202,7 @@ def test_whole_lab_run_produces_every_stage(lab_run):
           f'{rmse["extended"] * 1e3:.2f} mm; live twins {report["live_rmse_m"]}; doctor named '
           f'{doctor["cause"]!r}, the lab hid {effect!r}')
     assert report['hidden_effects'] == [effect]
-    assert f'Hidden cause (the lab\'s truth): **{effect}**' in md
+    assert f"Hidden cause (the lab's truth): **{effect}**" in md
     assert f'Cause named by the doctor: **{doctor["cause"]}**' in md
     assert set(report['live_rmse_m']) == {'before', 'identified', 'extended'}
     assert all(np.isfinite(v) for v in rmse.values())

@@ -145,7 +145,7 @@ def test_bad_module_is_a_clear_failure():
             sup.run('ghost', 'no_such_module_here', [], timeout=20)
 
 
-_PARENT = textwrap.dedent('''
+_PARENT = textwrap.dedent("""
     import sys, time
     from kf_board_ros.lab.supervisor import Supervisor
     from kf_board_ros.lab.errors import Interrupted
@@ -165,7 +165,7 @@ _PARENT = textwrap.dedent('''
             codes = sup.stop_all()
             print('children:', codes, flush=True)
             sup.close()
-''')
+""")
 
 
 @pytest.mark.parametrize('signum', [signal.SIGINT, signal.SIGTERM])

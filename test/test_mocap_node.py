@@ -188,7 +188,7 @@ def test_wrongly_typed_parameter_is_refused_clearly(spawn):
     out, _ = proc.communicate(timeout=60)
     text = out.decode()
     assert proc.returncode == 1, text
-    assert "refusing to start" in text and 'up_axis' in text
+    assert 'refusing to start' in text and 'up_axis' in text
     assert 'Traceback' not in text
 
 

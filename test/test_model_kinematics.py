@@ -37,7 +37,8 @@ def test_dx_dtheta_is_the_derivative_of_x():
 
 def test_small_lambda_limit():
     r, l_big = 0.001, 10.0
-    np.testing.assert_allclose(K.slider_position(TH, r, l_big), K.slider_position_small(TH, r, l_big),
+    np.testing.assert_allclose(K.slider_position(TH, r, l_big),
+                               K.slider_position_small(TH, r, l_big),
                                atol=1e-7)
     np.testing.assert_allclose(K.slider_velocity(TH, 3.0, r, l_big),
                                K.slider_velocity_small(TH, 3.0, r), atol=1e-6)

@@ -285,7 +285,7 @@ def test_autostart_configure_failure_exits_nonzero(module, given, reason, spawn)
     assert len(lines) == 1, text     # the node's reason, then exit status 1
 
 
-RAISING_NODE = '''
+RAISING_NODE = """
 import sys
 from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
 from kf_board_ros.ros._shell import run, ShellNode
@@ -304,7 +304,7 @@ class Raising(ShellNode, LifecycleNode):
 
 
 sys.exit(run(Raising, name='raising_node'))
-'''
+"""
 
 
 def test_autostart_configure_that_raises_exits_nonzero_saying_so(tmp_path):

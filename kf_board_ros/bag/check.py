@@ -20,9 +20,10 @@ truncated         warning    the bag was unfinished and read with ``recover=True
 ================  =========  ==========================================================
 
 Outlier test (robust jump test, :func:`_jumps`): for each position channel (pose x, y, z and
-crank angle; not quaternions, whose sign may flip) the deviation of a sample from the mean of its two neighbours, against
-``outlier_threshold`` x a robust noise scale (1.4826 MAD), floored by what a plausible
-acceleration (``max_accel``, ``max_angular_accel``) can produce at the median sample interval.
+crank angle; not quaternions, whose sign may flip) the deviation of a sample from the mean of
+its two neighbours, against ``outlier_threshold`` x a robust noise scale (1.4826 MAD), floored
+by what a plausible acceleration (``max_accel``, ``max_angular_accel``) can produce at the
+median sample interval.
 """
 from __future__ import annotations
 
@@ -33,7 +34,8 @@ from typing import Iterable, Sequence
 import numpy as np
 
 from .errors import BagCheckError
-from .experiment import PLANT_TOPICS, TOPIC_FIELDS, Experiment, PoseSeries, ScalarSeries, full_topic
+from .experiment import (Experiment, full_topic, PLANT_TOPICS, PoseSeries, ScalarSeries,
+                         TOPIC_FIELDS)
 
 ERROR_KINDS = frozenset({'missing', 'empty', 'undecodable', 'nan_stamp', 'nan_value',
                          'non_monotonic'})

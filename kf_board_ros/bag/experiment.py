@@ -220,7 +220,8 @@ class Experiment:
         torque_command, applied_torque: ScalarSeries of motor/torque_command, motor/applied_torque.
         namespace: the namespace the topics were read under.
         source: the bag path ('' if built in memory).
-        topic_counts: absolute topic name -> number of messages in the bag (all topics, extras too).
+        topic_counts: absolute topic name -> number of messages in the bag (all topics, extras
+            too).
         dropped: relative topic -> number of messages that could not be used (undecodable, or a
             JointState without the crank joint), with the reason in ``notes``.
         notes: human-readable remarks of the reader (recovered truncated file, ...).

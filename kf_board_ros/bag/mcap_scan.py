@@ -181,14 +181,15 @@ def scan_mcap(path: str | Path) -> ScanResult:
             else:
                 _handle(op, body, result)
         except (ValueError, struct.error, UnicodeDecodeError) as err:
-            result.problem = f'invalid record (opcode 0x{op:02x}) at byte {result.good_bytes}: {err}'
+            result.problem = (f'invalid record (opcode 0x{op:02x}) at byte '
+                              f'{result.good_bytes}: {err}')
             return result
         result.good_bytes = end
     if first:
         raise McapScanError('not an MCAP file (no header record)')
     if not result.complete and not result.problem:
-        result.problem = (f'no MCAP footer: file ends after {result.size} bytes, the last complete '
-                          f'record ends at byte {result.good_bytes}')
+        result.problem = (f'no MCAP footer: file ends after {result.size} bytes, the last '
+                          f'complete record ends at byte {result.good_bytes}')
     return result
 
 

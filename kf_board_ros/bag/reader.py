@@ -104,12 +104,14 @@ def _locate(path: Path) -> tuple[list[Path], dict | None]:
         files = [path / Path(str(p)).name for p in info['relative_file_paths']]
         missing = [str(f) for f in files if not f.exists()]
         if missing:
-            raise BagReadError(f'bag {path}: storage files listed in metadata.yaml are missing: {missing}')
+            raise BagReadError(f'bag {path}: storage files listed in metadata.yaml are missing: '
+                               f'{missing}')
         return files, info
     files = sorted([*path.glob('*.mcap'), *path.glob('*.db3')],
                    key=lambda p: (len(p.name), p.name))
     if not files:
-        raise BagReadError(f'{path} is not a rosbag2 bag: no metadata.yaml and no .mcap/.db3 file in it')
+        raise BagReadError(f'{path} is not a rosbag2 bag: no metadata.yaml and no .mcap/.db3 '
+                           'file in it')
     return files, None
 
 
@@ -130,7 +132,8 @@ def _rosbags_read(target: Path, bag: RawBag, label: Path) -> None:
             for conn, t, raw in reader.messages():
                 bag.messages.append(RawMessage(conn.topic, conn.msgtype, int(t), bytes(raw)))
     except (ReaderError, OSError, struct.error, ValueError, KeyError, EOFError, *db_errors) as err:
-        raise BagReadError(f'bag file {label} is corrupt or unreadable: {type(err).__name__}: {err}') from err
+        raise BagReadError(f'bag file {label} is corrupt or unreadable: '
+                           f'{type(err).__name__}: {err}') from err
 
 
 def _mcap_recover(file: Path, bag: RawBag, recover: bool) -> None:

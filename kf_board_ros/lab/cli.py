@@ -85,7 +85,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument('--twin-params', default='config/paper_experiment.yaml',
                     help="the twin's parameters before identification (also identify's --params)")
     ap.add_argument('--time-scale', type=float, default=1.0,
-                    help='multiply the profiles\' times (e.g. 0.5 for a short run)')
+                    help="multiply the profiles' times (e.g. 0.5 for a short run)")
     ap.add_argument('--no-replay', action='store_true',
                     help='skip the twins beside the replayed experiment (ROS stage)')
     ap.add_argument('--until', choices=STAGES, default='report',

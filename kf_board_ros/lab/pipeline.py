@@ -444,7 +444,7 @@ class LabPipeline:
                 changes['mu_s'] = None
             params = base.replace(**changes)
         path.write_text(to_ros_yaml(params, header=(
-            f'identified parameters + the doctor\'s extended model (effect '
+            f"identified parameters + the doctor's extended model (effect "
             f'{extended.get("effect")!r})')))
         return path
 

@@ -160,7 +160,7 @@ def check_motive(address: MotiveAddress, *, seconds: float = 1.5, min_rate: floa
                                  data_port=address.data_port, clock=clock)
     except NatNetError as err:
         return [Check('Motive streaming', False, str(err),
-                      'local_address must be this PC\'s address on the Motive LAN')]
+                      "local_address must be this PC's address on the Motive LAN")]
     session = NatNetSession(multicast=address.multicast)
     client = NatNetClient(session, transport, clock)
     try:

@@ -133,7 +133,7 @@ class RealLabPipeline(LabPipeline):
         self._check([Check('clocks', abs(age) <= self.o.max_clock_offset,
                            f'board poses arrive {age * 1e3:+.0f} ms after their capture '
                            f'stamp (median of {len(ages)})',
-                           'the stamp is off this PC\'s clock: run mocap_node here or sync '
+                           "the stamp is off this PC's clock: run mocap_node here or sync "
                            'the clocks (chrony/PTP)')])
         self._end('lab', t)
 

@@ -109,7 +109,7 @@ class RecorderNode(ShellNode, Node):
         gp = self.get_parameter
         storage = gp('storage').value
         if storage not in STORAGES:
-            raise BagWriteError(22, f"parameter storage={storage!r}: expected one of {STORAGES}")
+            raise BagWriteError(22, f'parameter storage={storage!r}: expected one of {STORAGES}')
         output = gp('output').value or datetime.datetime.now(datetime.timezone.utc).strftime(
             'kf_board_%Y%m%d_%H%M%S')
         self._depth = int(gp('depth').value)
