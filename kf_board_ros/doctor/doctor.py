@@ -593,6 +593,29 @@ def _starts(e: Effect, p: BoardParams, value: float, mu: float) -> list[tuple[fl
     return starts
 
 
+STUCK_STARTS = ((1 / 2.5, 0.9), (1 / 1.8, 1.1), (1 / 3.0, 1.0), (1 / 2.0, 1.2))
+
+
+def _stuck_starts(base, params0: BoardParams, base_free: Mapping) -> list[dict[str, float]]:
+    """Static-friction refit starts spread over the plausible range where stick phases
+    dominate: (mu_k, mu_s) = (a, b) x the base mu for (a, b) in STUCK_STARTS (the base fit
+    raises mu to near mu_s to imitate long stick phases), masses and torque from the
+    parameters file (the base fit bends them too), offsets from the base fit. On a strong
+    static truth (mu_s = 2.8 mu_k) the refit's basin is narrow: from the base fit's values it
+    ended at 160 times the truth's cost, from two of four such starts at the truth's."""
+    out = []
+    mu_b = base.params.mu
+    for a, b in STUCK_STARTS:
+        st = dict(base.values)
+        for name in base_free:
+            if name not in ('mu', 'mu_s'):
+                st[name] = float(getattr(params0, name))
+        st['mu'] = a * mu_b
+        st['mu_s'] = b * mu_b
+        out.append(st)
+    return out
+
+
 def _start_for(e: Effect, base, value: float, mu: float) -> dict[str, float]:
     start = dict(base.values)
     lo, hi = e.fit_bounds(base.params)
@@ -833,6 +856,8 @@ def diagnose(experiment, params0: BoardParams, *, calibration=None,
             f'{[c for c, v in rf.channels.items() if v["worsened"]]}')
         return rf
 
+    st_meas = diag.stick['measured_fraction']
+    stick_dominated = st_meas > 0.3      # the board stands still a third of the time or more
     for s in ranked:
         e = cands[s.effect]
         name, bounds = _effect_free(e, base.params)
@@ -840,8 +865,13 @@ def diagnose(experiment, params0: BoardParams, *, calibration=None,
         free[name] = bounds
         v0, rss0, mu0 = _line_search(e, base, s, train, wset, priors, cfg.rtol)
         say(f'refit {s.effect} (LM {s.lm:.0f}; start {e.param} = {v0:.4g}, RSS {rss0:.0f})')
-        rf = refit((s.effect,), [_start_for(e, base, v, mu)
-                                 for v, mu in _starts(e, base.params, v0, mu0)], free)
+        starts = [_start_for(e, base, v, mu) for v, mu in _starts(e, base.params, v0, mu0)]
+        if e.param == 'mu_s' and stick_dominated:
+            starts += _stuck_starts(base, params0, base_free)
+            say(f'  stick phases dominate (measured {diag.stick["measured_fraction"]:.2f}, '
+                f'base model {diag.stick["model_fraction_same_estimator"]:.2f}): '
+                f'{len(starts)} starts')
+        rf = refit((s.effect,), starts, free)
         if rf is not None:
             refits.append(rf)
     timings['refits'] = time.perf_counter() - t2
