@@ -166,6 +166,13 @@ def geometry(theta, pv):
         return (A, m * ddxi, m * (dxi * ddxi + deta * ddeta), m * deta, m * ddeta,
                 m * (dxi * dxi + deta * deta), 0.0)
     st, ct, s = _trig(theta, pv)
+    return _geometry_trig(st, ct, s, pv)
+
+
+@njit(nogil=True)
+def _geometry_trig(st, ct, s, pv):
+    """geometry() of the slider-crank from the values of _trig."""
+    m = pv[P_MS]
     small = pv[P_SMALL] > 0.5
     lam = pv[P_LAM]
     frac = pv[P_RODFRAC]
@@ -218,9 +225,18 @@ def accelerations(mode, y, u_cmd, pv):
         (vdot [m/s^2], omegadot [rad/s^2], N [N], F [N] friction on the board,
          F_req [N] friction a stick would need, p_in [W], p_diss [W]).
     """
+    if pv[P_MECH] > 0.5:
+        return _accelerations_geom(mode, y, u_cmd, pv, geometry(y[1], pv))
+    st, ct, s = _trig(y[1], pv)
+    return _accelerations_geom(mode, y, u_cmd, pv, _geometry_trig(st, ct, s, pv))
+
+
+@njit(nogil=True)
+def _accelerations_geom(mode, y, u_cmd, pv, geom):
+    """accelerations() from the mechanism terms ``geom`` = geometry(y[1], pv)."""
     v = y[2]
     w = y[3]
-    A, B, C, G1, G2, Jm, guide = geometry(y[1], pv)
+    A, B, C, G1, G2, Jm, guide = geom
     mt = pv[P_MT]
     m_in = pv[P_MIN]
     gx = pv[P_GX]
@@ -350,13 +366,15 @@ def sample(mode, y, u_cmd, pv):
     """Output values at a state, with one evaluation of the mechanism terms.
 
     Returns (N [N], F [N], x2 [m], z2 [m], E [J]): as accelerations()[2:4], mass_positions()
-    and mechanical_energy(), bit for bit (positions and energy share one _trig call).
+    and mechanical_energy(), bit for bit (forces, positions and energy share one _trig call).
     """
-    acc = accelerations(mode, y, u_cmd, pv)
     if pv[P_MECH] > 0.5:
+        acc = accelerations(mode, y, u_cmd, pv)
         x2, z2 = mass_positions(y, pv)
         return acc[2], acc[3], x2, z2, mechanical_energy(y, pv)
+    # one _trig call for all of them (the outputs at 1 kHz cost as much as the steps)
     st, ct, s = _trig(y[1], pv)
+    acc = _accelerations_geom(mode, y, u_cmd, pv, _geometry_trig(st, ct, s, pv))
     x2, z2 = _positions_trig(y, st, ct, s, pv)
     return acc[2], acc[3], x2, z2, _energy_trig(y, st, ct, s, pv)
 

@@ -2,7 +2,7 @@
 
 An adaptive Dormand-Prince 5(4) integrator runs the equations of one contact mode
 (dynamics.accelerations) at a time. After every accepted step the mode's guard functions are
-checked; a sign change is located on the step's cubic Hermite interpolant (Illinois method),
+checked; a sign change is located on the step's 4th-order dense output (Illinois method),
 the step is redone exactly to the switching instant, and the new mode is chosen there:
 
     SLIP s   -> v reaches 0: STICK if |F_req| <= mu_s N, else slip the other way
@@ -197,28 +197,15 @@ def _dense(t0, y0, k1, t1, y1, k7, work, t, out):
 
 
 @njit(nogil=True)
-def _hermite(t0, y0, f0, t1, y1, f1, t, out):
-    """Cubic Hermite interpolation of the state between two step ends."""
-    h = t1 - t0
-    s = (t - t0) / h
-    h00 = (1.0 + 2.0 * s) * (1.0 - s) ** 2
-    h10 = s * (1.0 - s) ** 2
-    h01 = s * s * (3.0 - 2.0 * s)
-    h11 = s * s * (s - 1.0)
-    for i in range(NY):
-        out[i] = h00 * y0[i] + h10 * h * f0[i] + h01 * y1[i] + h11 * h * f1[i]
-
-
-@njit(nogil=True)
-def _guard_at(which, mode, t0, y0, f0, t1, y1, f1, t, u, pv, ytmp):
-    """Guard ``which`` (0: g_a, 1: g_b) on the step's Hermite interpolant at time t."""
-    _hermite(t0, y0, f0, t1, y1, f1, t, ytmp)
+def _guard_at(which, mode, t0, y0, f0, t1, y1, f1, t, u, pv, ytmp, work):
+    """Guard ``which`` (0: g_a, 1: g_b) on the step's dense output at time t."""
+    _dense(t0, y0, f0, t1, y1, f1, work, t, ytmp)
     ga, gb = _guards(mode, ytmp, u, pv)
     return ga if which == 0 else gb
 
 
 @njit(nogil=True)
-def _probe_positive(which, mode, t0, y0, f0, t1, y1, f1, u, pv, ytmp):
+def _probe_positive(which, mode, t0, y0, f0, t1, y1, f1, u, pv, ytmp, work):
     """An interior point of a step where guard ``which`` is > 0: (t, g), or (-1, 0) if none.
 
     Used when a mode was entered on its guard's boundary (g = 0, not armed): a guard that
@@ -226,7 +213,7 @@ def _probe_positive(which, mode, t0, y0, f0, t1, y1, f1, u, pv, ytmp):
     """
     for k in range(1, 16):
         tk = t0 + (t1 - t0) * k / 16.0
-        gk = _guard_at(which, mode, t0, y0, f0, t1, y1, f1, tk, u, pv, ytmp)
+        gk = _guard_at(which, mode, t0, y0, f0, t1, y1, f1, tk, u, pv, ytmp, work)
         if gk > 0.0:
             return tk, gk
     # a short rise right after the start (positive initial slope): look ever closer to t0
@@ -234,14 +221,14 @@ def _probe_positive(which, mode, t0, y0, f0, t1, y1, f1, u, pv, ytmp):
         tk = t0 + (t1 - t0) * 0.5 ** k
         if tk <= t0:
             break
-        gk = _guard_at(which, mode, t0, y0, f0, t1, y1, f1, tk, u, pv, ytmp)
+        gk = _guard_at(which, mode, t0, y0, f0, t1, y1, f1, tk, u, pv, ytmp, work)
         if gk > 0.0:
             return tk, gk
     return -1.0, 0.0
 
 
 @njit(nogil=True)
-def _locate_from(which, mode, t0, y0, f0, t1, y1, f1, a, fa, b, fb, u, pv, ytmp):
+def _locate_from(which, mode, t0, y0, f0, t1, y1, f1, a, fa, b, fb, u, pv, ytmp, work):
     """Illinois root of guard ``which`` on the step's interpolant, in the bracket [a, b] with
     g(a) = fa > 0 >= g(b) = fb (a is the step start, or a later point from _probe_positive)."""
     side = 0
@@ -250,7 +237,7 @@ def _locate_from(which, mode, t0, y0, f0, t1, y1, f1, a, fa, b, fb, u, pv, ytmp)
         tm = (a * fb - b * fa) / (fb - fa)
         if not (tm > a and tm < b):
             tm = 0.5 * (a + b)
-        fm = _guard_at(which, mode, t0, y0, f0, t1, y1, f1, tm, u, pv, ytmp)
+        fm = _guard_at(which, mode, t0, y0, f0, t1, y1, f1, tm, u, pv, ytmp, work)
         if fm > 0.0:
             a = tm
             fa = fm
@@ -421,22 +408,22 @@ def _integrate(y0, mode0, t0, t_end, pv, tu, uu, interp, t_out, rtol, h_init, ou
         ta = t_new
         tb = t_new
         if not arm_a and ga_new < 0.0 and ga_new < ga:
-            tp, gp = _probe_positive(0, mode, t, y, k1, t_new, ynew, k7, u, pv, ytmp)
+            tp, gp = _probe_positive(0, mode, t, y, k1, t_new, ynew, k7, u, pv, ytmp, work)
             ta = t if tp < 0.0 else _locate_from(0, mode, t, y, k1, t_new, ynew, k7, tp, gp,
-                                                 t_new, ga_new, u, pv, ytmp)
+                                                 t_new, ga_new, u, pv, ytmp, work)
             cross_a = True
         elif cross_a:
             ta = _locate_from(0, mode, t, y, k1, t_new, ynew, k7, t, ga, t_new, ga_new, u, pv,
-                              ytmp)
+                              ytmp, work)
         # (under 'literal' the contact guard only reports: N < 0 is integrated through)
         if not arm_b and gb_new < 0.0 and gb_new < gb and pv[P_CONTACT] != CONTACT_LITERAL:
-            tp, gp = _probe_positive(1, mode, t, y, k1, t_new, ynew, k7, u, pv, ytmp)
+            tp, gp = _probe_positive(1, mode, t, y, k1, t_new, ynew, k7, u, pv, ytmp, work)
             tb = t if tp < 0.0 else _locate_from(1, mode, t, y, k1, t_new, ynew, k7, tp, gp,
-                                                 t_new, gb_new, u, pv, ytmp)
+                                                 t_new, gb_new, u, pv, ytmp, work)
             cross_b = True
         elif cross_b:
             tb = _locate_from(1, mode, t, y, k1, t_new, ynew, k7, t, gb, t_new, gb_new, u, pv,
-                              ytmp)
+                              ytmp, work)
         kind = -1
         if cross_a or cross_b:
             which_a = cross_a and (not cross_b or ta <= tb)
@@ -729,6 +716,8 @@ def simulate(params: BoardParams, t_end: float, *, dt_out: float = 1e-3,
 @njit(nogil=True)
 def _torques(t, tu, uu, kind, pv):
     """Commanded torque on the output grid."""
+    if tu.shape[0] == 0:
+        return np.full(t.shape[0], pv[P_TORQUE])
     torque = np.empty(t.shape[0])
     for i in range(t.shape[0]):
         torque[i] = _input(t[i], tu, uu, kind, pv)
