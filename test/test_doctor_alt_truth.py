@@ -202,13 +202,12 @@ def test_blind_every_alternative_truth(tmp_path, name):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(reason='issue 11.1 open: on this draw the static-friction refit ends at '
-                          'cost 2.6e5 (mu 0.143, mu_s 0.271) while the truth gives 1.6e3; the '
-                          'rule then answers unexplained', strict=False)
 def test_strong_static_refit_reaches_the_truths_likelihood():
     """Issue 11.1: with mu_s = 2.8 mu_k the board is stuck ~43 % of every cycle; the doctor's
     static-friction refit must end at least as low as a fit started at the truth's own
-    parameters (its likelihood compared with the truth's), and be named."""
+    parameters (its likelihood compared with the truth's), and be named. (Before the spread
+    starts of doctor._stuck_starts the refit ended at cost 2.6e5, mu 0.143, mu_s 0.271; the
+    truth gives 1.6e3.)"""
     from kf_board_ros.doctor.doctor import diagnose  # noqa: PLC0415
     from kf_board_ros.ident.fit import default_free, fit  # noqa: PLC0415
     trial = make_alt_trial('strong_static', np.random.default_rng(7))
