@@ -141,12 +141,42 @@ def _rod_terms(st, ct, s, k, small, pv):
 def _trig(theta, pv):
     """(sin theta, cos theta, sqrt(1 - lambda^2 sin^2 theta)): the only transcendental calls of
     the slider-crank terms (1 for the small-lambda kinematics)."""
-    st = math.sin(theta)
-    ct = math.cos(theta)
+    return _trig_sc(math.sin(theta), math.cos(theta), pv)
+
+
+@njit(nogil=True)
+def _trig_sc(st, ct, pv):
+    """_trig() from sin theta and cos theta given."""
     if pv[P_SMALL] > 0.5:
         return st, ct, 1.0
     lam = pv[P_LAM]
     return st, ct, math.sqrt(1.0 - lam * lam * st * st)
+
+
+# Taylor coefficients of sin d / d and cos d in d^2, to d^11 and d^12: for |d| <= NEAR_MAX the
+# truncation is below 3e-18, far under the rounding of the angle-addition formulas (~2e-16)
+NEAR_MAX = 0.25
+_S1, _S2, _S3, _S4, _S5 = (-1.0 / 6.0, 1.0 / 120.0, -1.0 / 5040.0, 1.0 / 362880.0,
+                           -1.0 / 39916800.0)
+_C1, _C2, _C3, _C4, _C5, _C6 = (-0.5, 1.0 / 24.0, -1.0 / 720.0, 1.0 / 40320.0,
+                                -1.0 / 3628800.0, 1.0 / 479001600.0)
+
+
+@njit(nogil=True)
+def sincos_near(theta, th0, s0, c0):
+    """(sin theta, cos theta) from s0 = sin th0 and c0 = cos th0 of a nearby angle.
+
+    By the angle-addition formulas with Taylor polynomials of sin d, cos d (d = theta - th0):
+    a few multiply-adds instead of two library calls for the stages of an integrator step, whose
+    angles lie within omega h of the step's start. |d| > NEAR_MAX: the library functions.
+    """
+    d = theta - th0
+    if abs(d) > NEAR_MAX:
+        return math.sin(theta), math.cos(theta)
+    d2 = d * d
+    sd = d + d * d2 * (_S1 + d2 * (_S2 + d2 * (_S3 + d2 * (_S4 + d2 * _S5))))
+    cd = 1.0 + d2 * (_C1 + d2 * (_C2 + d2 * (_C3 + d2 * (_C4 + d2 * (_C5 + d2 * _C6)))))
+    return s0 * cd + c0 * sd, c0 * cd - s0 * sd
 
 
 @njit(nogil=True)
@@ -307,7 +337,25 @@ def rhs(mode, y, u_cmd, pv, out):
     Returns (N [N], F_req [N]): the values the mode's guards need, so that the guards at a step's
     end cost no further evaluation.
     """
-    vdot, wdot, n, f, f_req, p_in, p_diss = accelerations(mode, y, u_cmd, pv)
+    if pv[P_MECH] > 0.5:
+        return _rhs_acc(y, accelerations(mode, y, u_cmd, pv), out)
+    return rhs_sc(mode, y, u_cmd, pv, out, math.sin(y[1]), math.cos(y[1]))
+
+
+@njit(nogil=True)
+def rhs_sc(mode, y, u_cmd, pv, out, st, ct):
+    """rhs() with st = sin(y[1]) and ct = cos(y[1]) given (e.g. from sincos_near)."""
+    if pv[P_MECH] > 0.5:
+        return _rhs_acc(y, accelerations(mode, y, u_cmd, pv), out)
+    st, ct, s = _trig_sc(st, ct, pv)
+    return _rhs_acc(y, _accelerations_geom(mode, y, u_cmd, pv, _geometry_trig(st, ct, s, pv)),
+                    out)
+
+
+@njit(nogil=True)
+def _rhs_acc(y, acc, out):
+    """dy/dt into ``out`` from the values of accelerations(); returns (N, F_req)."""
+    vdot, wdot, n, f, f_req, p_in, p_diss = acc
     out[0] = y[2]
     out[1] = y[3]
     out[2] = vdot
@@ -369,11 +417,25 @@ def sample(mode, y, u_cmd, pv):
     and mechanical_energy(), bit for bit (forces, positions and energy share one _trig call).
     """
     if pv[P_MECH] > 0.5:
-        acc = accelerations(mode, y, u_cmd, pv)
-        x2, z2 = mass_positions(y, pv)
-        return acc[2], acc[3], x2, z2, mechanical_energy(y, pv)
+        return _sample_ellipse(mode, y, u_cmd, pv)
+    return sample_sc(mode, y, u_cmd, pv, math.sin(y[1]), math.cos(y[1]))
+
+
+@njit(nogil=True)
+def _sample_ellipse(mode, y, u_cmd, pv):
+    """sample() of the ellipse mechanism."""
+    acc = accelerations(mode, y, u_cmd, pv)
+    x2, z2 = mass_positions(y, pv)
+    return acc[2], acc[3], x2, z2, mechanical_energy(y, pv)
+
+
+@njit(nogil=True)
+def sample_sc(mode, y, u_cmd, pv, st, ct):
+    """sample() with st = sin(y[1]) and ct = cos(y[1]) given (e.g. from sincos_near)."""
+    if pv[P_MECH] > 0.5:
+        return _sample_ellipse(mode, y, u_cmd, pv)
     # one _trig call for all of them (the outputs at 1 kHz cost as much as the steps)
-    st, ct, s = _trig(y[1], pv)
+    st, ct, s = _trig_sc(st, ct, pv)
     acc = _accelerations_geom(mode, y, u_cmd, pv, _geometry_trig(st, ct, s, pv))
     x2, z2 = _positions_trig(y, st, ct, s, pv)
     return acc[2], acc[3], x2, z2, _energy_trig(y, st, ct, s, pv)
