@@ -208,6 +208,34 @@ def _dense(t0, y0, k1, t1, y1, k7, work, t, out):
 
 
 @njit(nogil=True)
+def _dense_coeffs(t0, y0, k1, t1, y1, k7, work, rc):
+    """The coefficients of _dense() (rows r2..r5 of ``rc``, shape (4, NY)), once per step for
+    the output samples inside it."""
+    h = t1 - t0
+    for i in range(NY):
+        r2 = y1[i] - y0[i]
+        r3 = h * k1[i] - r2
+        rc[0, i] = r2
+        rc[1, i] = r3
+        rc[2, i] = r2 - h * k7[i] - r3
+        rc[3, i] = h * (-12715105075.0 / 11282082432.0 * k1[i]
+                        + 87487479700.0 / 32700410799.0 * work[1, i]
+                        - 10690763975.0 / 1880347072.0 * work[2, i]
+                        + 701980252875.0 / 199316789632.0 * work[3, i]
+                        - 1453857185.0 / 822651844.0 * work[4, i]
+                        + 69997945.0 / 29380423.0 * k7[i])
+
+
+@njit(nogil=True)
+def _dense_rc(t0, h, y0, rc, t, out):
+    """_dense() at time t from the coefficients of _dense_coeffs (Horner)."""
+    th = (t - t0) / h
+    th1 = 1.0 - th
+    for i in range(NY):
+        out[i] = y0[i] + th * (rc[0, i] + th1 * (rc[1, i] + th * (rc[2, i] + th1 * rc[3, i])))
+
+
+@njit(nogil=True)
 def _guard_at(which, mode, t0, y0, f0, t1, y1, f1, t, u, pv, ytmp, work):
     """Guard ``which`` (0: g_a, 1: g_b) on the step's dense output at time t."""
     _dense(t0, y0, f0, t1, y1, f1, work, t, ytmp)
@@ -346,6 +374,7 @@ def _integrate(y0, mode0, t0, t_end, pv, tu, uu, interp, t_out, rtol, h_init, ou
     err = np.empty(NY)
     ytmp = np.empty(NY)
     work = np.empty((6, NY))
+    rc = np.empty((4, NY))
     n_out = 0
     n_ev = 0
     if mode0 >= 0 and input_jumped:
@@ -463,12 +492,16 @@ def _integrate(y0, mode0, t0, t_end, pv, tu, uu, interp, t_out, rtol, h_init, ou
             t_new = t_ev
             hit_stop = False
         # outputs within (t, t_new]
+        have_rc = False
         while i_out < nt and t_out[i_out] <= t_new:
             if t_out[i_out] >= t_new:
                 for i in range(NY):
                     ytmp[i] = ynew[i]
             elif t_out[i_out] > t:
-                _dense(t, y, k1, t_new, ynew, k7, work, t_out[i_out], ytmp)
+                if not have_rc:
+                    _dense_coeffs(t, y, k1, t_new, ynew, k7, work, rc)
+                    have_rc = True
+                _dense_rc(t, t_new - t, y, rc, t_out[i_out], ytmp)
             else:
                 for i in range(NY):
                     ytmp[i] = y[i]
