@@ -400,7 +400,7 @@ def _integrate(y0, mode0, t0, t_end, pv, tu, uu, interp, t_out, rtol, h_init, ou
     cy = math.cos(y[1])
     n_steps = 0
     n_rej = 0
-    e_old = 1e-4
+    log_e_old = math.log(1e-4)
     zeno = 0
     cap = ev_t.shape[0]
     i_out = 0
@@ -585,8 +585,10 @@ def _integrate(y0, mode0, t0, t_end, pv, tu, uu, interp, t_out, rtol, h_init, ou
                     arm_b = gb > 0.0
             # next step size: PI control (Gustafsson; beta 0.04 as in Hairer's dopri5), which
             # rejects 411 instead of 681 of ~3700 steps in 10 s of Sec. 3.1
-            fac = 0.9 * max(e, 1e-10) ** -0.17 * e_old ** 0.04
-            e_old = max(e, 1e-4)
+            # (0.9 e^-0.17 e_old^0.04 by one log and one exp instead of two pow calls)
+            log_e = math.log(max(e, 1e-10))
+            fac = 0.9 * math.exp(-0.17 * log_e + 0.04 * log_e_old)
+            log_e_old = max(log_e, -9.210340371976184)     # log(1e-4)
             h_next = h_use * min(5.0, max(0.2, fac))
             h = max(h, h_next) if hit_stop else h_next
         if speed_drive:
