@@ -73,6 +73,8 @@ def program(command):
     words = shlex.split(command.replace('<this repo>', 'REPO'))
     if words[:3] == ['ros2', 'run', 'kf_board_ros']:
         words = words[3:]
+    if words[:3] == ['ros2', 'launch', 'kf_board_ros']:
+        return 'ros2 launch', words[3:]
     if words[0] in SHELL_WORDS:
         return None
     if words[:2] == ['python', '-m']:
@@ -82,6 +84,23 @@ def program(command):
         assert words[2] in by_module, f'README: python -m {words[2]}: no such executable'
         return by_module[words[2]], words[3:]
     return words[0], words[1:]
+
+
+def launch_arguments(name):
+    """The arguments a launch file of launch/ declares: DeclareLaunchArgument('NAME', ...)
+    calls and the names of its module-level ``ARGUMENTS`` table (name, default, text, ...)."""
+    path = ROOT / 'launch' / name
+    assert path.is_file(), f'README: no launch file {name}'
+    tree = ast.parse(path.read_text())
+    names = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Call) and getattr(node.func, 'id', None) == \
+                'DeclareLaunchArgument' and node.args and isinstance(node.args[0], ast.Constant):
+            names.add(node.args[0].value)
+        if isinstance(node, ast.Assign) and any(getattr(t, 'id', None) == 'ARGUMENTS'
+                                                for t in node.targets):
+            names |= {row.elts[0].value for row in node.value.elts}
+    return names
 
 
 def options(command):
@@ -102,6 +121,8 @@ def test_every_command_is_an_installed_executable_or_the_set_up():
         name, args = prog
         if name == 'bash':
             assert args[0] in ('run.sh', 'test.sh'), command
+        elif name == 'ros2 launch':
+            assert launch_arguments(args[0]) >= {a.split(':=')[0] for a in args[1:]}, command
         elif name.startswith('benchmarks/'):
             assert (ROOT / name).is_file(), command
         else:
