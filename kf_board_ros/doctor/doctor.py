@@ -179,6 +179,9 @@ class Heldout:
     windowed_chi2: dict[str, float]
     windowed_n: dict[str, int]
     excess: float
+    #: whitened windowed predictions per channel (yhat / sigma, the tail's samples in order):
+    #: two models' predictions on the same samples give the paired noise of a chi-square change
+    windowed_yhat: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)
 
     @property
     def windowed_total(self) -> float:
@@ -342,26 +345,28 @@ def _heldout(result, data: FitData) -> float:
 
 def _heldout_windowed(params: BoardParams, data: FitData, t_split: float,
                       sigma: Mapping[str, float], cfg: DoctorConfig
-                      ) -> tuple[dict[str, float], dict[str, int], float]:
+                      ) -> tuple[dict[str, float], dict[str, int], float,
+                                 dict[str, np.ndarray]]:
     """Chi-square of the held-out tail with the model fixed at ``params`` and only each
     shooting window's initial state (and the marker/encoder offsets) fitted: how well the
     model's dynamics follow data no fit saw, without the free run's drift (a crank phase or
     board speed error that grows over seconds). Returns (chi-square per channel, samples per
-    channel, excess of the whole tail over the noise in sd); empty dicts and inf when it
-    cannot be computed."""
+    channel, excess of the whole tail over the noise in sd, whitened predictions per
+    channel); empty dicts and inf when it cannot be computed."""
     try:
         tail = data.segment(t_split, data.t_end + 1.0)
         res = fit(tail, params, free={}, sigma=dict(sigma), window=cfg.window,
                   warmup_window=None, rtol=cfg.rtol, max_nfev=cfg.refit_nfev, workers=cfg.workers)
     except (IdentError, ModelError, np.linalg.LinAlgError, ValueError):
-        return {}, {}, math.inf
-    chi2, n = {}, {}
+        return {}, {}, math.inf, {}
+    chi2, n, yhat = {}, {}, {}
     for c in CHANNELS:
         tr = res.train[c]
         chi2[c] = float(np.sum(((tr.yhat - tr.y) / sigma[c]) ** 2))
         n[c] = int(tr.y.size)
+        yhat[c] = np.asarray(tr.yhat, dtype=float) / sigma[c]
     dof = max(res.n_data - res.n_params, 1)
-    return chi2, n, (float(res.rss) - dof) / math.sqrt(2.0 * dof)
+    return chi2, n, (float(res.rss) - dof) / math.sqrt(2.0 * dof), yhat
 
 
 def heldout_tests(result, params: BoardParams, data: FitData, t_split: float,
@@ -371,8 +376,26 @@ def heldout_tests(result, params: BoardParams, data: FitData, t_split: float,
         free = {c: float(v) for c, v in score(result, data)['rmse'].items()}
     except (IdentError, ModelError) as err:
         raise DiagnosisError(f'held-out prediction failed: {err}') from err
-    chi2, n, excess = _heldout_windowed(params, data, t_split, sigma, cfg)
-    return Heldout(free, chi2, n, excess)
+    chi2, n, excess, yhat = _heldout_windowed(params, data, t_split, sigma, cfg)
+    return Heldout(free, chi2, n, excess, yhat)
+
+
+def chi2_change_sd(base: Heldout, ext: Heldout, channel: str) -> float:
+    """The noise sd of the windowed chi-square change of ``channel`` from ``base`` to ``ext``.
+
+    Both models predict the same held-out samples, so their chi-squares share one noise
+    realisation: with d = (yhat_ext - yhat_base) / sigma per sample, chi2_base - chi2_ext =
+    sum(2 r d - d^2) for the base's whitened residual r, whose noise part has sd 2 |d| (paired
+    test). The unpaired sd of one chi-square, sqrt(2 n), is far larger (it counts the noise
+    both share: a 4 ms latency, 57 of 407 on slider_x, was 'same' against it) and is the
+    bound used where the predictions are not comparable (missing, or other samples).
+    """
+    unpaired = math.sqrt(2.0 * max(base.windowed_n.get(channel, 1), 1))
+    yb, ye = base.windowed_yhat.get(channel), ext.windowed_yhat.get(channel)
+    if yb is None or ye is None or yb.shape != ye.shape or yb.size == 0:
+        return unpaired
+    paired = 2.0 * float(np.sqrt(np.sum((ye - yb) ** 2)))
+    return min(paired, unpaired)
 
 
 def compare_heldout(base: Heldout, ext: Heldout, sigma: Mapping[str, float],
@@ -381,7 +404,8 @@ def compare_heldout(base: Heldout, ext: Heldout, sigma: Mapping[str, float],
     beyond the noise?
 
     Windowed test (windows' states refitted on the tail): the chi-square changes by more than
-    noise_z sd of the channel's chi-square (sqrt(2 n)) and by more than gain_min relative.
+    noise_z sd of that change (:func:`chi2_change_sd`: paired, both models on the same samples)
+    and by more than gain_min relative.
     Free run: the RMSE changes by more than the channel's noise sd, and by gain_min (better) or
     heldout_tolerance (worse) relative (a free run drifts: small relative changes are luck).
     A channel is better if the windowed test says so, or the free run does and the windowed
@@ -403,7 +427,7 @@ def compare_heldout(base: Heldout, ext: Heldout, sigma: Mapping[str, float],
             if we is None:
                 w_wor = True
             else:
-                noise = cfg.noise_z * math.sqrt(2.0 * max(base.windowed_n.get(c, 1), 1))
+                noise = cfg.noise_z * chi2_change_sd(base, ext, c)
                 w_imp = bool(wb - we > noise and we < (1.0 - cfg.gain_min) * wb)
                 w_wor = bool(we - wb > noise and we > (1.0 + cfg.gain_min) * wb)
                 w_gain = 1.0 - we / wb if wb > 0 else None
@@ -816,8 +840,8 @@ def diagnose(experiment, params0: BoardParams, *, calibration=None,
     # the base fit's window states, where a threshold effect can look absent
     ranked += [s for s in screens if s.effect in cfg.always_refit and s not in ranked]
     n = lin.n
-    chi2, nc, ex = _heldout_windowed(base_params, data, t_split, sigma, cfg)
-    base_h = Heldout(base_free_run, chi2, nc, ex)
+    chi2, nc, ex, yhat = _heldout_windowed(base_params, data, t_split, sigma, cfg)
+    base_h = Heldout(base_free_run, chi2, nc, ex, yhat)
     common['base_heldout'] = base_h
     base_hw = base_h.windowed_total
     inputs['heldout_windowed_base_chi2'] = base_hw
