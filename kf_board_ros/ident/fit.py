@@ -407,7 +407,7 @@ class _Problem:
         try:
             params = self.params0.replace(**changes)
         except ModelError as err:
-            raise FitError(f'parameters out of the model\'s range: {err}') from err
+            raise FitError(f"parameters out of the model's range: {err}") from err
         return params, meas
 
     def state(self, w: _Window, zs: np.ndarray, meas: Mapping[str, float]) -> np.ndarray:
@@ -706,8 +706,8 @@ def fit(data: FitData | object, params0: BoardParams,
         params0: known constants and starting values.
         free: parameter name -> (lo, hi) bounds or None (DEFAULT_BOUNDS); names are BoardParams
             fields or MEASUREMENT_PARAMS. ``mu_s`` is fitted as its excess over mu (bounds on
-            mu_s - mu, default (0, 1)), so it never falls below mu. None: :func:`default_free` (M, m, torque or
-            torque_gain, mu).
+            mu_s - mu, default (0, 1)), so it never falls below mu. None: :func:`default_free`
+            (M, m, torque or torque_gain, mu).
         fixed_total_mass: weighed M + m [kg] (or (value, se)); a prior residual.
         calibration: pulley result (prior residuals on M + m + wheel_inertia and the friction).
         offsets: measurement parameters added to ``free`` with default bounds.
@@ -762,6 +762,7 @@ def fit(data: FitData | object, params0: BoardParams,
         if refine:
             passes.append((window, data))
         prob = None
+        prob_window = None
         sol = None
         for i, (win, dat) in enumerate(passes):
             same = prob is not None and sol is not None and win == prob_window and \
