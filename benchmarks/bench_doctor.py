@@ -31,10 +31,11 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from kf_board_ros.doctor.alt_truth import ALT_TRUTHS, run_alt_trial  # noqa: E402
+from kf_board_ros.doctor.alt_truth import alt_trial_task, ALT_TRUTHS  # noqa: E402
 from kf_board_ros.doctor.doctor import diagnose  # noqa: E402
 from kf_board_ros.doctor.effects import EFFECT_IDS  # noqa: E402
-from kf_board_ros.doctor.trials import START, TrialError, make_trial  # noqa: E402
+from kf_board_ros.doctor.trials import (  # noqa: E402
+    make_trial, run_trials, START, TrialError)
 from kf_board_ros.ident.calibration import calibrate  # noqa: E402
 
 NEEDS_PULLEY = ('wheel_inertia', 'motor_torque_speed')
@@ -58,26 +59,30 @@ def one(rng, effect: str | None, duration: float, protocol: str):
 VERDICTS = ('right', 'none', 'unexplained', 'partial', 'false', 'error')
 
 
-def alt_table(names, trials: int, seed: int, duration: float) -> None:
-    """Print the confusion table over the alternative truths."""
+def alt_table(names, trials: int, seed: int, duration: float, scheduler: str | None = 'local',
+              workers: int | None = None) -> None:
+    """Print the confusion table over the alternative truths; the trials run through the
+    engine (kf_board_ros.engine: a local cluster of processes by default, or a Dask scheduler
+    address). Each trial is seeded from its key: the table is the same on any scheduler."""
     rows = {name: dict.fromkeys(VERDICTS, 0) for name in names}
     cpu = []
-    for row, name in enumerate(names):
-        for k in range(trials):
-            out = run_alt_trial(name, seed, row, k, duration)
-            v = out['verdict']
-            if v == 'skipped':
-                print(f'  [{seed},{row},{k}] {name:20s} skipped: {out["error"]}', flush=True)
-                continue
-            rows[name][v if v in rows[name] else 'error'] += 1
-            if 'cpu_s' in out:
-                cpu.append(out['cpu_s'])
-            gains = out.get('channel_gains') or {}
-            gtxt = ' '.join(f'{c}={g:+.2f}' for c, g in gains.items() if g is not None)
-            print(f'  [{seed},{row},{k}] {name:20s} -> {str(out.get("cause")):28s} {v:11s} '
-                  f'remaining={out.get("remaining")} ties={out.get("ties")} {gtxt} '
-                  f'cpu {out.get("cpu_s", float("nan")):.0f} s  {out.get("error", "")}',
-                  flush=True)
+    keys = [(name, seed, row, k, duration) for row, name in enumerate(names)
+            for k in range(trials)]
+    outs = run_trials(alt_trial_task, keys, scheduler=scheduler, workers=workers)
+    for (name, _, row, k, _), out in zip(keys, outs):
+        v = out['verdict']
+        if v == 'skipped':
+            print(f'  [{seed},{row},{k}] {name:20s} skipped: {out["error"]}', flush=True)
+            continue
+        rows[name][v if v in rows[name] else 'error'] += 1
+        if 'cpu_s' in out:
+            cpu.append(out['cpu_s'])
+        gains = out.get('channel_gains') or {}
+        gtxt = ' '.join(f'{c}={g:+.2f}' for c, g in gains.items() if g is not None)
+        print(f'  [{seed},{row},{k}] {name:20s} -> {str(out.get("cause")):28s} {v:11s} '
+              f'remaining={out.get("remaining")} ties={out.get("ties")} {gtxt} '
+              f'cpu {out.get("cpu_s", float("nan")):.0f} s  {out.get("error", "")}',
+              flush=True)
     print(f'\nconfusion table, alternative truths ({duration:g} s takes, {trials} trial(s) '
           'each; right = a right cause or a tie including it; false = a cause not there with '
           'remaining_discrepancy false)')
@@ -110,13 +115,19 @@ def main(argv=None) -> int:
                     help='confusion table over the alternative truths (alt_truth)')
     ap.add_argument('--truths', default=','.join(ALT_TRUTHS),
                     help='comma-separated alternative truths (with --alt)')
+    ap.add_argument('--scheduler', default='local',
+                    help='engine for the --alt trials: local (a cluster of processes on this '
+                         'machine, default), serial, threads, or a Dask scheduler address')
+    ap.add_argument('--workers', type=int, default=None,
+                    help='local worker processes (default: the cores)')
     args = ap.parse_args(argv)
     if args.alt:
         names = [n for n in args.truths.split(',') if n]
         unknown = [n for n in names if n not in ALT_TRUTHS]
         if unknown:
             ap.error(f'unknown truths {unknown}; known: {", ".join(ALT_TRUTHS)}')
-        alt_table(names, args.trials, args.seed, args.duration)
+        alt_table(names, args.trials, args.seed, args.duration, args.scheduler,
+                  args.workers)
         return 0
     rng = np.random.default_rng(args.seed)
 

@@ -664,6 +664,12 @@ def verdict(spec: AltSpec, report: Mapping) -> str:
     return 'false'
 
 
+def alt_trial_task(key: tuple) -> dict:
+    """:func:`run_alt_trial` of one key (name, seed, row, k, duration): the task an engine
+    (kf_board_ros.doctor.trials.run_trials) maps over a confusion table's trials."""
+    return run_alt_trial(*key)
+
+
 def run_alt_trial(name: str, seed: int, row: int, k: int, duration: float = 10.0,
                   config=None) -> dict:
     """One blind trial of the confusion table (a plain, picklable function: an engine may
