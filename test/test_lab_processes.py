@@ -82,11 +82,21 @@ def test_the_described_twin_driver_and_recorder_are_ready_from_the_graph(tmp_pat
                            match=r"/idle/motor_driver_node in lifecycle state 'active'"):
             sup.wait_ready(idle, 5)
         assert sup.probe.lifecycle_state('/idle/motor_driver_node') == 'unconfigured'
+        # ready means recording: a recorder stopped the moment it is ready holds a message of
+        # each waited-for topic (a pulley take of 2 s once ran before the first pose matched)
+        quick = processes.recorder('quick', tmp_path / 'quick', wait_for=('board/pose',
+                                                                         'joint_states'))
+        assert [r.kind for r in quick.readiness] == ['topic']
+        sup.start_process(quick)
+        sup.wait_ready(quick, 120)
+        assert sup.stop(quick.name) == 0
         sup.watch(1.0)
         assert sup.stop(rec.name) == 0
     from kf_board_ros.bag.reader import read_experiment
     exp = read_experiment(bag, '/kf_board')
     assert len(exp.series('board/pose')) > 20 and len(exp.series('joint_states')) > 20
+    first = read_experiment(tmp_path / 'quick', '/kf_board')
+    assert len(first.series('board/pose')) >= 1 and len(first.series('joint_states')) >= 1
 
 
 def _launch_files():

@@ -226,17 +226,18 @@ def recorder(name: str, output: Any, *, plant_namespace: Any = NAMESPACE,
              wait_for: Sequence[str] = ('board/pose', 'joint_states')) -> Process:
     """A recorder of the plant topics (+ ``topics``) into bag ``output``.
 
-    Ready when the graph shows it subscribing each topic of ``wait_for`` (relative: under
-    ``plant_namespace``); it subscribes a topic once it discovered a publisher, and a run
-    started before that would be recorded without its first seconds."""
+    Ready when its ``~/ready`` topic says it has recorded a message of each topic of
+    ``wait_for`` (relative: under ``plant_namespace``). Its subscription in the graph is not
+    enough: matching it with the publisher takes seconds more on a busy machine, and a run
+    (a pulley take of 2 s) started before that was recorded without a single pose."""
     params: dict[str, Any] = {'output': output, 'plant_namespace': plant_namespace}
     if topics:
         params['topics'] = list(topics)
     node = f'recorder_{name}'
-    ready = (Ready('subscribed', f'/{node}',
-                   topics=tuple(t if t.startswith('/') else _ns_topic(plant_namespace, t)
-                                for t in wait_for)),) \
-        if wait_for else ()
+    waited = [t if t.startswith('/') else _ns_topic(plant_namespace, t) for t in wait_for]
+    if waited:
+        params['ready_topics'] = waited
+    ready = (Ready('topic', f'/{node}/ready', 'std_msgs/msg/Empty'),) if waited else ()
     return Process(node, 'recorder', 'kf_board_ros.ros.recorder_node', node_name=node,
                    parameters=params, readiness=ready, role=f'the recorder of {name}')
 

@@ -45,7 +45,7 @@ NODE_PARAMETER_NAMES = frozenset({
     'restamp', 'window', 'fit_period', 'params_out', 'total_mass',
     'calibration_mass', 'calibration_mass_se', 'command_at_effort', 'plant_namespace',
     'flush_period', 'min_free_bytes', 'fsync', 'depth', 'delay', 'wait_for_subscribers',
-    'recover', 'start_delay',
+    'recover', 'start_delay', 'ready_topics',
     # torque profile of an experiment (staircase): times [s] and commanded torques [N m]
     'torque_profile_times', 'torque_profile_values',
     # board_viz_node

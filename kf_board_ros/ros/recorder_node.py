@@ -9,6 +9,9 @@ Parameters (all read once at start):
   min_free_bytes (int)   refuse to start with less free disk space (default 16 MiB).
   fsync (bool)           also fsync on every flush (survives power loss; default false).
   depth (int)            subscription queue depth (default 1000).
+  ready_topics (string[]) absolute topics: once each has a recorded message, the recorder
+                         publishes std_msgs/Empty on ``~/ready`` (and again every flush
+                         period), so a supervisor knows from the graph that the recording runs.
 
 Bag timestamps are the middleware's receive times (``received_timestamp`` of the message info,
 system time), or the ROS clock under ``use_sim_time``.
@@ -33,13 +36,15 @@ from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
 from rclpy.qos import (
     DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy)
+from std_msgs.msg import Empty
 
 from kf_board_ros.bag.errors import BagWriteError
 from kf_board_ros.bag.experiment import SENSOR_DATA_TOPICS, TOPIC_TYPES, full_topic
 from kf_board_ros.bag.writer import STORAGES, BagSink, make_qos, sensor_data_qos
 from kf_board_ros.ros._shell import run, ShellNode
 
-READ_ONLY = ('output', 'storage', 'plant_namespace', 'topics', 'min_free_bytes', 'fsync', 'depth')
+READ_ONLY = ('output', 'storage', 'plant_namespace', 'topics', 'min_free_bytes', 'fsync', 'depth',
+             'ready_topics')
 
 
 def message_class(msgtype: str):
@@ -103,6 +108,9 @@ class RecorderNode(ShellNode, Node):
         self.declare_parameter('depth', 1000, ParameterDescriptor(
             description='subscription queue depth', read_only=True,
             integer_range=[IntegerRange(from_value=1, to_value=100000, step=1)]))
+        self.declare_parameter('ready_topics', [''], ParameterDescriptor(
+            description='absolute topics whose first recorded message makes ~/ready publish',
+            read_only=True))
         self.refuse_unknown_parameters()
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
@@ -127,6 +135,9 @@ class RecorderNode(ShellNode, Node):
                             fallback=sensor_data_qos() if sensor else make_qos(True, 10))
         self._pending = [t for t in gp('topics').value if t and t not in self._subscribed]
         self._discovery_timer = self.create_timer(0.25, self.discovery_callback)
+        self._ready_topics = [t for t in gp('ready_topics').value if t]
+        self._ready_pub = self.create_publisher(Empty, '~/ready', 10) if self._ready_topics \
+            else None
         self._flush_timer = self.create_timer(gp('flush_period').value, self.flush_callback)
 
     def _on_set_parameters(self, params) -> SetParametersResult:
@@ -170,10 +181,13 @@ class RecorderNode(ShellNode, Node):
             stamp = info.get('received_timestamp') or 0
             if stamp <= 0 or clock.ros_time_is_active:
                 stamp = clock.now().nanoseconds
-            if not self.sink.has_topic(topic):
+            first = not self.sink.has_topic(topic)
+            if first:
                 self._add_to_bag(topic)
                 self.get_logger().info(f'first message on {topic}')
             self.sink.write(topic, stamp, raw)
+            if first:
+                self.publish_ready()
         return message_callback
 
     def discovery_callback(self) -> None:
@@ -198,6 +212,14 @@ class RecorderNode(ShellNode, Node):
 
     def flush_callback(self) -> None:
         self.sink.flush()
+        self.publish_ready()
+
+    def publish_ready(self) -> None:
+        """``~/ready`` once every ready topic has a recorded message (repeated: a late
+        subscriber sees it too)."""
+        if self._ready_pub is not None and self.sink.is_open and all(
+                self.sink.has_topic(t) for t in self._ready_topics):
+            self._ready_pub.publish(Empty())
 
     def close(self) -> None:
         """Finish the bag (idempotent); log what was written."""
