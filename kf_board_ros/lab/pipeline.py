@@ -204,13 +204,19 @@ class LabPipeline:
             namespace=NAMESPACE, server_address='127.0.0.1', local_address='127.0.0.1',
             command_port=self.ports['natnet_command'], data_port=self.ports['natnet_data'],
             multicast=True, multicast_group=group)
+        self._start_driver_and_mocap(driver, mocap, 'the EV3 emulator', 'the NatNet emulator')
+        self._end('lab', t)
+
+    def _start_driver_and_mocap(self, driver: processes.Process, mocap: processes.Process,
+                                brick: str, motive: str) -> None:
+        """Start motor_driver_node and mocap_node; wait until the graph shows both ready
+        (``brick``, ``motive``: what they connect to, for the messages)."""
         self.sup.start_process(driver)
         self.sup.start_process(mocap)
-        self.sup.wait_ready(driver, 60, 'connecting motor_driver_node to the EV3 emulator')
-        self.sup.wait_ready(mocap, 60, 'connecting mocap_node to the NatNet emulator')
+        self.sup.wait_ready(driver, 60, f'connecting motor_driver_node to {brick}')
+        self.sup.wait_ready(mocap, 60, f'connecting mocap_node to {motive}')
         self._progress('  motor_driver_node and mocap_node active, crank state and board pose '
                        'arriving')
-        self._end('lab', t)
 
     def _profile_file(self, name: str, source: Path) -> tuple[Path, TorqueProfile]:
         profile = TorqueProfile.from_file(source).scaled(self.o.time_scale)

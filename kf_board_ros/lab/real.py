@@ -118,12 +118,7 @@ class RealLabPipeline(LabPipeline):
             namespace=NAMESPACE, server_address=m.server_address,
             local_address=m.local_address, command_port=m.command_port,
             data_port=m.data_port, multicast=m.multicast, multicast_group=m.multicast_group)
-        self.sup.start_process(driver)
-        self.sup.start_process(mocap)
-        self.sup.wait_ready(driver, 60, 'connecting motor_driver_node to the brick')
-        self.sup.wait_ready(mocap, 60, 'connecting mocap_node to Motive')
-        self._progress('  motor_driver_node and mocap_node active, crank state and board pose '
-                       'arriving')
+        self._start_driver_and_mocap(driver, mocap, 'the brick', 'Motive')
         ages = self.sup.probe.stamp_ages(f'{NAMESPACE}/board/pose',
                                          processes.POSE, 1.0)
         if not ages:
