@@ -32,15 +32,17 @@
   <exec_depend>python3-serial</exec_depend>
   <exec_depend>ament_index_python</exec_depend>
   <exec_depend>python3-numba</exec_depend>
-  <exec_depend>python3-threadpoolctl</exec_depend>
+  <!-- threadpoolctl (BLAS thread limits, kf_board_ros/threads.py) has no rosdep key (rosdistro
+       rosdep/python.yaml, 2026-08): pip install threadpoolctl; without it the limit falls back
+       to the OMP/OPENBLAS/MKL_NUM_THREADS environment variables -->
   <!-- the launch files (launch/*.launch.py, kf_board_ros/lab/launching.py) -->
   <exec_depend>launch</exec_depend>
   <exec_depend>launch_ros</exec_depend>
   <!-- bags: rosbags is on PyPI only (rosdep pip key); the bag code also imports ruamel.yaml and
-       lz4 (MCAP chunks) directly, and zstd through rosbags' own backports.zstd dependency -->
+       lz4 (MCAP chunks) directly. lz4 has no rosdep key: pip installs it with rosbags (a
+       dependency of rosbags, as are backports.zstd and apsw) -->
   <exec_depend>python3-rosbags-pip</exec_depend>
   <exec_depend>python3-ruamel.yaml</exec_depend>
-  <exec_depend>python3-lz4</exec_depend>
   <!-- optional imports, used when present: apsw (rosbags' sqlite3 errors), hid (EV3 over USB,
        pip install hidapi), dask (distributed sweeps) -->
 

@@ -8,13 +8,21 @@ ROOT = Path(__file__).resolve().parents[1]
 #: import name -> rosdep key, where they differ (ROS packages are imported by their name)
 KEYS = {'numpy': 'python3-numpy', 'scipy': 'python3-scipy', 'yaml': 'python3-yaml',
         'matplotlib': 'python3-matplotlib', 'serial': 'python3-serial',
-        'numba': 'python3-numba', 'threadpoolctl': 'python3-threadpoolctl',
+        'numba': 'python3-numba',
         'rosbags': 'python3-rosbags-pip',
-        'ruamel': 'python3-ruamel.yaml', 'lz4': 'python3-lz4',
+        'ruamel': 'python3-ruamel.yaml',
+        'lz4': 'python3-rosbags-pip',            # no rosdep key: a dependency of rosbags
         'backports': 'python3-rosbags-pip',      # backports.zstd, a dependency of rosbags
         'pytest': 'python3-pytest', 'hypothesis': 'python3-hypothesis'}
 #: imported inside ``try: ... except ImportError`` only: used when present
-OPTIONAL = {'apsw', 'hid', 'dask'}
+OPTIONAL = {'apsw', 'hid', 'dask', 'threadpoolctl'}
+#: the non-ROS keys of package.xml that rosdep resolves, as ros/rosdistro rosdep/python.yaml
+#: listed them (checked 2026-12-17 against its 2026-08-22 head; python3-lz4 and
+#: python3-threadpoolctl are not keys there, so they must not be declared)
+ROSDEP_PYTHON_KEYS = {'python3-numpy', 'python3-scipy', 'python3-yaml', 'python3-matplotlib',
+                      'python3-serial', 'python3-numba', 'python3-rosbags-pip',
+                      'python3-ruamel.yaml', 'python3-pytest', 'python3-pytest-timeout',
+                      'python3-hypothesis'}
 STDLIB = set(sys.stdlib_module_names) | {'compression'}   # compression.zstd: Python 3.14
 
 
@@ -52,3 +60,10 @@ def test_every_import_of_the_package_is_an_exec_depend():
 def test_bags_need_rosbags_from_pip():
     assert 'python3-rosbags-pip' in declared('exec_depend')
     assert 'rosbags' in (ROOT / 'requirements.txt').read_text()
+
+
+def test_every_python_key_is_a_rosdep_key():
+    """An unknown key makes `rosdep install --from-paths src` fail for the whole workspace."""
+    keys = {k for k in declared('exec_depend', 'depend', 'test_depend')
+            if k.startswith('python3-')}
+    assert keys <= ROSDEP_PYTHON_KEYS, f'not rosdep keys: {sorted(keys - ROSDEP_PYTHON_KEYS)}'
