@@ -358,54 +358,78 @@ STAGE_FIGURES = (('identify/fit.png', 'identify: the fit'),
                  ('doctor/heldout.png', 'doctor: held-out prediction, base vs extended'))
 
 
-def write_report(result: Any, options: Any, pipeline: Any | None = None) -> Path:
-    """Write RUN/report.md (+ PNGs, report.json) from a LabResult; return the markdown path.
+@dataclasses.dataclass(frozen=True)
+class Outcome:
+    """What a lab run concluded, for the report's verdict and its report.json.
 
-    ``options``: the LabOptions (its ``experiment`` file describes the take; may be None);
-    ``pipeline``: gives ``twin_params()``, ``predictions`` and ``validation_data`` (None: no
-    twin columns, no validation figure)."""
-    run = Path(result.run_dir)
-    doctor = result.doctor_report or {}
-    ident = result.identify_report or {}
-    truth = result.truth
+    hidden: the lab's hidden effects (empty on a real rig); cause: the doctor's; ties: the
+    effects the doctor reports as explaining the data equally well; verdict: 'MATCH',
+    'MATCH (equally explained)', 'MISMATCH' or None (a real rig: no truth to judge by);
+    gain: 1 - RMSE(extended) / RMSE(before); gain_extension: 1 - RMSE(extended) /
+    RMSE(identified) (held-out board x of the validation run).
+    """
+
+    hidden: list[str]
+    cause: Any
+    ties: list[str]
+    verdict: str | None
+    gain: float
+    gain_extension: float
+
+
+def outcome_of(result: Any, doctor: dict[str, Any]) -> Outcome:
+    """The Outcome of a LabResult given the doctor's report.json."""
     hidden = list(result.hidden_effects)
     cause = doctor.get('cause')
     ties = list(doctor.get('equally_explained_by') or [])
     # a hidden effect the doctor reports as explaining the data equally well (BIC within its
     # tie margin: e.g. floor_slope and direction_dependent_friction at one operating point)
     # a real rig (real_lab) has no hidden truth: the doctor's cause is reported, no verdict
-    verdict = None if truth is None else 'MATCH' if cause in hidden else \
+    verdict = None if result.truth is None else 'MATCH' if cause in hidden else \
         'MATCH (equally explained)' if set(ties) & set(hidden) else 'MISMATCH'
     s = result.scores
-    gain_total = gain(s.get('before', float('nan')), s.get('extended', float('nan')))
-    gain_ext = gain(s.get('identified', float('nan')), s.get('extended', float('nan')))
-    take = take_of(result, options, doctor)
-    named = (f'- Cause named by the doctor: **{cause}** '
-             f'(discrepancy detected: {doctor.get("discrepancy_detected")})'
-             + (f', equally explained by {", ".join(ties)}' if ties else ''))
-    verdict_lines = [named] if verdict is None else [
-        f'- Hidden cause (the lab\'s truth): **{", ".join(hidden) or "none"}**',
-        named + f' -> **{verdict}**']
-    lines = [
-        '# Virtual lab report' if truth is not None else '# Lab report', '',
+    nan = float('nan')
+    return Outcome(hidden, cause, ties, verdict,
+                   gain(s.get('before', nan), s.get('extended', nan)),
+                   gain(s.get('identified', nan), s.get('extended', nan)))
+
+
+def _head_lines(run: Path, virtual: bool) -> list[str]:
+    """Title, run directory and time, links to the stage reports."""
+    return [
+        '# Virtual lab report' if virtual else '# Lab report', '',
         f'Run: `{run}`, {datetime.datetime.now(datetime.timezone.utc):%Y-%m-%d %H:%M:%S} UTC.',
         '', 'Stage reports: ' + _link(run, 'identify/report.md', 'identification report')
         + ', ' + _link(run, 'doctor/report.md', 'model doctor report') + '.',
-        '',
+        '']
+
+
+def _verdict_lines(result: Any, doctor: dict[str, Any], outcome: Outcome, take: Take
+                   ) -> list[str]:
+    """The '## Verdict' section: the take, the cause (and the hidden one), RMSEs and gains."""
+    ties = outcome.ties
+    named = (f'- Cause named by the doctor: **{outcome.cause}** '
+             f'(discrepancy detected: {doctor.get("discrepancy_detected")})'
+             + (f', equally explained by {", ".join(ties)}' if ties else ''))
+    cause_lines = [named] if outcome.verdict is None else [
+        f'- Hidden cause (the lab\'s truth): **{", ".join(outcome.hidden) or "none"}**',
+        named + f' -> **{outcome.verdict}**']
+    s = result.scores
+    lines = [
         '## Verdict', '',
         f'- Identification take: {take.describe()}.',
-        *verdict_lines,
+        *cause_lines,
         f'- Held-out RMSE of board x (validation run, open loop): before '
         f'{_fmt(s.get("before"), 1e3)} mm, identified {_fmt(s.get("identified"), 1e3)} mm, '
         f'identified + extended {_fmt(s.get("extended"), 1e3)} mm',
-        f'- **Gain: {_fmt(gain_total, 1, 3)}**, defined as 1 - RMSE(after) / RMSE(before): the '
-        'held-out RMSE of board x on the validation run (which identify and the doctor never '
-        "saw), after = the identified + extended twin, before = the twin's own parameters "
-        'file. 1 = the misfit is gone, 0 = no better, < 0 = worse.',
+        f'- **Gain: {_fmt(outcome.gain, 1, 3)}**, defined as 1 - RMSE(after) / RMSE(before): '
+        'the held-out RMSE of board x on the validation run (which identify and the doctor '
+        "never saw), after = the identified + extended twin, before = the twin's own "
+        'parameters file. 1 = the misfit is gone, 0 = no better, < 0 = worse.',
         "- Other ratios (not the gain above): the extension's share, 1 - RMSE(extended) / "
-        f"RMSE(identified) on the same run: {_fmt(gain_ext, 1, 3)}; the doctor's held-out "
-        "score (its report's `gain`: 1 - extended / base model RMSE on the held-out tail of "
-        f'the identification run): {_fmt(doctor.get("gain"), 1, 3)}.',
+        f'RMSE(identified) on the same run: {_fmt(outcome.gain_extension, 1, 3)}; the '
+        "doctor's held-out score (its report's `gain`: 1 - extended / base model RMSE on the "
+        f'held-out tail of the identification run): {_fmt(doctor.get("gain"), 1, 3)}.',
         '- Held-out RMSE averaged over each crank revolution (walking progress, insensitive to '
         'the phase within a cycle): ' + (', '.join(
             f'{k} {_fmt(v, 1e3)} mm' for k, v in result.cycle_scores.items()) or '-'),
@@ -414,16 +438,85 @@ def write_report(result: Any, options: Any, pipeline: Any | None = None) -> Path
         lines.append('- Live twins (sim_node) beside the replayed validation run, RMSE of board '
                      'x: ' + ', '.join(f'{k} {_fmt(v, 1e3)} mm'
                                        for k, v in result.live_scores.items()))
+    return lines
+
+
+def _parameter_lines(result: Any, ident: dict[str, Any], pipeline: Any | None) -> list[str]:
+    """The '## Parameters' section: the truth, the three twins and identify's intervals."""
     params = {}
     if pipeline is not None:
         try:
             params = pipeline.twin_params()
         except (OSError, ValueError, AssertionError):
             params = {}
-    lines += ['', '## Parameters', '']
-    lines += parameter_table(truth.params if truth else None, params, ident)
-    lines += ['', "Units SI (- : dimensionless). Intervals: identify's, conditional on the "
-              'fixed parameters; "not determined": the data do not bound it.']
+    truth = result.truth
+    return (['', '## Parameters', '']
+            + parameter_table(truth.params if truth else None, params, ident)
+            + ['', "Units SI (- : dimensionless). Intervals: identify's, conditional on the "
+               'fixed parameters; "not determined": the data do not bound it.'])
+
+
+def _figure_lines(run: Path, figures: list[Path]) -> list[str]:
+    """The '## Figures' section: the report's own figures, then the stages' ones written."""
+    embedded = [(p.name, p.stem.replace('_', ' ')) for p in figures]
+    embedded += [(rel, label) for rel, label in STAGE_FIGURES if (run / rel).exists()]
+    if not embedded:
+        return []
+    lines = ['', '## Figures', '']
+    for rel, label in embedded:
+        lines += [f'![{label}]({rel})', '']
+    return lines
+
+
+def _file_lines(result: Any, run: Path) -> list[str]:
+    """The '## Files' section (bags, parameter files, JSON reports, logs) and stage times."""
+    lines = ['', '## Files', '']
+    for name, bag in result.bags.items():
+        lines.append(f'- bag `{name}`: `{bag}`')
+    for label, path in (('identified parameters', result.identified_yaml),
+                        ('extended parameters', result.extended_yaml),
+                        ('identification report (JSON)', run / 'identify' / 'report.json'),
+                        ('doctor report (JSON)', run / 'doctor' / 'report.json'),
+                        ('hidden truth', run / 'truth' / 'truth.yaml' if result.truth else None),
+                        ('child logs', run / 'logs')):
+        if path is not None:
+            lines.append(f'- {label}: `{path}`')
+    if result.stage_times:
+        lines += ['', '## Stage times', '', ' | '.join(
+            f'{k} {v:.1f} s' for k, v in result.stage_times.items())]
+    return lines
+
+
+def _summary(result: Any, doctor: dict[str, Any], outcome: Outcome, figures: list[Path]
+             ) -> dict[str, Any]:
+    """The content of RUN/report.json."""
+    return {
+        'hidden_effects': outcome.hidden, 'cause': outcome.cause,
+        'equally_explained_by': outcome.ties,
+        'match': None if outcome.verdict is None else outcome.verdict.startswith('MATCH'),
+        'heldout_rmse_m': result.scores, 'heldout_cycle_rmse_m': result.cycle_scores,
+        'gain': outcome.gain,
+        'gain_definition': '1 - heldout_rmse_m.extended / heldout_rmse_m.before',
+        'gain_extension': outcome.gain_extension, 'doctor_gain': doctor.get('gain'),
+        'live_rmse_m': result.live_scores,
+        'figures': [str(p) for p in figures], 'bags': {k: str(v) for k, v in result.bags.items()},
+        'stage_times_s': result.stage_times,
+    }
+
+
+def write_report(result: Any, options: Any, pipeline: Any | None = None) -> Path:
+    """Write RUN/report.md (+ PNGs, report.json) from a LabResult; return the markdown path.
+
+    ``options``: the LabOptions (its ``experiment`` file describes the take; may be None);
+    ``pipeline``: gives ``twin_params()``, ``predictions`` and ``validation_data`` (None: no
+    twin columns, no validation figure)."""
+    run = Path(result.run_dir)
+    doctor = result.doctor_report or {}
+    outcome = outcome_of(result, doctor)
+    take = take_of(result, options, doctor)
+    lines = _head_lines(run, result.truth is not None)
+    lines += _verdict_lines(result, doctor, outcome, take)
+    lines += _parameter_lines(result, result.identify_report or {}, pipeline)
     ranking = ranking_table(doctor)
     if ranking:
         lines += ['', '## Doctor ranking (refits on the identification run)', ''] + ranking
@@ -431,37 +524,10 @@ def write_report(result: Any, options: Any, pipeline: Any | None = None) -> Path
     figures = []
     if pipeline is not None and getattr(pipeline, 'predictions', None):
         figures = _plots(pipeline.validation_data, pipeline.predictions, run)
-    embedded = [(p.name, p.stem.replace('_', ' ')) for p in figures]
-    embedded += [(rel, label) for rel, label in STAGE_FIGURES if (run / rel).exists()]
-    if embedded:
-        lines += ['', '## Figures', '']
-        for rel, label in embedded:
-            lines += [f'![{label}]({rel})', '']
-    lines += ['', '## Files', '']
-    for name, bag in result.bags.items():
-        lines.append(f'- bag `{name}`: `{bag}`')
-    for label, path in (('identified parameters', result.identified_yaml),
-                        ('extended parameters', result.extended_yaml),
-                        ('identification report (JSON)', run / 'identify' / 'report.json'),
-                        ('doctor report (JSON)', run / 'doctor' / 'report.json'),
-                        ('hidden truth', run / 'truth' / 'truth.yaml' if truth else None),
-                        ('child logs', run / 'logs')):
-        if path is not None:
-            lines.append(f'- {label}: `{path}`')
-    if result.stage_times:
-        lines += ['', '## Stage times', '', ' | '.join(
-            f'{k} {v:.1f} s' for k, v in result.stage_times.items())]
+    lines += _figure_lines(run, figures)
+    lines += _file_lines(result, run)
     md = run / 'report.md'
     md.write_text('\n'.join(lines) + '\n')
-    summary = {
-        'hidden_effects': hidden, 'cause': cause, 'equally_explained_by': ties,
-        'match': None if verdict is None else verdict.startswith('MATCH'),
-        'heldout_rmse_m': s, 'heldout_cycle_rmse_m': result.cycle_scores, 'gain': gain_total,
-        'gain_definition': '1 - heldout_rmse_m.extended / heldout_rmse_m.before',
-        'gain_extension': gain_ext, 'doctor_gain': doctor.get('gain'),
-        'live_rmse_m': result.live_scores,
-        'figures': [str(p) for p in figures], 'bags': {k: str(v) for k, v in result.bags.items()},
-        'stage_times_s': result.stage_times,
-    }
+    summary = _summary(result, doctor, outcome, figures)
     (run / 'report.json').write_text(json.dumps(summary, indent=2, default=str))
     return md
