@@ -51,8 +51,9 @@ def test_draw_truth_one_effect_in_range(effect):
     assert truth.effects == [effect]
     field = EFFECT_FIELDS[effect]
     low, high = EFFECT_RANGES[effect]
-    value = truth.params.mu_static - truth.params.mu if effect == 'static_friction' else \
-        abs(getattr(truth.params, field))
+    # static friction: the relative excess (mu_s - mu) / mu, as the doctor's magnitude
+    value = (truth.params.mu_static - truth.params.mu) / truth.params.mu \
+        if effect == 'static_friction' else abs(getattr(truth.params, field))
     assert low <= value <= high
     for key in ('M', 'm', 'mu'):
         ratio = getattr(truth.params, key) / getattr(base, key)

@@ -6,10 +6,10 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 from kf_board_ros.model.errors import ParameterError
-from kf_board_ros.model.params import BoardParams, field_names, NODE_PARAMETER_NAMES
+from kf_board_ros.model.params import BoardParams, field_names
 from kf_board_ros.model.simulator import BoardStepper
 from kf_board_ros.ros._twin import (
-    check_unknown_parameters, MODEL_CHOICES, MODEL_RANGES, model_field_kinds,
+    MODEL_CHOICES, MODEL_RANGES, model_field_kinds,
     model_params_from_values, NODE_PARAMETERS, node_parameter_error, NS_PER_S, SimTimePacer,
     Twin, WallClockSync)
 
@@ -199,13 +199,6 @@ def test_garbage_node_values_are_refused_by_name_or_valid(name, value):
         assert 0 < value <= 100
     else:
         assert isinstance(value, str) and value.strip()
-
-
-def test_unknown_parameters_are_found():
-    allowed = NODE_PARAMETER_NAMES
-    assert check_unknown_parameters(['M', 'rate', 'use_sim_time', 'qos_overrides./clock.x',
-                                     'max_torque'], allowed=allowed) is None
-    assert check_unknown_parameters(['M', 'mu_k'], allowed=allowed) == 'mu_k'
 
 
 # --------------------------------------------------------------------------- time

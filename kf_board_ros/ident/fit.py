@@ -42,33 +42,22 @@ from scipy.optimize import least_squares
 from kf_board_ros.ident.calibration import CalibrationResult
 from kf_board_ros.ident.data import CHANNELS, FitData, noise_estimate, prepare
 from kf_board_ros.ident.errors import DataError, FitError
+from kf_board_ros.model import registry
 from kf_board_ros.model.errors import ModelError
 from kf_board_ros.model.params import BoardParams, field_names
 from kf_board_ros.model.simulator import simulate
 
-MEASUREMENT_PARAMS = ('slider_offset_x', 'slider_offset_z', 'encoder_offset')
+MEASUREMENT_PARAMS = tuple(p.name for p in registry.MEASUREMENT_PARAMETERS)
 DEFAULT_OFFSETS = MEASUREMENT_PARAMS
 #: parameters that scale together with the masses (the equations are homogeneous in them)
-SCALE_GROUP = ('M', 'm', 'torque', 'torque_gain', 'I', 'd_c', 'wheel_inertia',
-               'viscous_friction', 'motor_torque_speed')
-#: default bounds (physical units)
+SCALE_GROUP = tuple(p.name for p in registry.PARAMETERS if p.scale_group)
+#: default bounds (physical units; mu_s: of its excess over mu), from the registry
 DEFAULT_BOUNDS: Mapping[str, tuple[float, float]] = {
-    'M': (1e-3, 10.0), 'm': (1e-3, 10.0), 'torque': (1e-4, 10.0), 'torque_gain': (0.02, 50.0),
-    'mu': (1e-4, 2.0), 'mu_s': (0.0, 1.0), 'd_c': (1e-6, 1.0), 'I': (1e-8, 1e-2),
-    'r': (1e-3, 0.2), 'l': (5e-3, 0.5), 'slider_angle': (-1.5, 1.5),
-    'viscous_friction': (0.0, 20.0), 'mu_backward_delta': (-0.5, 0.5),
-    'floor_slope': (-0.2, 0.2), 'sensor_latency': (-0.03, 0.03), 'wheel_inertia': (0.0, 5.0),
-    'rod_mass_fraction': (0.0, 0.9), 'guide_friction': (0.0, 2.0),
-    'motor_torque_speed': (0.0, 0.5), 'slider_offset_x': (-0.2, 0.2),
-    'slider_offset_z': (-0.2, 0.2), 'encoder_offset': (-math.pi, math.pi),
-}
+    name: p.fit_bounds for name, p in registry.PARAMETER.items() if p.fit_bounds is not None}
 #: typical scale of linearly scaled parameters
 LINEAR_SCALE: Mapping[str, float] = {
-    'slider_offset_x': 0.01, 'slider_offset_z': 0.01, 'encoder_offset': 0.1, 'mu_s': 0.01,
-    'sensor_latency': 0.005, 'floor_slope': 0.01, 'mu_backward_delta': 0.01,
-    'viscous_friction': 0.1, 'wheel_inertia': 0.01, 'rod_mass_fraction': 0.1,
-    'guide_friction': 0.05, 'motor_torque_speed': 0.001, 'slider_angle': 0.05,
-}
+    name: p.linear_scale for name, p in registry.PARAMETER.items()
+    if p.linear_scale is not None}
 _STATE_SCALE = np.array([1e-3, 1e-2, 1e-2, 0.1])  # nuisance units: x1, theta, v, omega
 # weak prior of the window states around the data estimates, sd in nuisance units (5 mm,
 # 0.2 rad, 0.1 m/s, 3 rad/s): the crank speed relaxes within I / d_c (~2 ms), so omega_w is

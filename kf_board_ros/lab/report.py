@@ -12,6 +12,7 @@ import numpy as np
 
 from kf_board_ros.lab.compare import gain
 from kf_board_ros.lab.errors import StageError
+from kf_board_ros.model import registry
 
 LABELS = {'before': 'twin before (its own parameters)',
           'identified': 'twin identified (base model)',
@@ -61,42 +62,27 @@ def _fmt(value: Any, scale: float = 1.0, digits: int = 4) -> str:
     return '-' if value is None else str(value)
 
 
-# Units of the parameters the report shows: the base model's here, every effect parameter's
-# from the doctor's catalogue (kf_board_ros.doctor.effects, where each is defined once).
-_BASE_UNITS = {'M': 'kg', 'm': 'kg', 'mu': '-', 'u': 'N m', 'torque': 'N m', 'torque_gain': '-',
-               'r': 'm', 'l': 'm', 'I': 'kg m^2', 'd_c': 'N m s', 'g': 'm/s^2',
-               'slider_angle': 'rad', 'x1_0': 'm', 'theta_0': 'rad', 'v_0': 'm/s',
-               'omega_0': 'rad/s',
-               # identify's measurement parameters (marker offsets, encoder zero)
-               'slider_offset_x': 'm', 'slider_offset_z': 'm', 'encoder_offset': 'rad'}
-_MEANINGS = {
-    'M': 'board mass', 'm': 'internal (slider) mass', 'mu': 'kinetic friction coefficient',
-    'u': "applied crank torque at the take's command level (identify)",
-    'torque_gain': 'applied torque / commanded torque',
-    'mu_s': 'static friction coefficient', 'viscous_friction': 'board-floor viscous coefficient',
-    'mu_backward_delta': 'extra friction coefficient moving backward',
-    'floor_slope': 'floor inclination along x', 'sensor_latency': 'mocap stamp lag',
-    'wheel_inertia': 'horizontal inertia without weight',
-    'rod_mass_fraction': 'fraction of m riding on the rod',
-    'guide_friction': 'Coulomb coefficient slider-guide',
-    'motor_torque_speed': 'torque-speed slope of the motor',
-    'slider_offset_x': 'slider marker x minus board marker x (identify)',
-    'slider_offset_z': 'slider marker height above the crank axis (identify)',
-    'encoder_offset': 'encoder reading minus the true crank angle (identify)'}
-TABLE_KEYS = ('M', 'm', 'mu', 'u', 'torque_gain', 'mu_s', 'viscous_friction',
-              'mu_backward_delta', 'floor_slope', 'sensor_latency', 'wheel_inertia',
-              'rod_mass_fraction', 'guide_friction', 'motor_torque_speed')
+# The parameters the report shows: the base model's identified ones, identify's applied torque
+# ``u``, then every effect's parameter; units and meanings from the registry (each defined
+# once there), ``u`` being identify's output, not a parameter.
+_U_UNIT = 'N m'
+_U_MEANING = "applied crank torque at the take's command level (identify)"
+TABLE_KEYS = ('M', 'm', 'mu', 'u', 'torque_gain') + tuple(e.param for e in registry.EFFECT_SPECS)
 
 
 def unit_of(name: str) -> str:
     """SI unit of a parameter shown in the report ('-': dimensionless; '?' unknown)."""
-    if name in _BASE_UNITS:
-        return _BASE_UNITS[name]
-    from kf_board_ros.doctor.effects import EFFECTS
-    for effect in EFFECTS.values():
-        if effect.param == name:
-            return effect.unit
-    return '?'
+    if name == 'u':
+        return _U_UNIT
+    unit = registry.unit_of(name)
+    return '?' if unit is None else unit
+
+
+def _meaning(name: str, default: str = '') -> str:
+    if name == 'u':
+        return _U_MEANING
+    spec = registry.PARAMETER.get(name)
+    return default if spec is None else spec.label
 
 
 def format_interval(interval: Any, digits: int = 4) -> str:
@@ -140,9 +126,11 @@ def parameter_table(truth_params: Any, twins: dict[str, Any], ident: dict[str, A
             row = [getattr(truth_params, key, None) if truth_params is not None else None]
             row += [getattr(twins.get(n), key, None) for n in ('before', 'identified',
                                                                 'extended')]
-            if key == 'mu_s' and truth_params is not None:
-                row[0] = getattr(truth_params, 'mu_static', row[0])
-        lines.append(f'| {key} | {unit_of(key)} | {_MEANINGS.get(key, "")} | '
+            spec = registry.PARAMETER.get(key)
+            if spec is not None and spec.excess_over and truth_params is not None \
+                    and row[0] is None:     # unset: it is the value it is an excess over
+                row[0] = getattr(truth_params, spec.excess_over, None)
+        lines.append(f'| {key} | {unit_of(key)} | {_meaning(key)} | '
                      + ' | '.join(_fmt(v) for v in row)
                      + f' | {format_interval(intervals.get(key))} |')
     levels = ident.get('command_levels')
@@ -156,7 +144,7 @@ def parameter_table(truth_params: Any, twins: dict[str, Any], ident: dict[str, A
                      f'{format_interval(level.get("interval"))} |')
     extra = sorted(k for k in intervals if k not in TABLE_KEYS and k != 'u_levels')
     for key in extra:
-        lines.append(f'| {key} | {unit_of(key)} | {_MEANINGS.get(key, "(identify)")} | - | - | '
+        lines.append(f'| {key} | {unit_of(key)} | {_meaning(key, "(identify)")} | - | - | '
                      f'{_fmt(ident_params.get(key))} | - | {format_interval(intervals[key])} |')
     if truth_params is None:          # a real rig: no hidden truth, no column for it
         lines = ['|'.join(cells[:4] + cells[5:]) for cells in (ln.split('|') for ln in lines)]

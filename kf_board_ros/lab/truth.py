@@ -20,39 +20,18 @@ from pathlib import Path
 from typing import Any
 
 from kf_board_ros.lab.errors import TruthError
+from kf_board_ros.model import registry
 
-# The effect ids of interfaces.md and the BoardParams field each one sets.
-EFFECT_FIELDS: dict[str, str] = {
-    'static_friction': 'mu_s',
-    'viscous_friction': 'viscous_friction',
-    'direction_dependent_friction': 'mu_backward_delta',
-    'floor_slope': 'floor_slope',
-    'sensor_latency': 'sensor_latency',
-    'wheel_inertia': 'wheel_inertia',
-    'rod_mass': 'rod_mass_fraction',
-    'slider_guide_friction': 'guide_friction',
-    'motor_torque_speed': 'motor_torque_speed',
-}
+# The effect ids of interfaces.md and the BoardParams field each one sets (the registry's).
+EFFECT_FIELDS: dict[str, str] = {e.id: e.param for e in registry.EFFECT_SPECS}
 EFFECT_IDS: tuple[str, ...] = tuple(EFFECT_FIELDS)
 
-# Plausible magnitude ranges (low, high) of each effect, chosen so that the effect moves the
-# board by millimetres to centimetres over a ~10 s experiment of the LEGO board (Sec. 3.2):
-# detectable over 0.2 mm mocap noise, but not a different machine. static_friction is the
-# excess mu_s - mu; floor_slope gets a random sign.
-EFFECT_RANGES: dict[str, tuple[float, float]] = {
-    'static_friction': (0.06, 0.12),
-    'viscous_friction': (0.3, 0.6),          # N s/m
-    'direction_dependent_friction': (0.01, 0.03),
-    'floor_slope': (0.004, 0.01),            # rad
-    'sensor_latency': (0.02, 0.05),          # s
-    'wheel_inertia': (0.04, 0.08),           # kg
-    'rod_mass': (0.3, 0.5),                  # fraction of m
-    'slider_guide_friction': (0.2, 0.4),
-    'motor_torque_speed': (0.003, 0.005),    # N m s/rad beyond the driver's motor model; the
-                                             # lab's staircase reveals it from ~0.003 on (0.003:
-                                             # chi2 excess 7 sd, named); at 0.0023 the torque
-                                             # gain absorbs it (speed ~ torque): no discrepancy
-}
+# Magnitude ranges (low, high) the lab hides each effect at (the registry's lab_draw, in the
+# units of the effect's transform: static_friction is the relative excess (mu_s - mu) / mu),
+# chosen so that the effect moves the board by millimetres to centimetres over a ~10 s
+# experiment of the LEGO board (Sec. 3.2): detectable over 0.2 mm mocap noise, inside the fit
+# bounds, but not a different machine. lab_signed ones (floor_slope) get a random sign.
+EFFECT_RANGES: dict[str, tuple[float, float]] = {e.id: e.lab_draw for e in registry.EFFECT_SPECS}
 
 # Relative spread of the identified parameters between the truth and the twin's values.
 BASE_SPREAD = {'M': 0.08, 'm': 0.08, 'mu': 0.2}
@@ -153,14 +132,8 @@ class Truth:
 
 def active_effects(params: Any) -> list[str]:
     """Effect ids whose parameters differ from the paper's model in ``params`` (BoardParams)."""
-    out = []
-    for effect, field in EFFECT_FIELDS.items():
-        if effect == 'static_friction':
-            if params.mu_static > params.mu + 1e-12:
-                out.append(effect)
-        elif abs(getattr(params, field)) > 0.0:
-            out.append(effect)
-    return out
+    return [e.id for e in registry.EFFECT_SPECS
+            if abs(e.transform.magnitude(params, e.param)) > 1e-12]
 
 
 def load_truth(path: str | Path) -> Truth:
@@ -205,19 +178,17 @@ def draw_truth(effect: str, seed: int, base: Any, hardware: LabHardware | None =
         effect = rng.choice(EFFECT_IDS)
     if effect not in EFFECT_FIELDS:
         raise TruthError(f'unknown effect id {effect!r}; one of: {", ".join(EFFECT_IDS)}')
-    changes: dict[str, Any] = {field: 0.0 for field in EFFECT_FIELDS.values() if field != 'mu_s'}
+    # every effect at its parameter's default (the base model), the base parameters spread
+    changes: dict[str, Any] = {e.param: e.parameter.default for e in registry.EFFECT_SPECS}
     for key, spread in BASE_SPREAD.items():
         changes[key] = getattr(base, key) * (1.0 + rng.uniform(-spread, spread))
-    low, high = EFFECT_RANGES[effect]
+    spec = registry.EFFECT[effect]
+    low, high = spec.lab_draw
     magnitude = rng.uniform(low, high)
-    field = EFFECT_FIELDS[effect]
-    changes['mu_s'] = None
-    if effect == 'static_friction':
-        changes['mu_s'] = changes['mu'] + magnitude
-    elif effect == 'floor_slope':
-        changes[field] = magnitude * rng.choice((-1.0, 1.0))
-    else:
-        changes[field] = magnitude
+    if spec.lab_signed:
+        magnitude *= rng.choice((-1.0, 1.0))
+    board = base.replace(**changes)
+    changes[spec.param] = spec.transform.value_of(board, spec.param, magnitude)
     hw = hardware or LabHardware()
     hw = dataclasses.replace(hw, noise_seed=seed)
     return Truth(base.replace(**changes), hw)
@@ -227,8 +198,9 @@ def truth_yaml(truth: Truth, header: str = '') -> str:
     """The truth as a truth file (sections truth_board and virtual_lab)."""
     import yaml
     values = truth.params.as_dict()
-    if values.get('mu_s') == values.get('mu'):
-        values.pop('mu_s')
+    for spec in registry.PARAMETERS:     # an unset optional parameter stays unset
+        if getattr(truth.params, spec.name) is None:
+            values.pop(spec.name)
     doc = {'truth_board': {'ros__parameters': values},
            'virtual_lab': {'ros__parameters': truth.hardware.as_yaml_dict()}}
     lines = ''.join(f'# {line}\n' for line in header.splitlines()) if header else ''

@@ -18,12 +18,8 @@ from typing import Any
 
 import yaml
 
+from kf_board_ros.model import registry
 from kf_board_ros.model.errors import ParameterError
-
-_MECHANISMS = ('slider_crank', 'ellipse')
-_KINEMATICS = ('exact', 'small_lambda')
-_CONTACT = ('free', 'literal', 'stop')
-_DRIVES = ('torque', 'speed')
 
 # Parameters that belong to nodes and tools, not to the model: a parameters file may carry them
 # beside the model's and the model loader leaves them alone. A key in neither set is an error.
@@ -54,167 +50,34 @@ NODE_PARAMETER_NAMES = frozenset({
 })
 
 
-@dataclasses.dataclass(frozen=True)
-class BoardParams:
-    """Parameters of the KF board model (paper Table 1 plus the model extensions).
-
-    Base model (paper Sec. 2.2, Table 1):
-        M: board mass [kg]; m: internal (slider) mass [kg]; r: crank length [m];
-        l: connecting rod length [m], l > r; I: crank disk + motor inertia [kg m^2];
-        d_c: crank viscous coefficient [N m s]; g: gravity [m/s^2];
-        mu: kinetic friction coefficient board-floor; mu_s: static coefficient (None: = mu);
-        slider_angle: inclination varphi of the guide [rad]; torque: commanded crank torque [N m].
-    Model options:
-        torque_gain: applied torque = torque_gain * commanded torque (identified factor k).
-        kinematics: 'exact' (Eq. 2/3, Eq. 18) or 'small_lambda' (Eq. 4/5, Eq. 19).
-        mass_position_k: where the internal mass sits on the rod, as a fraction k of l from the
-            crank pin (Eq. 22; 1 = at the slider, the paper's Sec. 2 model).
-        mechanism: 'slider_crank' or 'ellipse' (Sec. 3.3: the mass follows
-            x2 - x1 = alpha cos(theta), y2 = beta cos(theta + phase) with theta the drive angle).
-        crank_drive: 'torque' (the crank obeys its equation of motion) or 'speed'
-            (theta = crank_speed * t prescribed, as the Sec. 3.3 simplified model).
-        contact_loss: what happens when the normal force N reaches 0: 'free' (unilateral
-            contact: the board slides without friction until N > 0 again; the hop itself is
-            not modelled), 'literal' (the paper's equations: friction mu N keeps acting with
-            N < 0), 'stop' (raise ContactLostError).
-        gravity_sign_erratum: reproduce the printed sign of the gravity term of the paper's
-            Eq. 18/19 (wrong: it does not conserve energy). For demonstration only.
-    Effects (each 0 reduces to the base model):
-        viscous_friction: board-floor viscous coefficient c [N s/m] (force -c x1dot).
-        mu_backward_delta: friction coefficients (kinetic and static) are larger by this
-            amount when the board moves (or would move) backward [-].
-        floor_slope: floor inclination along x [rad], positive: the floor rises along +x.
-        sensor_latency: the mocap stamps lag the encoder/command stamps by this [s]
-            (a measurement effect; the dynamics are unchanged).
-        wheel_inertia: extra horizontal inertia of the board [kg] (rolling wheels) that does
-            not add weight.
-        rod_mass_fraction: fraction of m that rides on the connecting rod at rod_mass_k.
-        rod_mass_k: position of that rod mass on the rod (fraction of l from the crank pin).
-        guide_friction: Coulomb coefficient between slider and guide (normal load m g cos
-            varphi of the slider part).
-        motor_torque_speed: slope of the motor torque-speed curve [N m s/rad]: applied torque
-            = torque_gain * command - motor_torque_speed * thetadot (DC motor back-EMF).
-    Ellipse mechanism (Sec. 3.3): ellipse_alpha [m], ellipse_beta [m], ellipse_phase [rad].
-    Speed drive: crank_speed [rad/s].
-    Initial state: x1_0 [m], theta_0 [rad], v_0 [m/s], omega_0 [rad/s] (speed drive: omega is
-        crank_speed).
-    """
-
-    M: float = 0.2
-    m: float = 0.2
-    r: float = 0.025
-    l: float = 0.085  # noqa: E741 (the paper's symbol)
-    I: float = 2.0e-5  # noqa: E741
-    d_c: float = 0.01
-    g: float = 9.81
-    mu: float = 0.3
-    mu_s: float | None = None
-    slider_angle: float = math.pi / 6
-    torque: float = 0.3
-    torque_gain: float = 1.0
-    kinematics: str = 'exact'
-    mass_position_k: float = 1.0
-    mechanism: str = 'slider_crank'
-    crank_drive: str = 'torque'
-    contact_loss: str = 'free'
-    gravity_sign_erratum: bool = False
-    viscous_friction: float = 0.0
-    mu_backward_delta: float = 0.0
-    floor_slope: float = 0.0
-    sensor_latency: float = 0.0
-    wheel_inertia: float = 0.0
-    rod_mass_fraction: float = 0.0
-    rod_mass_k: float = 0.5
-    guide_friction: float = 0.0
-    motor_torque_speed: float = 0.0
-    ellipse_alpha: float = 0.025 * math.cos(math.pi / 6)
-    ellipse_beta: float = 0.025 * math.sin(math.pi / 6)
-    ellipse_phase: float = 0.0
-    crank_speed: float = 30.0
-    x1_0: float = 0.0
-    theta_0: float = 0.0
-    v_0: float = 0.0
-    omega_0: float = 0.0
+class _BoardParamsBase:
+    """Validation and helpers of :class:`BoardParams` (its fields come from the registry)."""
 
     def __post_init__(self) -> None:
-        """Validate every field; raise ParameterError naming the offending key."""
-        for f in dataclasses.fields(self):
-            value = getattr(self, f.name)
-            if f.name == 'mu_s' and value is None:
-                continue
-            if f.name in ('kinematics', 'mechanism', 'crank_drive', 'contact_loss'):
-                if not isinstance(value, str):
-                    raise ParameterError(f'{f.name}: expected a string, got {value!r}')
-                continue
-            if f.name == 'gravity_sign_erratum':
-                if not isinstance(value, bool):
-                    raise ParameterError(f'{f.name}: expected a bool, got {value!r}')
-                continue
-            if isinstance(value, bool) or not isinstance(value, (int, float)):
-                raise ParameterError(f'{f.name}: expected a number, got {value!r}')
-            if not math.isfinite(value):
-                raise ParameterError(f'{f.name}: must be finite, got {value!r}')
-            object.__setattr__(self, f.name, float(value))
-        self._check_choice('kinematics', _KINEMATICS)
-        self._check_choice('mechanism', _MECHANISMS)
-        self._check_choice('crank_drive', _DRIVES)
-        self._check_choice('contact_loss', _CONTACT)
-        self._check_range('M', 0.0, 1e3, low_open=True)
-        self._check_range('m', 0.0, 1e3, low_open=True)
-        self._check_range('r', 0.0, 10.0, low_open=True)
-        self._check_range('l', 0.0, 100.0, low_open=True)
+        """Validate every field; raise ParameterError naming the offending key.
+
+        Each field's type and range from the registry (kf_board_ros.model.registry), then the
+        relations between fields.
+        """
+        for spec in registry.PARAMETERS:
+            object.__setattr__(self, spec.name, _checked(spec, getattr(self, spec.name)))
         if self.mechanism == 'slider_crank' and not self.r < self.l:
             raise ParameterError(f'r: the crank length r = {self.r} m must be smaller than the '
                                  f'rod length l = {self.l} m (r >= l locks the slider-crank)')
-        self._check_range('I', 0.0, 10.0, low_open=True)
-        self._check_range('d_c', 0.0, 100.0)
-        self._check_range('g', 0.0, 100.0, low_open=True)
-        self._check_range('mu', 0.0, 10.0)
-        if self.mu_s is not None:
-            self._check_range('mu_s', 0.0, 10.0)
-            if self.mu_s < self.mu:
-                raise ParameterError(f'mu_s: static coefficient {self.mu_s} is below the kinetic '
-                                     f'one mu = {self.mu}')
-        self._check_range('slider_angle', -math.pi / 2, math.pi / 2)
-        self._check_range('torque', -100.0, 100.0)
-        self._check_range('torque_gain', 0.0, 100.0, low_open=True)
-        self._check_range('mass_position_k', -1.0, 2.0)
-        self._check_range('viscous_friction', 0.0, 1e3)
-        self._check_range('mu_backward_delta', -10.0, 10.0)
+        if self.mu_s is not None and self.mu_s < self.mu:
+            raise ParameterError(f'mu_s: static coefficient {self.mu_s} is below the kinetic '
+                                 f'one mu = {self.mu}')
         if self.mu + self.mu_backward_delta < 0:
             raise ParameterError(f'mu_backward_delta: mu + mu_backward_delta = '
                                  f'{self.mu + self.mu_backward_delta} < 0')
-        self._check_range('floor_slope', -0.5, 0.5)
-        self._check_range('sensor_latency', -1.0, 1.0)
-        self._check_range('wheel_inertia', 0.0, 1e3)
-        self._check_range('rod_mass_fraction', 0.0, 1.0)
         if self.rod_mass_fraction >= 1.0:
             raise ParameterError('rod_mass_fraction: must be below 1 (the slider keeps some mass)')
-        self._check_range('rod_mass_k', 0.0, 1.0)
-        self._check_range('guide_friction', 0.0, 10.0)
-        self._check_range('motor_torque_speed', 0.0, 10.0)
-        self._check_range('ellipse_alpha', 0.0, 10.0)
-        self._check_range('ellipse_beta', 0.0, 10.0)
-        self._check_range('ellipse_phase', -2 * math.pi, 2 * math.pi)
-        self._check_range('crank_speed', -1e4, 1e4)
-        self._check_range('omega_0', -1e4, 1e4)
-        self._check_range('v_0', -100.0, 100.0)
-
-    def _check_choice(self, key: str, choices: tuple[str, ...]) -> None:
-        if getattr(self, key) not in choices:
-            raise ParameterError(f'{key}: {getattr(self, key)!r} is not one of {choices}')
-
-    def _check_range(self, key: str, low: float, high: float, *, low_open: bool = False) -> None:
-        value = getattr(self, key)
-        if value < low or value > high or (low_open and value == low):
-            bound = '(' if low_open else '['
-            raise ParameterError(f'{key}: {value!r} is outside {bound}{low}, {high}]')
 
     # ----------------------------------------------------------------- derived quantities
     @property
     def mu_static(self) -> float:
         """Static friction coefficient (mu_s, or mu when not given)."""
-        return self.mu if self.mu_s is None else self.mu_s
+        return registry.resolved(self, 'mu_s')
 
     @property
     def total_mass(self) -> float:
@@ -235,9 +98,11 @@ class BoardParams:
         return dataclasses.replace(self, **changes)
 
     def as_dict(self) -> dict[str, Any]:
-        """All fields as a plain dict (mu_s resolved)."""
+        """All fields as a plain dict (unset optional ones resolved: mu_s = mu)."""
         out = dataclasses.asdict(self)
-        out['mu_s'] = self.mu_static
+        for spec in registry.PARAMETERS:
+            if spec.kind == registry.OPTIONAL_FLOAT:
+                out[spec.name] = registry.resolved(self, spec.name)
         return out
 
     @classmethod
@@ -272,9 +137,58 @@ class BoardParams:
                    crank_speed=30.0, ellipse_phase=phase)
 
 
+def _checked(spec: registry.Parameter, value: Any) -> Any:
+    """``value`` of parameter ``spec`` checked against its kind and range (floats as float)."""
+    name = spec.name
+    if spec.kind == registry.OPTIONAL_FLOAT and value is None:
+        return None
+    if spec.kind == registry.STR:
+        if not isinstance(value, str):
+            raise ParameterError(f'{name}: expected a string, got {value!r}')
+        if spec.choices and value not in spec.choices:
+            raise ParameterError(f'{name}: {value!r} is not one of {spec.choices}')
+        return value
+    if spec.kind == registry.BOOL:
+        if not isinstance(value, bool):
+            raise ParameterError(f'{name}: expected a bool, got {value!r}')
+        return value
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ParameterError(f'{name}: expected a number, got {value!r}')
+    if not math.isfinite(value):
+        raise ParameterError(f'{name}: must be finite, got {value!r}')
+    if spec.valid is not None:
+        low, high = spec.valid
+        if value < low or value > high or (spec.low_open and value == low):
+            bound = '(' if spec.low_open else '['
+            raise ParameterError(f'{name}: {value!r} is outside {bound}{low}, {high}]')
+    return float(value)
+
+
+BoardParams = dataclasses.make_dataclass(
+    'BoardParams',
+    [(p.name, p.python_type(), dataclasses.field(default=p.default))
+     for p in registry.PARAMETERS],
+    bases=(_BoardParamsBase,), frozen=True)
+BoardParams.__module__ = __name__
+BoardParams.__doc__ = (
+    """Parameters of the KF board model (paper Table 1 plus the model extensions), SI units.
+
+    Every field, its unit, default and valid range is an entry of
+    kf_board_ros.model.registry.PARAMETERS (one line each below). Model options:
+    kinematics 'exact' (Eq. 2/3, 18) or 'small_lambda' (Eq. 4/5, 19); mechanism 'slider_crank'
+    or 'ellipse' (Sec. 3.3: x2 - x1 = alpha cos(theta), y2 = beta cos(theta + phase));
+    crank_drive 'torque' (equation of motion) or 'speed' (theta = crank_speed t prescribed);
+    contact_loss at N <= 0: 'free' (unilateral contact, the board slides without friction
+    until N > 0 again; the hop itself is not modelled), 'literal' (the paper's equations: mu N
+    keeps acting with N < 0), 'stop' (raise ContactLostError). The effects (registry
+    EFFECT_SPECS) reduce the model to the paper's at their defaults.
+
+    """ + '\n'.join(f'    {p.name}: {p.description}' for p in registry.PARAMETERS) + '\n')
+
+
 def field_names() -> tuple[str, ...]:
     """Names of all model parameters."""
-    return tuple(f.name for f in dataclasses.fields(BoardParams))
+    return registry.model_parameter_names()
 
 
 # ------------------------------------------------------------------ ROS parameter YAML

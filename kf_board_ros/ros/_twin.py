@@ -14,11 +14,12 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Callable, Mapping
 from typing import Any
 
 from kf_board_ros.model.errors import ContactLostError, ParameterError, SimulationError
-from kf_board_ros.model.params import BoardParams, field_names
+from kf_board_ros.model import registry
+from kf_board_ros.model.params import BoardParams
 from kf_board_ros.model.simulator import BoardStepper
 
 NS_PER_S = 1_000_000_000
@@ -43,43 +44,18 @@ INPUT_TORQUE_MAX = 100.0
 RATE_MAX = 10_000.0
 RATE_FACTOR_MAX = 1_000.0
 
-# Ranges of the model parameters that BoardParams validates with fixed bounds (for the ROS
-# ParameterDescriptor; BoardParams stays the authority, test_sim_node checks they agree).
+# Ranges and choices of the model parameters, for the ROS ParameterDescriptor: the registry's
+# (BoardParams validates the same entries; test_registry checks a node refuses what it refuses).
 MODEL_RANGES: dict[str, tuple[float, float]] = {
-    'M': (0.0, 1e3), 'm': (0.0, 1e3), 'r': (0.0, 10.0), 'l': (0.0, 100.0), 'I': (0.0, 10.0),
-    'd_c': (0.0, 100.0), 'g': (0.0, 100.0), 'mu': (0.0, 10.0), 'mu_s': (0.0, 10.0),
-    'slider_angle': (-math.pi / 2, math.pi / 2), 'torque': (-100.0, 100.0),
-    'torque_gain': (0.0, 100.0), 'mass_position_k': (-1.0, 2.0),
-    'viscous_friction': (0.0, 1e3), 'mu_backward_delta': (-10.0, 10.0),
-    'floor_slope': (-0.5, 0.5), 'sensor_latency': (-1.0, 1.0), 'wheel_inertia': (0.0, 1e3),
-    'rod_mass_fraction': (0.0, 1.0), 'rod_mass_k': (0.0, 1.0), 'guide_friction': (0.0, 10.0),
-    'motor_torque_speed': (0.0, 10.0), 'ellipse_alpha': (0.0, 10.0),
-    'ellipse_beta': (0.0, 10.0), 'ellipse_phase': (-2 * math.pi, 2 * math.pi),
-    'crank_speed': (-1e4, 1e4), 'omega_0': (-1e4, 1e4), 'v_0': (-100.0, 100.0),
-}
-# String parameters and their choices (BoardParams validates them too).
+    p.name: p.valid for p in registry.PARAMETERS if p.valid is not None}
+# String parameters and their choices.
 MODEL_CHOICES: dict[str, tuple[str, ...]] = {
-    'kinematics': ('exact', 'small_lambda'),
-    'mechanism': ('slider_crank', 'ellipse'),
-    'crank_drive': ('torque', 'speed'),
-    'contact_loss': ('free', 'literal', 'stop'),
-}
+    p.name: p.choices for p in registry.PARAMETERS if p.kind == registry.STR}
 
 
 def model_field_kinds() -> dict[str, str]:
     """Kind of each BoardParams field: 'float', 'optional_float', 'str' or 'bool'."""
-    kinds = {}
-    for f in dataclasses.fields(BoardParams):
-        default = f.default
-        if f.name in MODEL_CHOICES or isinstance(default, str):
-            kinds[f.name] = 'str'
-        elif isinstance(default, bool):
-            kinds[f.name] = 'bool'
-        elif default is None:
-            kinds[f.name] = 'optional_float'
-        else:
-            kinds[f.name] = 'float'
-    return kinds
+    return {p.name: p.kind for p in registry.PARAMETERS}
 
 
 def model_params_from_values(values: Mapping[str, Any]) -> BoardParams:
@@ -423,14 +399,3 @@ class SimTimePacer:
     def done(self, steps: int) -> None:
         """Record that ``steps`` steps were done."""
         self._done += steps
-
-
-def check_unknown_parameters(names: Iterable[str], *, allowed: Iterable[str]) -> str | None:
-    """The first name that is neither allowed nor a ROS built-in (None when all are known)."""
-    allowed_set = set(allowed) | set(field_names()) | set(NODE_PARAMETERS)
-    for name in sorted(names):
-        if name in allowed_set or name.startswith('qos_overrides.'):
-            continue
-        return name
-    return None
-

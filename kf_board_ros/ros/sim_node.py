@@ -29,6 +29,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64
 from std_srvs.srv import Trigger
 
+from kf_board_ros.model import registry
 from kf_board_ros.model.errors import ParameterError
 from kf_board_ros.model.params import BoardParams, field_names
 from kf_board_ros.ros._shell import run, ShellNode
@@ -46,46 +47,8 @@ _SIM_BUDGET = 0.02
 _SIM_MIN_PERIOD = 0.001
 _DIAG_PERIOD = 1.0
 
-# One line per BoardParams field (units; BoardParams' docstring has the details).
-DESCRIPTIONS: dict[str, str] = {
-    'M': 'board mass [kg]',
-    'm': 'internal (slider) mass [kg]',
-    'r': 'crank length [m] (< l)',
-    'l': 'connecting rod length [m] (> r)',
-    'I': 'crank disk + motor inertia [kg m^2]',
-    'd_c': 'crank viscous coefficient [N m s]',
-    'g': 'gravity [m/s^2]',
-    'mu': 'kinetic friction coefficient board-floor [-]',
-    'mu_s': 'static friction coefficient [-] (unset: = mu; must be >= mu)',
-    'slider_angle': 'inclination varphi of the slider guide [rad]',
-    'torque': 'commanded crank torque [N m] used until motor/applied_torque arrives',
-    'torque_gain': 'applied torque = torque_gain * commanded torque [-]',
-    'kinematics': "'exact' (paper Eq. 2/3, 18) or 'small_lambda' (Eq. 4/5, 19)",
-    'mass_position_k': 'internal mass position on the rod, fraction of l from the crank pin '
-                       '(1 = at the slider) [-]',
-    'mechanism': "'slider_crank' or 'ellipse' (paper Sec. 3.3 orbit)",
-    'crank_drive': "'torque' (crank equation of motion) or 'speed' (theta = crank_speed t)",
-    'contact_loss': "at N <= 0: 'free' (slide without friction until touchdown), 'literal' "
-                    "(paper equations with N < 0), 'stop' (halt the twin, reported)",
-    'gravity_sign_erratum': "reproduce the paper's wrong Eq. 18/19 gravity sign (demo only)",
-    'viscous_friction': 'board-floor viscous coefficient c [N s/m]',
-    'mu_backward_delta': 'extra friction coefficient when moving backward [-]',
-    'floor_slope': 'floor inclination along x [rad] (positive: rises along +x)',
-    'sensor_latency': 'pose stamps lag the true time by this [s] (board/pose, slider/pose)',
-    'wheel_inertia': 'extra horizontal board inertia without weight [kg]',
-    'rod_mass_fraction': 'fraction of m riding on the connecting rod [-] (< 1)',
-    'rod_mass_k': 'position of that rod mass, fraction of l from the crank pin [-]',
-    'guide_friction': 'Coulomb coefficient slider-guide [-]',
-    'motor_torque_speed': 'torque-speed slope: applied = gain*u - slope*omega [N m s/rad]',
-    'ellipse_alpha': 'ellipse mechanism: horizontal semi-axis alpha [m]',
-    'ellipse_beta': 'ellipse mechanism: vertical semi-axis beta [m]',
-    'ellipse_phase': 'ellipse mechanism: phase difference [rad]',
-    'crank_speed': 'speed drive: prescribed crank speed [rad/s]',
-    'x1_0': 'initial board position [m] (used at start and reset)',
-    'theta_0': 'initial crank angle [rad] (used at start and reset)',
-    'v_0': 'initial board velocity [m/s] (used at start and reset)',
-    'omega_0': 'initial crank rate [rad/s] (used at start and reset)',
-}
+# One line per BoardParams field (label [unit] note), from the registry.
+DESCRIPTIONS: dict[str, str] = {p.name: p.description for p in registry.PARAMETERS}
 
 
 class _Messages:
