@@ -230,7 +230,7 @@ def test_an_unmodelled_torque_transient_at_steps_costs_no_misfit(monkeypatch):
     back-EMF compensation catching up); the command log shows clean steps. With the truth's
     parameters held, windows that begin after each step fit the data to the noise; uniform
     windows carry each step's crank phase offset to the window's end (a false misfit)."""
-    import kf_board_ros.ident.fit as fit_mod
+    import kf_board_ros.ident.measurement as measurement_mod
     from kf_board_ros.bag.experiment import ScalarSeries
     truth = START.replace(M=0.11, m=0.06, mu=0.09, torque_gain=1.0)
     tu, uu = staircase([0.16, 0.21, 0.13, 0.18], 2.5)
@@ -254,6 +254,6 @@ def test_an_unmodelled_torque_transient_at_steps_costs_no_misfit(monkeypatch):
         return 2.0 * res.cost / res.n_residuals
 
     assert rss_per_sample() < 1.3
-    monkeypatch.setattr(fit_mod, 'window_edges', lambda lo, hi, w, *_: np.linspace(
+    monkeypatch.setattr(measurement_mod, 'window_edges', lambda lo, hi, w, *_: np.linspace(
         lo, hi, max(1, int(round((hi - lo) / w))) + 1))
     assert rss_per_sample() > 2.0

@@ -1,16 +1,12 @@
 """Grey-box identification of the board model by multiple shooting over the whole trajectory.
 
-Measured channels (see :mod:`kf_board_ros.ident.data`): board marker x, slider-minus-board marker
-(x, z), encoder crank angle. The model prediction of a window starting at t_w from the state
-y_w = (x1, theta, v, omega) is the core simulator (events located) with
-
-    x1      = x1(t - tau)                             (board marker; its offset is in x1_w)
-    slider  = (x2, z2)(t - tau) + (slider_offset_x, slider_offset_z)     (slider marker)
-    theta   = theta(t) + encoder_offset
-
-with tau = ``sensor_latency`` (mocap stamps lag the encoder by tau). Every window has its own
-initial state (nuisance parameters, started from local polynomial fits of the data); windows do
-not share states, so a wrong parameter cannot accumulate phase error beyond one window.
+The measurement model (channels, shooting windows, window states, offsets, latency, priors,
+the residual layout) is :mod:`kf_board_ros.ident.measurement`: a window starting at t_w from
+the state y_w = (x1 marker, theta encoder, v, omega) predicts the board marker x1(t - tau),
+the slider marker (x2, z2)(t - tau) + (slider_offset_x, slider_offset_z) and the encoder
+theta(t) + encoder_offset, tau = ``sensor_latency``. Every window has its own initial state
+(nuisance parameters, started from local polynomial fits of the data); windows do not share
+states, so a wrong parameter cannot accumulate phase error beyond one window.
 
 Parameters: any subset of BoardParams fields, plus the measurement parameters
 ``slider_offset_x``, ``slider_offset_z``, ``encoder_offset`` (and ``sensor_latency``, a
@@ -18,7 +14,10 @@ BoardParams field that the fit treats as a time shift). Positive parameters (low
 are fitted in log space, the others scaled linearly. ``scipy.optimize.least_squares`` (trf,
 bounds, x_scale='jac') with a grouped forward-difference Jacobian: one simulation of all windows
 per global parameter plus four for all window states together, windows run on ``workers``
-threads (the kernels release the GIL).
+threads (the kernels release the GIL). Options: :class:`FitOptions`; stages of :func:`fit`:
+set-up (data, parameter space, priors, noise levels), the passes of the solver, the
+linearisation at the solution (residual and Jacobian, exposed by :class:`FitResult`), the
+statistics.
 
 Identifiability: the equations are unchanged when M, m, the torque, I, d_c (and wheel_inertia,
 viscous_friction, motor_torque_speed) are scaled together. Motion alone fixes only ratios; a
@@ -33,21 +32,28 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 from scipy.optimize import least_squares
 
+from kf_board_ros.ident import measurement as mm
 from kf_board_ros.ident.calibration import CalibrationResult
 from kf_board_ros.ident.data import CHANNELS, FitData, noise_estimate, prepare
 from kf_board_ros.ident.errors import DataError, FitError
+from kf_board_ros.ident.measurement import (ChannelTrace, command_steps, Layout,
+                                            MEASUREMENT_PARAMS, Prior, STATE_NAMES,
+                                            STEP_SETTLE, window_edges)
 from kf_board_ros.model import registry
 from kf_board_ros.model.errors import ModelError
 from kf_board_ros.model.params import BoardParams, field_names
 from kf_board_ros.model.simulator import simulate
 
-MEASUREMENT_PARAMS = tuple(p.name for p in registry.MEASUREMENT_PARAMETERS)
+__all__ = ['ChannelTrace', 'command_steps', 'default_free', 'DEFAULT_BOUNDS', 'Direction',
+           'end_state', 'fit', 'FitOptions', 'FitResult', 'LINEAR_SCALE', 'MEASUREMENT_PARAMS',
+           'predict', 'SCALE_GROUP', 'scale_anchors', 'score', 'STEP_SETTLE', 'window_edges']
+
 DEFAULT_OFFSETS = MEASUREMENT_PARAMS
 #: parameters that scale together with the masses (the equations are homogeneous in them)
 SCALE_GROUP = tuple(p.name for p in registry.PARAMETERS if p.scale_group)
@@ -65,7 +71,6 @@ _STATE_SCALE = np.array([1e-3, 1e-2, 1e-2, 0.1])  # nuisance units: x1, theta, v
 _STATE_PRIOR_Z = np.array([5.0, 20.0, 10.0, 30.0])
 _FD_STEP = 1e-5
 _CENTRAL_STEP = 1e-4
-STEP_SETTLE = 0.02   # [s] a window begins this long after a command step (window_edges)
 STATS_RTOL = 1e-11  # integrator tolerance of the Jacobian used for the statistics
 _FAIL_RESIDUAL = 1e3
 
@@ -85,38 +90,6 @@ class Direction:
     sd: float
     kind: str
     text: str
-
-
-@dataclasses.dataclass(frozen=True)
-class ChannelTrace:
-    """One measured channel and the model's prediction: t [s], y, yhat (same units).
-
-    ref: a reference subtracted from both for display and the fit % (the model board x for
-    the slider x channel, so that it shows the slider relative to the board), or None.
-    """
-
-    t: np.ndarray
-    y: np.ndarray
-    yhat: np.ndarray
-    ref: np.ndarray | None = None
-
-    def shown(self) -> tuple[np.ndarray, np.ndarray]:
-        """(y, yhat) minus the reference."""
-        if self.ref is None:
-            return self.y, self.yhat
-        return self.y - self.ref, self.yhat - self.ref
-
-    def nrmse_fit(self) -> float:
-        """NRMSE fit percentage 100 (1 - |y - yhat| / |y - mean(y)|) (MATLAB's compare)."""
-        y, _ = self.shown()
-        den = float(np.linalg.norm(y - y.mean()))
-        if den == 0.0 or self.y.size == 0:
-            return float('nan')
-        return 100.0 * (1.0 - float(np.linalg.norm(self.y - self.yhat)) / den)
-
-    def rmse(self) -> float:
-        """Root-mean-square error (units of y)."""
-        return float(np.sqrt(np.mean((self.y - self.yhat) ** 2))) if self.y.size else float('nan')
 
 
 @dataclasses.dataclass(frozen=True)
@@ -140,6 +113,16 @@ class FitResult:
         data_span: (first, last) sample time of the fitted data [s]; rss: sum of squared
         weighted data residuals (priors excluded); n_data: number of data residuals;
         n_params: free parameters including the window states.
+    residual, layout: the whitened residual vector at the solution (n_residuals,) and what
+        each row is (:class:`kf_board_ros.ident.measurement.Layout`: data rows window by
+        window, then the priors, then the weak priors of the window states), at the
+        integrator tolerance ``stats_rtol``.
+    jacobian, columns, relative: d residual / d column (n_residuals, n_params) at the solution
+        (central differences at ``stats_rtol``); columns: the global free parameters
+        (``names``), then ``window<k>.<x1|theta|v|omega>``; relative: per column, True where
+        it is per relative change (d r / d ln p: the parameters fitted in log space), else
+        per physical unit (mu_s: per unit of its excess over mu, the mu column then holds the
+        excess; window states: m, rad, m/s, rad/s).
     """
 
     params: BoardParams
@@ -170,6 +153,12 @@ class FitResult:
     rss: float = float('nan')
     n_data: int = 0
     n_params: int = 0
+    residual: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0))
+    layout: Layout | None = None
+    jacobian: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((0, 0)))
+    columns: tuple[str, ...] = ()
+    relative: tuple[bool, ...] = ()
+    stats_rtol: float = float('nan')
 
     def bic(self) -> float:
         """Bayesian information criterion of the weighted data residuals (Gaussian, known
@@ -179,6 +168,43 @@ class FitResult:
     def fit_percent(self) -> dict[str, float]:
         """NRMSE fit % per channel on the fitted segment."""
         return {k: tr.nrmse_fit() for k, tr in self.train.items()}
+
+
+@dataclasses.dataclass(frozen=True)
+class FitOptions:
+    """Settings of :func:`fit`.
+
+    fixed_total_mass: weighed M + m [kg] (or (value, se)); a prior residual.
+    calibration: pulley result (prior residuals on M + m + wheel_inertia and, with
+        ``use_calibration_friction``, the friction).
+    offsets: measurement parameters added to ``free`` with default bounds.
+    start: starting values overriding params0 (physical units).
+    window: shooting window length [s], in [0.05, 60]; warmup_window: a first pass with shorter
+        windows over the first ``warmup_span`` [s] (robust against a far start), None to skip.
+    rtol: integrator tolerance of the fit. workers: threads for the window simulations.
+    max_nfev: iteration limit per pass.
+    unidentifiable_sd: a direction with a larger sd (log units: relative) is reported.
+    sigma: noise std per channel (CHANNELS); default: estimated, then refined from the
+        residuals of the first fit.
+    """
+
+    fixed_total_mass: float | tuple[float, float] | None = None
+    calibration: CalibrationResult | None = None
+    offsets: Sequence[str] = DEFAULT_OFFSETS
+    start: Mapping[str, float] | None = None
+    window: float = 1.5
+    warmup_window: float | None = 0.3
+    warmup_span: float = 4.0
+    rtol: float = 1e-9
+    workers: int = 2
+    max_nfev: int = 60
+    use_calibration_friction: bool = True
+    unidentifiable_sd: float = 0.1
+    sigma: Mapping[str, float] | None = None
+
+    def __post_init__(self) -> None:
+        if not (0.05 <= self.window <= 60):
+            raise FitError(f'window must be in [0.05, 60] s, got {self.window!r}')
 
 
 # --------------------------------------------------------------------------- parameter space
@@ -265,110 +291,49 @@ def default_free(data: FitData, params0: BoardParams) -> dict[str, tuple[float, 
 
 
 # --------------------------------------------------------------------------- the problem
-@dataclasses.dataclass
-class _Window:
-    a: float          # first sample time assigned [s]
-    b: float          # end of assignment [s]
-    ws: float         # simulation start [s]
-    we: float         # simulation end [s]
-    ib: np.ndarray    # board sample indices
-    is_: np.ndarray   # slider sample indices
-    ie: np.ndarray    # encoder sample indices
-    y_data: np.ndarray  # (x1, theta_enc, v, omega) at ws from the data
-
-
-def command_steps(tu: np.ndarray, uu: np.ndarray) -> list[float]:
-    """Times [s] at which the command table (tu, uu) changes its value."""
-    return [float(tu[i]) for i in range(1, len(tu)) if uu[i] != uu[i - 1]]
-
-
-def window_edges(t_lo: float, t_hi: float, window: float, tu: np.ndarray, uu: np.ndarray,
-                 settle: float = STEP_SETTLE) -> np.ndarray:
-    """Shooting window edges [s] over [t_lo, t_hi]: a window begins ``settle`` after each
-    command step (:func:`command_steps`), and every span between steps is cut into equal
-    windows no longer than 1.1 ``window``.
-
-    The torque transient of a step (the driver's back-EMF compensation catching up with the
-    speed jump, a motor's electrical lag) is not in the model; across a window it leaves a
-    crank phase offset for the rest of the window, while a window that starts after it
-    takes the offset in its fitted initial state.
-    """
-    cuts = [t_lo]
-    for step in command_steps(tu, uu):
-        t = step + settle
-        if cuts[-1] + 0.25 * window < t < t_hi - 0.25 * window:
-            cuts.append(t)
-    cuts.append(t_hi)
-    edges = [t_lo]
-    for a, b in zip(cuts[:-1], cuts[1:]):
-        k = max(1, math.ceil((b - a) / window - 0.1))
-        edges.extend(np.linspace(a, b, k + 1)[1:])
-    return np.asarray(edges)
-
-
-def _local_poly(t: np.ndarray, y: np.ndarray, t0: float, half: float,
-                after: float = -math.inf) -> tuple[float, float]:
-    """Value and slope at t0 of a quadratic fitted to samples within t0 +- half (widened),
-    using only samples from ``after`` on (a command step just before t0: the speed jumped)."""
-    for h in (half, 2 * half, 4 * half, 8 * half):
-        sel = (np.abs(t - t0) <= h) & (t >= after)
-        if sel.sum() >= 5:
-            c = np.polyfit(t[sel] - t0, y[sel], 2)
-            return float(c[2]), float(c[1])
-    i = int(np.argmin(np.abs(t - t0)))
-    return float(y[i]), 0.0
-
-
 class _Problem:
-    """Residuals of the multiple-shooting fit and their grouped finite-difference Jacobian."""
+    """Residuals of the multiple-shooting fit and their grouped finite-difference Jacobian.
+
+    Parameter vector layout: [globals in fit coordinates (ng), window states (nw x 4) in
+    nuisance units around the data estimates]; residual layout: :class:`Layout`.
+    """
 
     def __init__(self, data: FitData, params0: BoardParams, space: _Space, window: float,
-                 sigma: dict[str, float], priors: list[tuple[str, Callable, float, float]],
-                 rtol: float, executor: ThreadPoolExecutor | None, pad: float) -> None:
+                 sigma: dict[str, float], priors: Sequence[Prior], rtol: float,
+                 executor: ThreadPoolExecutor | None, pad: float) -> None:
         self.data = data
         self.params0 = params0
         self.space = space
         self.sigma = sigma
-        self.priors = priors
+        self.priors = tuple(priors)
         self.rtol = rtol
         self.executor = executor
         self.model_names = [n for n in space.names if n not in MEASUREMENT_PARAMS
                             and n != 'sensor_latency']
         self.constant = data.constant_torque
         self.failures = 0
-        t_lo = min(data.tb[0], data.ts[0] if data.ts.size else data.tb[0], data.te[0])
-        t_hi = max(data.tb[-1], data.te[-1]) + 1e-9
-        edges = window_edges(t_lo, t_hi, window, data.tu, data.uu)
-        steps = command_steps(data.tu, data.uu)
-        self.windows: list[_Window] = []
-        enc_half = 0.06
-        for a, b in zip(edges[:-1], edges[1:]):
-            ib = np.flatnonzero((data.tb >= a) & (data.tb < b))
-            is_ = np.flatnonzero((data.ts >= a) & (data.ts < b))
-            ie = np.flatnonzero((data.te >= a) & (data.te < b))
-            if ib.size < 3 or ie.size < 3:
-                continue
-            ws, we = a - pad, b + pad
-            # the state estimates from the data after the last step before ws only
-            after = max((t for t in steps if t <= ws), default=-math.inf)
-            x0, v0 = _local_poly(data.tb, data.x1, ws, 0.05, after)
-            th0, w0 = _local_poly(data.te, data.theta, ws, enc_half, after)
-            self.windows.append(_Window(a, b, ws, we, ib, is_, ie,
-                                        np.array([x0, th0, v0, w0])))
-        if not self.windows:
-            raise FitError(f'{data.source}: no usable shooting window (too few samples)')
+        self.windows, self.y_data = mm.shooting_windows(data, window, pad)
         self.nw = len(self.windows)
         self.ng = len(space.names)
-        sizes = [w.ib.size + 2 * w.is_.size + w.ie.size for w in self.windows]
+        sizes = [w.samples.n_rows for w in self.windows]
         self.offsets = np.concatenate([[0], np.cumsum(sizes)])
         self.n_data = int(self.offsets[-1])
-        self.n_res = self.n_data + len(priors) + 4 * self.nw
+        self.n_res = self.n_data + len(self.priors) + 4 * self.nw
         self._cache_x: np.ndarray | None = None
         self._cache_r: np.ndarray | None = None
-        if self.constant or data.tu.size == 0:
-            self.table = None
-        else:
-            self.table = (data.tu, data.uu)
+
+    def configure(self, *, rtol: float | None = None,
+                  sigma: dict[str, float] | None = None) -> None:
+        """Change the integrator tolerance or the weights (the cached residual is dropped)."""
+        if rtol is not None:
+            self.rtol = rtol
+        if sigma is not None:
+            self.sigma = sigma
+        self._cache_x = None
+
+    def layout(self) -> Layout:
+        """What each residual row is."""
+        return Layout.of_windows(self.data, self.windows, len(self.priors), 4 * self.nw)
 
     # --- parameter vector layout: [globals (ng), window states (nw x 4)]
     def x0(self, z0: np.ndarray, states: np.ndarray | None = None) -> np.ndarray:
@@ -377,6 +342,19 @@ class _Problem:
 
     def split(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return x[:self.ng], x[self.ng:].reshape(self.nw, 4)
+
+    def window_states(self, zs: np.ndarray) -> np.ndarray:
+        """Physical window states (nw, 4) of the nuisance coordinates (nw, 4)."""
+        return self.y_data + _STATE_SCALE * zs
+
+    def column_scale(self) -> np.ndarray:
+        """d (physical, or ln for log parameters) / d (fit coordinate) per column."""
+        glob = np.where(self.space.log, 1.0, self.space.scale)
+        return np.concatenate([glob, np.tile(_STATE_SCALE, self.nw)])
+
+    def column_names(self) -> tuple[str, ...]:
+        return self.space.names + tuple(f'window{k}.{s}' for k in range(self.nw)
+                                        for s in STATE_NAMES)
 
     def values(self, zg: np.ndarray) -> dict[str, float]:
         vals = dict(zip(self.space.names, (float(v) for v in self.space.phys(zg))))
@@ -399,63 +377,20 @@ class _Problem:
             raise FitError(f"parameters out of the model's range: {err}") from err
         return params, meas
 
-    def state(self, w: _Window, zs: np.ndarray, meas: Mapping[str, float]) -> np.ndarray:
-        y = w.y_data + _STATE_SCALE * zs
-        y6 = np.zeros(6)
-        y6[0] = y[0]
-        y6[1] = y[1] - meas['encoder_offset']
-        y6[2] = y[2]
-        y6[3] = y[3]
-        return y6
-
-    def simulate_window(self, w: _Window, params: BoardParams, meas: Mapping[str, float],
-                        zs: np.ndarray, t_extra: np.ndarray | None = None):
-        """Simulate one window; return the predictions of x1, slider x, slider z, theta and
-        the model board x at the slider samples."""
-        d = self.data
-        tau = meas['sensor_latency']
-        tb = d.tb[w.ib] - tau - w.ws
-        ts = d.ts[w.is_] - tau - w.ws
-        te = d.te[w.ie] - w.ws
-        parts = [tb, ts, te] + ([t_extra - w.ws] if t_extra is not None else [])
-        t_all = np.clip(np.concatenate(parts), 0.0, w.we - w.ws)
-        order = np.argsort(t_all, kind='stable')
-        torque = None
-        if self.table is not None:
-            torque = (self.table[0] - w.ws, self.table[1])
-        tr = simulate(params, w.we - w.ws, t_out=t_all[order], torque=torque, interp='zoh',
-                      rtol=self.rtol, y0=self.state(w, zs, meas))
-        inv = np.empty_like(order)
-        inv[order] = np.arange(order.size)
-        x1 = tr.x1[inv]
-        x2 = tr.x2[inv]
-        z2 = tr.z2[inv]
-        th = tr.theta[inv]
-        nb, ns = tb.size, ts.size
-        pb = x1[:nb]
-        psx = x2[nb:nb + ns] + meas['slider_offset_x']
-        psz = z2[nb:nb + ns] + meas['slider_offset_z']
-        pth = th[nb + ns:nb + ns + te.size] + meas['encoder_offset']
-        return pb, psx, psz, pth, x1[nb:nb + ns]
+    def predict(self, k: int, params: BoardParams, meas: Mapping[str, float],
+                zs: np.ndarray) -> mm.SpanPrediction:
+        """Window k from its nuisance state zs (4,). Raises ModelError."""
+        return mm.predict_window(self.data, params, meas, self.windows[k],
+                                 self.y_data[k] + _STATE_SCALE * zs, self.rtol)
 
     def window_residual(self, k: int, params: BoardParams, meas: Mapping[str, float],
                         zs: np.ndarray) -> np.ndarray:
-        w = self.windows[k]
-        d = self.data
-        n = int(self.offsets[k + 1] - self.offsets[k])
         try:
-            pb, psx, psz, pth, _ = self.simulate_window(w, params, meas, zs)
+            return self.predict(k, params, meas, zs).residual(self.sigma)
         except ModelError:
             self.failures += 1
+            n = int(self.offsets[k + 1] - self.offsets[k])
             return np.full(n, _FAIL_RESIDUAL)
-        s = self.sigma
-        return np.concatenate([(pb - d.x1[w.ib]) / s['x1'],
-                               (psx - d.sx[w.is_]) / s['slider_x'],
-                               (psz - d.sz[w.is_]) / s['slider_z'],
-                               (pth - d.theta[w.ie]) / s['theta']])
-
-    def prior_residual(self, params: BoardParams) -> np.ndarray:
-        return np.array([(fn(params) - value) / se for _, fn, value, se in self.priors])
 
     def _blocks(self, params, meas, zs_all: np.ndarray, which: Sequence[int] | None = None
                 ) -> list[np.ndarray]:
@@ -477,7 +412,8 @@ class _Problem:
             self.failures += 1
             return np.full(self.n_res, _FAIL_RESIDUAL)
         r = np.concatenate(self._blocks(params, meas, zs)
-                           + [self.prior_residual(params), (zs / _STATE_PRIOR_Z).ravel()])
+                           + [mm.prior_residual(self.priors, params),
+                              (zs / _STATE_PRIOR_Z).ravel()])
         self._cache_x = x.copy()
         self._cache_r = r
         return r
@@ -485,9 +421,18 @@ class _Problem:
     def jacobian(self, x: np.ndarray, central: bool = False) -> np.ndarray:
         """Grouped finite-difference Jacobian (forward; central for the statistics)."""
         r0 = self.residual(x)
-        lo, hi = self.zbounds_full()
         J = np.zeros((self.n_res, x.size))
         step = _CENTRAL_STEP if central else _FD_STEP
+        self._global_columns(J, x, r0, step, central)
+        self._state_columns(J, x, r0, step, central)
+        self._cache_x = x.copy()
+        self._cache_r = r0
+        return J
+
+    def _global_columns(self, J: np.ndarray, x: np.ndarray, r0: np.ndarray, step: float,
+                        central: bool) -> None:
+        """One residual per global parameter (two for central differences inside bounds)."""
+        lo, hi = self.zbounds_full()
         for j in range(self.ng):
             h = step * (1.0 if central else max(1.0, abs(x[j])))
             xp = x.copy()
@@ -504,6 +449,11 @@ class _Problem:
                 J[:, j] = (rp - self.residual(xm)) / (2 * h)
             else:
                 J[:, j] = (rp - r0) / h
+
+    def _state_columns(self, J: np.ndarray, x: np.ndarray, r0: np.ndarray, step: float,
+                       central: bool) -> None:
+        """All windows' state component i moved together (windows are independent), and the
+        state priors' diagonal."""
         zg, zs = self.split(x)
         params, meas = self.build(self.values(zg))
         n0 = self.n_data + len(self.priors)
@@ -525,9 +475,6 @@ class _Problem:
                     J[a:b, self.ng + 4 * k + i] = (blk - minus[k]) / (2 * h)
                 else:
                     J[a:b, self.ng + 4 * k + i] = (blk - r0[a:b]) / h
-        self._cache_x = x.copy()
-        self._cache_r = r0
-        return J
 
     def zbounds_full(self) -> tuple[np.ndarray, np.ndarray]:
         lo, hi = self.space.zbounds()
@@ -536,54 +483,23 @@ class _Problem:
                 np.concatenate([hi, np.full(n, np.inf)]))
 
     def traces(self, x: np.ndarray) -> dict[str, tuple]:
-        """Per channel (t, y, yhat, ref or None) over all windows."""
+        """Per channel (t, y, yhat, ref or None) over all windows (failing windows left out)."""
         zg, zs = self.split(x)
         params, meas = self.build(self.values(zg))
-        d = self.data
         acc = {c: ([], [], [], []) for c in CHANNELS}
-        for k, w in enumerate(self.windows):
+        for k in range(self.nw):
             try:
-                pb, psx, psz, pth, ref = self.simulate_window(w, params, meas, zs[k])
+                sp = self.predict(k, params, meas, zs[k])
             except ModelError:
                 continue
-            for c, t, y, p, rf in (('x1', d.tb[w.ib], d.x1[w.ib], pb, None),
-                                   ('slider_x', d.ts[w.is_], d.sx[w.is_], psx, ref),
-                                   ('slider_z', d.ts[w.is_], d.sz[w.is_], psz, None),
-                                   ('theta', d.te[w.ie], d.theta[w.ie], pth, None)):
-                acc[c][0].append(t)
-                acc[c][1].append(y)
-                acc[c][2].append(p)
-                if rf is not None:
-                    acc[c][3].append(rf)
+            for c in CHANNELS:
+                acc[c][0].append(sp.t[c])
+                acc[c][1].append(sp.y[c])
+                acc[c][2].append(sp.yhat[c])
+                if c == 'slider_x':
+                    acc[c][3].append(sp.ref)
         return {c: tuple(np.concatenate(v) if v else (None if i == 3 else np.zeros(0))
                          for i, v in enumerate(acc[c])) for c in CHANNELS}
-
-
-# --------------------------------------------------------------------------- priors
-def _priors(calibration: CalibrationResult | None, fixed_total_mass, use_friction: bool
-            ) -> list[tuple[str, Callable, float, float]]:
-    out: list[tuple[str, Callable, float, float]] = []
-    if calibration is not None:
-        # what Eq. 21 would report for takes of the model board: M + m + wheel_inertia and
-        # mu (M + m) g cos(slope) + (M + m) g sin(slope), bent by viscous friction if any
-        out.append(('calibration inertial mass M + m + wheel_inertia',
-                    lambda p: calibration.model_estimate(p)[0], calibration.inertial_mass,
-                    max(calibration.inertial_mass_se, 1e-9)))
-        if use_friction:
-            out.append(('calibration friction force mu (M + m) g cos(slope) + (M + m) g '
-                        'sin(slope)',
-                        lambda p: calibration.model_estimate(p)[1],
-                        calibration.friction_force, max(calibration.friction_force_se, 1e-9)))
-    if fixed_total_mass is not None:
-        if isinstance(fixed_total_mass, (tuple, list)):
-            total, se = (float(v) for v in fixed_total_mass)
-        else:
-            total = float(fixed_total_mass)
-            se = 1e-4 * total
-        if not (math.isfinite(total) and total > 0 and math.isfinite(se) and se > 0):
-            raise FitError(f'total mass must be > 0 kg with se > 0, got {fixed_total_mass!r}')
-        out.append(('weighed total mass M + m', lambda p: p.M + p.m, total, se))
-    return out
 
 
 # --------------------------------------------------------------------------- statistics
@@ -678,16 +594,165 @@ def _statistics(prob: _Problem, x: np.ndarray, J: np.ndarray, r: np.ndarray,
     return s2, cov_p, sd, corr, tuple(directions), scale
 
 
+# --------------------------------------------------------------------------- the stages of fit
+@dataclasses.dataclass(frozen=True)
+class _Setup:
+    """What the passes of the solver share: the data, the parameter space, the priors, the
+    simulation pad of the windows [s], the noise levels and whether to refine them."""
+
+    data: FitData
+    params0: BoardParams
+    space: _Space
+    priors: tuple[Prior, ...]
+    pad: float
+    sigma: dict[str, float]
+    refine: bool
+
+
+@dataclasses.dataclass(frozen=True)
+class _Solution:
+    """The last pass: its problem (windows, weights), the solution vector and the solver's
+    outcome; nfev summed over the passes."""
+
+    prob: _Problem
+    x: np.ndarray
+    cost: float
+    success: bool
+    message: str
+    nfev: int
+
+
+def _setup(data: FitData, params0: BoardParams,
+           free: Mapping[str, tuple[float, float] | None] | None, opts: FitOptions) -> _Setup:
+    """The free parameters (with the offsets), their space, the priors, the pad the sensor
+    latency needs and the noise levels (given, or estimated from the data and refined)."""
+    free = dict(default_free(data, params0) if free is None else free)
+    for name in opts.offsets:
+        free.setdefault(name, None)
+    if not free:
+        raise FitError('nothing to fit: the free parameter set is empty')
+    space = _space(free, params0, opts.start or {})
+    terms = mm.priors(opts.calibration, opts.fixed_total_mass, opts.use_calibration_friction)
+    lat_bounds = free.get('sensor_latency') or DEFAULT_BOUNDS['sensor_latency']
+    pad = 0.005 + (max(abs(lat_bounds[0]), abs(lat_bounds[1])) if 'sensor_latency' in free
+                   else abs(params0.sensor_latency))
+    if opts.sigma is None:
+        sig = {'x1': noise_estimate(data.tb, data.x1, 2e-5),
+               'slider_x': noise_estimate(data.ts, data.sx, 2e-5),
+               'slider_z': noise_estimate(data.ts, data.sz, 2e-5),
+               'theta': noise_estimate(data.te, data.theta, 2e-3)}
+        refine = True
+    else:
+        sig = {c: float(opts.sigma[c]) for c in CHANNELS}
+        refine = False
+    return _Setup(data, params0, space, terms, pad, sig, refine)
+
+
+def _passes(data: FitData, opts: FitOptions, refine: bool) -> list[tuple[float, FitData]]:
+    """(window, data) per pass: a warm-up with short windows on the first few seconds (robust
+    against a far start, and cheap), the full fit, a refit with the noise levels re-estimated
+    from its residuals."""
+    passes: list[tuple[float, FitData]] = []
+    if opts.warmup_window and opts.warmup_window < opts.window:
+        t_w = min(data.t_end, data.t_start + opts.warmup_span)
+        try:
+            passes.append((opts.warmup_window, data.segment(data.t_start, t_w + 1e-9)))
+        except DataError:
+            pass
+    passes.append((opts.window, data))
+    if refine:
+        passes.append((opts.window, data))
+    return passes
+
+
+def _refined_sigma(prob: _Problem, x: np.ndarray) -> dict[str, float]:
+    """Noise levels re-estimated from the residuals of a fit (RMS per channel, floored)."""
+    tr = prob.traces(x)
+    return {c: max(float(np.sqrt(np.mean((tr[c][1] - tr[c][2]) ** 2))),
+                   2e-5 if c != 'theta' else 1e-4) for c in CHANNELS}
+
+
+def _solve(setup: _Setup, opts: FitOptions, executor: ThreadPoolExecutor | None
+           ) -> tuple[_Solution, dict[str, float]]:
+    """Run the passes (each from the previous one's globals, the same windows' states when
+    the windows are the same). Returns the last pass and the noise levels it used."""
+    passes = _passes(setup.data, opts, setup.refine)
+    sig = dict(setup.sigma)
+    z = setup.space.z0.copy()
+    nfev = 0
+    prob = prob_window = sol = None
+    for i, (win, dat) in enumerate(passes):
+        same = prob is not None and sol is not None and win == prob_window and \
+            dat is prob.data
+        if setup.refine and i == len(passes) - 1 and same:
+            new = _refined_sigma(prob, sol.x)
+            close = all(0.8 < new[c] / sig[c] < 1.25 for c in CHANNELS)
+            sig = new
+            if close:   # the weights hardly change: keep the solution, rescale only
+                prob.configure(sigma=sig)
+                break
+        states = sol.x[prob.ng:].reshape(prob.nw, 4) if same else None
+        prob = _Problem(dat, setup.params0, setup.space, win, sig, setup.priors, opts.rtol,
+                        executor, setup.pad)
+        prob_window = win
+        lo, hi = prob.zbounds_full()
+        x0 = np.clip(prob.x0(z, states), lo, hi)
+        sol = least_squares(prob.residual, x0, jac=prob.jacobian, bounds=(lo, hi),
+                            method='trf', x_scale='jac', max_nfev=opts.max_nfev,
+                            xtol=1e-7, ftol=1e-6, gtol=1e-8)
+        nfev += sol.nfev
+        z = sol.x[:prob.ng]
+    return _Solution(prob, sol.x, float(sol.cost), bool(sol.success), str(sol.message),
+                     nfev), sig
+
+
+def _linearize(prob: _Problem, x: np.ndarray, rtol: float) -> tuple[np.ndarray, np.ndarray]:
+    """Residual and central-difference Jacobian (fit coordinates) at x, at the integrator
+    tolerance ``rtol`` (the fit's own tolerance restored afterwards)."""
+    fit_rtol = prob.rtol
+    prob.configure(rtol=rtol)
+    J = prob.jacobian(x, central=True)
+    r = prob.residual(x)
+    prob.configure(rtol=fit_rtol)
+    return r, J
+
+
+def _result(setup: _Setup, opts: FitOptions, sol: _Solution, sig: dict[str, float],
+            r: np.ndarray, J: np.ndarray, stats_rtol: float, t_wall: float) -> FitResult:
+    """The statistics and everything a FitResult holds."""
+    prob, data, space = sol.prob, setup.data, setup.space
+    s2, cov, sd, corr, directions, scale = _statistics(prob, sol.x, J, r,
+                                                       opts.unidentifiable_sd)
+    z, zs = prob.split(sol.x)
+    values = prob.values(z)
+    params, meas = prob.build(values)
+    traces = {c: ChannelTrace(*v) for c, v in prob.traces(sol.x).items()}
+    std = dict(zip(space.names, (float(v) for v in sd)))
+    intervals = {n: (values[n] - 1.96 * std[n], values[n] + 1.96 * std[n])
+                 for n in space.names}
+    u_cmd = data.walking_command() if (data.uu.size and not data.constant_torque) \
+        else params.torque
+    return FitResult(
+        params=params, values={n: float(v) for n, v in values.items()}, std=std,
+        intervals=intervals, names=space.names, covariance=cov, correlations=corr,
+        directions=directions, scale=scale, sigma=dict(sig), train=traces,
+        u=params.torque_gain * u_cmd, shooting=tuple(w.span for w in prob.windows),
+        window_states=prob.window_states(zs), measurement=meas, cost=sol.cost,
+        nfev=sol.nfev, success=sol.success, message=sol.message,
+        wall_time=time.perf_counter() - t_wall, n_residuals=prob.n_res,
+        simulation_failures=prob.failures, priors=tuple(p.name for p in setup.priors),
+        rtol=opts.rtol, data_span=(data.t_start, data.t_end),
+        rss=float(r[:prob.n_data] @ r[:prob.n_data]), n_data=prob.n_data,
+        n_params=int(sol.x.size), residual=r, layout=prob.layout(),
+        jacobian=J / prob.column_scale(), columns=prob.column_names(),
+        relative=tuple(bool(v) for v in space.log) + (False,) * (4 * prob.nw),
+        stats_rtol=stats_rtol)
+
+
 # --------------------------------------------------------------------------- entry points
 def fit(data: FitData | object, params0: BoardParams,
-        free: Mapping[str, tuple[float, float] | None] | None = None, *,
-        fixed_total_mass: float | tuple[float, float] | None = None,
-        calibration: CalibrationResult | None = None,
-        offsets: Sequence[str] = DEFAULT_OFFSETS, start: Mapping[str, float] | None = None,
-        window: float = 1.5, warmup_window: float | None = 0.3, warmup_span: float = 4.0,
-        rtol: float = 1e-9,
-        workers: int = 2, max_nfev: int = 60, use_calibration_friction: bool = True,
-        unidentifiable_sd: float = 0.1, sigma: Mapping[str, float] | None = None) -> FitResult:
+        free: Mapping[str, tuple[float, float] | None] | None = None,
+        options: FitOptions | None = None, **changes) -> FitResult:
     """Fit the model to one experiment (multiple shooting, least squares).
 
     Args:
@@ -697,136 +762,32 @@ def fit(data: FitData | object, params0: BoardParams,
             fields or MEASUREMENT_PARAMS. ``mu_s`` is fitted as its excess over mu (bounds on
             mu_s - mu, default (0, 1)), so it never falls below mu. None: :func:`default_free`
             (M, m, torque or torque_gain, mu).
-        fixed_total_mass: weighed M + m [kg] (or (value, se)); a prior residual.
-        calibration: pulley result (prior residuals on M + m + wheel_inertia and the friction).
-        offsets: measurement parameters added to ``free`` with default bounds.
-        start: starting values overriding params0 (physical units).
-        window: shooting window length [s]; warmup_window: a first pass with shorter windows
-            over the first ``warmup_span`` [s] (robust against a far start), None to skip.
-        rtol: integrator tolerance of the fit. workers: threads for the window simulations.
-        max_nfev: iteration limit per pass.
-        unidentifiable_sd: a direction with a larger sd (log units: relative) is reported.
-        sigma: noise std per channel (CHANNELS); default: estimated, then refined from the
-            residuals of the first fit.
+        options: :class:`FitOptions` (default: its defaults).
+        changes: FitOptions fields overriding ``options`` (e.g. ``window=1.0``).
     """
     t_wall = time.perf_counter()
+    opts = dataclasses.replace(options or FitOptions(), **changes)
     if not isinstance(data, FitData):
         data = prepare(data)
-    if not (0.05 <= window <= 60):
-        raise FitError(f'window must be in [0.05, 60] s, got {window!r}')
-    free = dict(default_free(data, params0) if free is None else free)
-    for name in offsets:
-        free.setdefault(name, None)
-    if not free:
-        raise FitError('nothing to fit: the free parameter set is empty')
-    space = _space(free, params0, start or {})
-    priors = _priors(calibration, fixed_total_mass, use_calibration_friction)
-    lat_bounds = free.get('sensor_latency') or DEFAULT_BOUNDS['sensor_latency']
-    pad = 0.005 + (max(abs(lat_bounds[0]), abs(lat_bounds[1])) if 'sensor_latency' in free
-                   else abs(params0.sensor_latency))
-    if sigma is None:
-        sig = {'x1': noise_estimate(data.tb, data.x1, 2e-5),
-               'slider_x': noise_estimate(data.ts, data.sx, 2e-5),
-               'slider_z': noise_estimate(data.ts, data.sz, 2e-5),
-               'theta': noise_estimate(data.te, data.theta, 2e-3)}
-        refine = True
-    else:
-        sig = {c: float(sigma[c]) for c in CHANNELS}
-        refine = False
-    executor = ThreadPoolExecutor(max_workers=workers) if workers > 1 else None
+    setup = _setup(data, params0, free, opts)
+    executor = ThreadPoolExecutor(max_workers=opts.workers) if opts.workers > 1 else None
     try:
-        z = space.z0.copy()
-        nfev = 0
-        # passes: (window, data): a warm-up with short windows on the first few seconds
-        # (robust against a far start, and cheap), the full fit, a refit with the noise
-        # levels re-estimated from its residuals
-        passes: list[tuple[float, FitData]] = []
-        if warmup_window and warmup_window < window:
-            t_w = min(data.t_end, data.t_start + warmup_span)
-            try:
-                passes.append((warmup_window, data.segment(data.t_start, t_w + 1e-9)))
-            except DataError:
-                pass
-        passes.append((window, data))
-        if refine:
-            passes.append((window, data))
-        prob = None
-        prob_window = None
-        sol = None
-        for i, (win, dat) in enumerate(passes):
-            same = prob is not None and sol is not None and win == prob_window and \
-                dat is prob.data
-            if refine and i == len(passes) - 1 and same:
-                tr = prob.traces(sol.x)
-                new = {c: max(float(np.sqrt(np.mean((tr[c][1] - tr[c][2]) ** 2))),
-                              2e-5 if c != 'theta' else 1e-4) for c in CHANNELS}
-                close = all(0.8 < new[c] / sig[c] < 1.25 for c in CHANNELS)
-                sig = new
-                if close:   # the weights hardly change: keep the solution, rescale only
-                    prob.sigma = sig
-                    prob._cache_x = None
-                    break
-            states = sol.x[prob.ng:].reshape(prob.nw, 4) if same else None
-            prob = _Problem(dat, params0, space, win, sig, priors, rtol, executor, pad)
-            prob_window = win
-            lo, hi = prob.zbounds_full()
-            x0 = np.clip(prob.x0(z, states), lo, hi)
-            sol = least_squares(prob.residual, x0, jac=prob.jacobian, bounds=(lo, hi),
-                                method='trf', x_scale='jac', max_nfev=max_nfev,
-                                xtol=1e-7, ftol=1e-6, gtol=1e-8)
-            nfev += sol.nfev
-            z = sol.x[:prob.ng]
+        sol, sig = _solve(setup, opts, executor)
         # statistics from a central-difference Jacobian at a finer integrator tolerance
-        prob.rtol = min(rtol, STATS_RTOL)
-        prob._cache_x = None
-        J = prob.jacobian(sol.x, central=True)
-        r = prob.residual(sol.x)
-        prob.rtol = rtol
-        prob._cache_x = None
-        s2, cov, sd, corr, directions, scale = _statistics(prob, sol.x, J, r,
-                                                           unidentifiable_sd)
-        values = prob.values(z)
-        params, meas = prob.build(values)
-        traces = {c: ChannelTrace(*v) for c, v in prob.traces(sol.x).items()}
-        std = dict(zip(space.names, (float(v) for v in sd)))
-        intervals = {n: (values[n] - 1.96 * std[n], values[n] + 1.96 * std[n])
-                     for n in space.names}
-        gain = params.torque_gain
-        u_cmd = data.walking_command() if (data.uu.size and not data.constant_torque) \
-            else params.torque
-        return FitResult(
-            params=params, values={n: float(v) for n, v in values.items()}, std=std,
-            intervals=intervals, names=space.names, covariance=cov, correlations=corr,
-            directions=directions, scale=scale, sigma=dict(sig), train=traces,
-            u=gain * u_cmd, shooting=tuple((w.ws, w.a, w.b, w.we) for w in prob.windows),
-            window_states=np.array([w.y_data + _STATE_SCALE * s for w, s in
-                                    zip(prob.windows, sol.x[prob.ng:].reshape(prob.nw, 4))]),
-            measurement=meas, cost=float(sol.cost), nfev=nfev, success=bool(sol.success),
-            message=str(sol.message), wall_time=time.perf_counter() - t_wall,
-            n_residuals=prob.n_res, simulation_failures=prob.failures,
-            priors=tuple(p[0] for p in priors), rtol=rtol,
-            data_span=(data.t_start, data.t_end),
-            rss=float(r[:prob.n_data] @ r[:prob.n_data]), n_data=prob.n_data,
-            n_params=int(sol.x.size))
+        stats_rtol = min(opts.rtol, STATS_RTOL)
+        r, J = _linearize(sol.prob, sol.x, stats_rtol)
+        return _result(setup, opts, sol, sig, r, J, stats_rtol, t_wall)
     finally:
         if executor is not None:
             executor.shutdown(wait=True)
 
 
-def _table(data: FitData, t0: float):
-    if data.constant_torque or data.tu.size == 0:
-        return None
-    return (data.tu - t0, data.uu)
-
-
 def end_state(result: FitResult, data: FitData) -> tuple[float, np.ndarray]:
     """Time [s] and model state (x1, theta, v, omega, 0, 0) at the end of the fitted span."""
     ws, a, b, we = result.shooting[-1]
-    y_w = result.window_states[-1]
-    y6 = np.array([y_w[0], y_w[1] - result.measurement['encoder_offset'], y_w[2], y_w[3],
-                   0.0, 0.0])
-    tr = simulate(result.params, b - ws, t_out=np.array([b - ws]), torque=_table(data, ws),
-                  interp='zoh', rtol=result.rtol, y0=y6)
+    y6 = mm.model_state(result.window_states[-1], result.measurement)
+    tr = simulate(result.params, b - ws, t_out=np.array([b - ws]),
+                     torque=mm.torque_table(data, ws), interp='zoh', rtol=result.rtol, y0=y6)
     return b, np.array([tr.x1[-1], tr.theta[-1], tr.v[-1], tr.omega[-1], 0.0, 0.0])
 
 
@@ -835,31 +796,7 @@ def predict(result: FitResult, data: FitData, t0: float, y0: np.ndarray
     """Free-run simulation from state y0 (6,) at time t0 [s] over the samples of ``data``
     after t0 (the identified parameters and measurement offsets): one ChannelTrace per channel.
     """
-    meas = result.measurement
-    tau = meas['sensor_latency']
-    parts = {'x1': data.tb, 'slider_x': data.ts, 'slider_z': data.ts, 'theta': data.te}
-    sel = {c: (t - (tau if c != 'theta' else 0.0)) > t0 for c, t in parts.items()}
-    tm = {c: parts[c][sel[c]] - (tau if c != 'theta' else 0.0) - t0 for c in parts}
-    t_all = np.concatenate([tm['x1'], tm['slider_x'], tm['theta']])
-    if t_all.size == 0:
-        raise FitError('predict: no samples after the start time')
-    t_end = float(t_all.max()) + 1e-9
-    order = np.argsort(t_all, kind='stable')
-    tr = simulate(result.params, t_end, t_out=t_all[order], torque=_table(data, t0),
-                  interp='zoh', rtol=result.rtol, y0=y0)
-    inv = np.empty_like(order)
-    inv[order] = np.arange(order.size)
-    x1, x2, z2, th = tr.x1[inv], tr.x2[inv], tr.z2[inv], tr.theta[inv]
-    nb, ns = tm['x1'].size, tm['slider_x'].size
-    out = {'x1': ChannelTrace(data.tb[sel['x1']], data.x1[sel['x1']], x1[:nb]),
-           'slider_x': ChannelTrace(data.ts[sel['slider_x']], data.sx[sel['slider_x']],
-                                    x2[nb:nb + ns] + meas['slider_offset_x'],
-                                    x1[nb:nb + ns]),
-           'slider_z': ChannelTrace(data.ts[sel['slider_z']], data.sz[sel['slider_z']],
-                                    z2[nb:nb + ns] + meas['slider_offset_z']),
-           'theta': ChannelTrace(data.te[sel['theta']], data.theta[sel['theta']],
-                                 th[nb + ns:] + meas['encoder_offset'])}
-    return out
+    return mm.free_run(data, result.params, result.measurement, t0, y0, result.rtol)
 
 
 def score(result: FitResult, data: FitData) -> dict[str, dict[str, float]]:
