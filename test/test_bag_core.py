@@ -413,6 +413,44 @@ def test_flush_bounds_the_loss_of_a_hard_kill(tmp_path, storage):
     assert len(read_experiment(path).torque_command) == 300
 
 
+@pytest.mark.parametrize('storage', STORAGES)
+def test_killed_between_flushes_is_still_recovered(tmp_path, storage):
+    """A kill right after a flush leaves intact storage files (sqlite3: committed, no hot
+    journal; MCAP: here closed with its footer) but no metadata.yaml: the bag is unfinished all
+    the same, so recover=True marks it recovered, with the reason in the notes (the CI once
+    read such a sqlite3 bag as recovered=False, depending on the instant of the kill)."""
+    ts = jazzy_typestore()
+    path = tmp_path / 'live'
+    sink = BagSink(path, storage, min_free_bytes=0)
+    sink.add_topic('/kf_board/motor/torque_command', 'std_msgs/msg/Float64')
+    float64 = ts.types['std_msgs/msg/Float64']
+    for i in range(50):
+        sink.write('/kf_board/motor/torque_command', 10**9 + i * 10**7,
+                   bytes(ts.serialize_cdr(float64(data=float(i)), 'std_msgs/msg/Float64')))
+    sink.flush()
+    shutil.copytree(path, tmp_path / 'killed')        # sqlite3: committed, nothing open
+    sink.close()
+    closed = tmp_path / 'closed'                      # MCAP: complete file, footer and all
+    shutil.copytree(path, closed)
+    (closed / 'metadata.yaml').unlink()
+    for bag in ([tmp_path / 'killed'] if storage == 'sqlite3' else []) + [closed]:
+        assert not (bag / 'metadata.yaml').exists()
+        if storage == 'sqlite3':
+            assert not list(bag.glob('*-journal')) and not list(bag.glob('*-wal'))
+        with pytest.raises(BagReadError, match='recover=True'):
+            read_experiment(bag)
+        back = read_experiment(bag, recover=True)
+        assert back.recovered and 'no metadata.yaml' in ' '.join(back.notes), back.notes
+        np.testing.assert_array_equal(back.torque_command.value, np.arange(50.0))
+        _, report = check_bag(bag, recover=True)
+        assert report.count('', 'truncated') == 1
+    # a storage file given by its own path is not a bag directory: read as it is, not recovered
+    (single,) = [p for p in closed.iterdir() if p.suffix in ('.mcap', '.db3')]
+    back = read_experiment(single)
+    assert not back.recovered and len(back.torque_command) == 50
+    assert not read_experiment(path, recover=True).recovered   # closed with metadata: intact
+
+
 def _digest(folder):
     import hashlib
     return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(folder.iterdir())}

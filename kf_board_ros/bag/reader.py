@@ -4,9 +4,14 @@
   file; split bags (several files) are read in order.
 * Tolerates extra topics (counted in ``Experiment.topic_counts``), never modifies the bag.
 * A bag that was not closed (recorder killed: MCAP without footer, sqlite3 with a hot journal,
-  no metadata.yaml with fewer messages than announced) raises :class:`BagReadError` unless
-  ``recover=True``: then everything that was flushed is read, ``Experiment.recovered`` is set
-  and ``Experiment.notes`` says what was lost.
+  a bag directory without metadata.yaml, fewer messages than metadata.yaml announces) raises
+  :class:`BagReadError` unless ``recover=True``: then everything that was flushed is read,
+  ``Experiment.recovered`` is set and ``Experiment.notes`` says what was lost. ``recovered``
+  means "this bag was unfinished or damaged": a bag directory without metadata.yaml is always
+  recovered, even when each storage file happens to be intact (a sqlite3 file killed between a
+  commit and the next insert, an MCAP file killed after its footer). A single storage file
+  given by its own path is read as it is (no metadata expected) and is recovered only if it is
+  damaged.
 * Messages are decoded with the ROS 2 Jazzy typestore of rosbags. Undecodable messages are
   counted in ``Experiment.dropped`` (reported by the checker), never returned as values.
 """
@@ -247,7 +252,11 @@ def read_raw(path: str | Path, *, recover: bool = False) -> RawBag:
     if info is not None and intact:
         _rosbags_read(path if path.is_dir() else path.parent, bag, path)
     else:
-        if info is None:
+        if info is None and path.is_dir():
+            # an unfinished bag (the recorder was killed): whether its last transaction or
+            # chunk was complete at that instant is chance (a sqlite3 file killed between a
+            # commit and the next insert has no hot journal), its being unfinished is not
+            bag.recovered = True
             bag.notes.append(f'bag {path}: no metadata.yaml, rebuilt from the storage files')
         for f in files:
             if storage == 'mcap' and not has_footer(f):
