@@ -4,6 +4,7 @@ import socket
 import threading
 import time
 
+import numpy as np
 import pytest
 
 from kf_board_ros.ev3 import protocol as P
@@ -99,6 +100,32 @@ def test_velocity_filter_converges():
     for k in range(200):
         value = filt.update(k * 0.01, 3.0 * k * 0.01)
     assert value == pytest.approx(3.0, rel=1e-6)
+    assert filt.raw == pytest.approx(3.0) and filt.speed == pytest.approx(3.0)   # baseline 0
+
+
+def test_baseline_speed_bounds_the_count_quantisation_of_short_ticks():
+    # 3 rad/s on a 1-degree encoder, ticks of 5 ms +- 2 ms (a busy host): one tick holds 0, 1
+    # or 2 counts, so the raw difference is off by up to a count per tick (3.5 rad/s at 5 ms);
+    # the speed over >= 20 ms is off by at most a count per 20 ms (0.87 rad/s)
+    rng = np.random.default_rng(7)
+    count = math.radians(1.0)
+    filt = VelocityFilter(0.02, baseline=0.02)
+    t, times, speeds, raws = 0.0, [], [], []
+    for _ in range(400):
+        t += 0.005 + rng.uniform(-0.002, 0.002)
+        filt.update(t, math.floor(3.0 * t / count) * count)
+        times.append(t)
+        speeds.append(filt.speed)
+        raws.append(filt.raw)
+    speeds, raws = np.array(speeds[10:]), np.array(raws[10:])
+    assert np.max(np.abs(raws - 3.0)) > 2.0                       # what one tick gives
+    assert np.max(np.abs(speeds - 3.0)) <= count / 0.02 + 1e-9     # what the baseline bounds
+    # the errors telescope: the angle integrated from the speed follows the crank's
+    integrated = np.sum(np.array(speeds[:-1]) * np.diff(times[10:]))
+    travelled = 3.0 * (times[-1] - times[10])
+    assert abs(integrated - travelled) < 2 * count
+    filt.reset()
+    assert filt.speed == 0.0 and filt.update(1.0, 5.0) == 0.0 and filt.speed == 0.0
 
 
 # --- link over TCP and pty -----------------------------------------------------------------------
@@ -139,8 +166,9 @@ def test_driver_applies_torque_and_reports_angle(endpoints):
         samples.append(driver.tick(time.monotonic(), drive=True))
         time.sleep(0.005)
     sample = samples[-1]
-    # one tick's effort uses that tick's raw speed, quantised to a count per tick (a few rad/s
-    # at 5 ms on a busy machine): compare the mean of the last 20 ticks
+    # the effort and the brick's torque: one tick's back-EMF speed was quantised to a count
+    # per tick (3.5 rad/s, 0.08 N m at 5 ms) and the brick's torque failed the 0.05 bound on a
+    # busy CI machine; the driver now measures the speed over >= 20 ms (a count is 20 mN m)
     last = samples[-20:]
     mean_power = sum(s.power for s in last) / len(last)
     mean_effort = sum(s.effort for s in last) / len(last)

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass
 
 from kf_board_ros.ev3.link import Ev3Link
@@ -71,22 +72,37 @@ class SimActuator:
         return torque
 
 
+#: [s] shortest time over which the driver's back-EMF speed is measured. One tick's count
+#: difference is quantised to a count per tick: 1 degree in 5 ms is 3.5 rad/s, a back-EMF term
+#: of 0.08 N m (a quarter of a 0.3 N m command) at the EV3 large motor, so one tick's torque
+#: was off by that much whenever a tick held one count fewer or more than its share. Over
+#: 20 ms the error is at most 0.9 rad/s (20 mN m), the lag half of that (10 ms).
+SPEED_BASELINE = 0.02
+
+
 class VelocityFilter:
-    """Crank speed from successive angles: finite difference through a first-order low pass.
+    """Crank speed from successive angles: finite differences through a first-order low pass.
 
     ``time_constant`` [s]; 0 gives the raw difference. ``value`` is the filtered speed,
-    ``raw`` the last tick's difference (half a tick of lag, no more).
+    ``raw`` the last tick's difference (half a tick of lag, no more), ``speed`` the difference
+    over the last ``baseline`` [s] or more (the newest sample at least that old to now): its
+    count quantisation is one count per baseline instead of one per tick, its lag half the
+    baseline, and like ``raw`` (unlike ``value``) its errors telescope instead of accumulating
+    (the time integral of ``speed`` follows the angle travelled within a count and the lag).
     """
 
-    def __init__(self, time_constant: float) -> None:
+    def __init__(self, time_constant: float, baseline: float = 0.0) -> None:
         self.time_constant = max(0.0, time_constant)
+        self.baseline = max(0.0, baseline)
         self.reset()
 
     def reset(self) -> None:
         """Forget the history (after a reconnect, whose count may jump)."""
         self._last: tuple[float, float] | None = None
+        self._window: deque[tuple[float, float]] = deque()
         self.value = 0.0
         self.raw = 0.0
+        self.speed = 0.0
 
     def update(self, t: float, angle: float) -> float:
         """Feed the angle [rad] sampled at ``t`` [s]; return the filtered speed [rad/s]."""
@@ -96,6 +112,16 @@ class VelocityFilter:
                 self.raw = (angle - self._last[1]) / dt
                 alpha = dt / (self.time_constant + dt)
                 self.value += alpha * (self.raw - self.value)
+        if self._last is None or t > self._last[0]:
+            window = self._window
+            window.append((t, angle))
+            # keep as the first sample the newest earlier one at least a baseline old
+            # (baseline 0 or shorter than the tick: the previous sample, the raw difference)
+            while len(window) > 2 and window[1][0] <= t - self.baseline:
+                window.popleft()
+            t0, angle0 = window[0]
+            if t > t0:
+                self.speed = (angle - angle0) / (t - t0)
         self._last = (t, angle)
         return self.value
 
@@ -117,12 +143,13 @@ class Ev3Driver:
 
     def __init__(self, link: Ev3Link, motor: DcMotorModel, max_torque: float,
                  watchdog: CommandWatchdog, velocity_filter: float = 0.02,
-                 compensate_back_emf: bool = True, dither: bool = True) -> None:
+                 compensate_back_emf: bool = True, dither: bool = True,
+                 speed_baseline: float = SPEED_BASELINE) -> None:
         self.link = link
         self.motor = motor
         self.max_torque = max_torque
         self.watchdog = watchdog
-        self.velocity = VelocityFilter(velocity_filter)
+        self.velocity = VelocityFilter(velocity_filter, speed_baseline)
         self.compensate_back_emf = compensate_back_emf
         self.dither = dither
         self._carry = 0.0          # rounding error carried to the next tick [%]
@@ -142,11 +169,12 @@ class Ev3Driver:
             self._carry = 0.0
             return None
         torque = clamp(command, min(self.max_torque, self.motor.max_crank_torque))
-        # the back-EMF term uses the last tick's raw speed: the filtered one lags by its time
-        # constant, and from rest (the crank reaches speed in a few ms) the missing term is a
-        # torque deficit of k_w * omega for that long; the raw speed's count quantisation
-        # telescopes (successive errors cancel) instead of accumulating in the crank angle
-        exact = self.motor.power_for_crank_torque(torque, self.velocity.raw,
+        # the back-EMF term uses the speed over the last SPEED_BASELINE: the filtered one lags
+        # by its time constant, and from rest (the crank reaches speed in a few ms) the missing
+        # term is a torque deficit of k_w * omega for that long; the baseline difference's
+        # count quantisation telescopes (successive errors cancel) instead of accumulating in
+        # the crank angle, and is a count per baseline, not a count per (short) tick
+        exact = self.motor.power_for_crank_torque(torque, self.velocity.speed,
                                                   self.compensate_back_emf)
         if not self.dither or abs(exact) >= 100.0:
             self._carry = 0.0
@@ -168,7 +196,7 @@ class Ev3Driver:
             self.velocity.reset()
         angle = self.motor.count_to_crank_angle(sample.count)
         velocity = self.velocity.update(sample.time, angle)
-        effort = 0.0 if power is None else self.motor.crank_torque(power, self.velocity.raw)
+        effort = 0.0 if power is None else self.motor.crank_torque(power, self.velocity.speed)
         return JointSample(sample.time, angle, velocity, effort, power, sample.rtt)
 
     def stop(self) -> None:
