@@ -42,18 +42,31 @@ def test_replayed_bag_identified_live_matches_offline(ros_context, spawn, tmp_pa
                              lambda m: results.append(json.loads(m.data)), 10)
     client = peer.create_client(Trigger, 'identification_node/identify')
     try:
+        # the replay starts once each of its topics has matched our subscription (at most
+        # 30 s: discovery on a loaded host takes longer than a fixed delay of 2 s)
         proc = spawn('kf_board_ros.ros.replayer_node', '--ros-args', '-p', f'bag:={bag}',
-                     '-p', 'rate:=2.0', '-p', 'delay:=2.0')
+                     '-p', 'rate:=2.0', '-p', 'delay:=30.0', '-p', 'wait_for_subscribers:=1')
         deadline = time.monotonic() + 90.0
         while proc.poll() is None:
             executor.spin_once(timeout_sec=0.05)
             assert time.monotonic() < deadline, 'replay did not finish'
-        end = time.monotonic() + 1.0
-        while time.monotonic() < end:
+        assert proc.returncode == 0, proc.stdout.read().decode(errors='replace')
+        # the messages wait in the subscriptions' queues until the executor takes them (one
+        # callback per spin_once): drain until every count is complete or stops growing. The
+        # CI counted after a fixed 1 s and found 60 % of every topic (the rest still queued)
+        sent = {'board/pose': len(run.experiment.board), 'slider/pose': len(run.experiment.slider),
+                'joint_states': len(run.experiment.crank),
+                'motor/torque_command': len(run.experiment.torque_command)}
+        counts, still = node._buffer.counts(), time.monotonic()
+        while any(counts[t] < n for t, n in sent.items()) and time.monotonic() < still + 5.0:
             executor.spin_once(timeout_sec=0.05)
-        counts = node._buffer.counts()
-        assert counts['board/pose'] >= 0.98 * len(run.experiment.board), counts
-        assert counts['joint_states'] >= 0.98 * len(run.experiment.crank), counts
+            if node._buffer.counts() != counts:
+                counts, still = node._buffer.counts(), time.monotonic()
+        assert counts['board/pose'] >= 0.98 * sent['board/pose'], counts
+        assert counts['slider/pose'] >= 0.98 * sent['slider/pose'], counts
+        # reliable topics: all of them (nothing may be lost from a queue that overflows)
+        assert counts['joint_states'] == sent['joint_states'], counts
+        assert counts['motor/torque_command'] == sent['motor/torque_command'], counts
         assert client.wait_for_service(timeout_sec=10.0)
         fut = client.call_async(Trigger.Request())
         executor.spin_until_future_complete(fut, timeout_sec=120.0)

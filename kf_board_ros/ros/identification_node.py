@@ -44,6 +44,10 @@ from kf_board_ros.ros._shell import run, ShellNode
 MODEL_PARAMETERS = ('M', 'm', 'r', 'l', 'I', 'd_c', 'g', 'mu', 'slider_angle', 'torque',
                     'torque_gain')
 OUTPUT_PARAMETERS = ('params_out',)    # paths the node writes: fixed at start
+#: subscription queue depth of every input topic: what may wait for the executor (a busy host,
+#: a fit holding the GIL) without a loss, about 16 s of 120 Hz poses. The command topic had
+#: 100: a CI run at a 2x replay held 99 commands queued when the test counted them.
+QUEUE_DEPTH = 2000
 _RANGES = {'window': (1.0, 600.0), 'fit_period': (0.0, 3600.0), 'total_mass': (0.0, 100.0),
            'calibration_mass': (0.0, 100.0), 'calibration_mass_se': (0.0, 10.0)}
 
@@ -102,13 +106,15 @@ class IdentificationNode(ShellNode, Node):
         self._last_report: dict | None = None
         self.fits = 0
         self.failures = 0
-        sensor_qos = QoSProfile(depth=2000, reliability=qos_profile_sensor_data.reliability,
+        sensor_qos = QoSProfile(depth=QUEUE_DEPTH,
+                                reliability=qos_profile_sensor_data.reliability,
                                 history=qos_profile_sensor_data.history,
                                 durability=qos_profile_sensor_data.durability)
         self.create_subscription(PoseStamped, 'board/pose', self.board_callback, sensor_qos)
         self.create_subscription(PoseStamped, 'slider/pose', self.slider_callback, sensor_qos)
-        self.create_subscription(JointState, 'joint_states', self.joint_callback, 2000)
-        self.create_subscription(Float64, 'motor/torque_command', self.command_callback, 100)
+        self.create_subscription(JointState, 'joint_states', self.joint_callback, QUEUE_DEPTH)
+        self.create_subscription(Float64, 'motor/torque_command', self.command_callback,
+                                 QUEUE_DEPTH)
         self._result_pub = self.create_publisher(String, 'identification/result', 10)
         fit_group = MutuallyExclusiveCallbackGroup()
         self.create_service(Trigger, '~/identify', self.identify_callback,
