@@ -62,11 +62,17 @@ def test_replayed_bag_identified_live_matches_offline(ros_context, spawn, tmp_pa
             executor.spin_once(timeout_sec=0.05)
             if node._buffer.counts() != counts:
                 counts, still = node._buffer.counts(), time.monotonic()
-        assert counts['board/pose'] >= 0.98 * sent['board/pose'], counts
-        assert counts['slider/pose'] >= 0.98 * sent['slider/pose'], counts
+        board = node._buffer._data['board/pose']
+        # which end is missing (a late match cuts the start, an early exit the end)
+        t_bag = run.experiment.board.stamp
+        where = (f'{counts}; board stamps received {board[0][0] - t_bag[0]:.3f}..'
+                 f'{board[-1][0] - t_bag[0]:.3f} s of 0..{t_bag[-1] - t_bag[0]:.3f} s'
+                 if board else counts)
+        assert counts['board/pose'] >= 0.98 * sent['board/pose'], where
+        assert counts['slider/pose'] >= 0.98 * sent['slider/pose'], where
         # reliable topics: all of them (nothing may be lost from a queue that overflows)
-        assert counts['joint_states'] == sent['joint_states'], counts
-        assert counts['motor/torque_command'] == sent['motor/torque_command'], counts
+        assert counts['joint_states'] == sent['joint_states'], where
+        assert counts['motor/torque_command'] == sent['motor/torque_command'], where
         assert client.wait_for_service(timeout_sec=10.0)
         fut = client.call_async(Trigger.Request())
         executor.spin_until_future_complete(fut, timeout_sec=120.0)

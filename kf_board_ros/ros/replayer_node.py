@@ -16,7 +16,11 @@ Parameters:
   recover (bool)        replay an unfinished bag (recorder killed) as far as it was flushed.
 
 Each topic is published with the first QoS profile the bag recorded for it (the pose topics:
-sensor-data, best effort), messages as the recorded serialized bytes.
+sensor-data, best effort), messages as the recorded serialized bytes. At the end of the bag the
+node waits (at most ``ACK_TIMEOUT`` s) until its reliable subscribers have acknowledged every
+message before it says "replay finished" and exits (as ``ros2 bag play --wait-for-all-acked``):
+the DDS layer sends in the background, and a process that exits at once can take the last
+messages of a loaded host with it.
 
 Header stamps: kept as recorded by default. ``header.stamp`` is the measurement time (contract,
 interfaces.md) and the identification aligns streams on it, so a replay must not alter it; with
@@ -33,6 +37,7 @@ import time
 
 from rcl_interfaces.msg import (
     FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult)
+from rclpy.duration import Duration
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
@@ -43,6 +48,10 @@ from kf_board_ros.bag.replay import Player, ReplayPlan, restamp
 from kf_board_ros.bag.writer import jazzy_typestore
 from kf_board_ros.ros._shell import run, ShellNode
 from kf_board_ros.ros.recorder_node import message_class
+
+
+#: [s] longest wait at the end of a replay for the reliable subscribers' acknowledgements
+ACK_TIMEOUT = 5.0
 
 
 def _rclpy_qos(bag_qos: list) -> QoSProfile:
@@ -144,12 +153,22 @@ class ReplayerNode(ShellNode, Node):
             return
         self._ros_start_ns = self.get_clock().now().nanoseconds
         try:
-            self.player.run(self._publish, self._tick if self._clock_pub else None)
+            if not self.player.run(self._publish, self._tick if self._clock_pub else None):
+                self._wait_for_acks()
         finally:
             self.get_logger().info(
                 f'replay finished: {self.player.published} messages, {self.player.passes} '
                 f'pass(es), max lateness {self.player.max_lateness * 1e3:.1f} ms')
             self.done.set()
+
+    def _wait_for_acks(self) -> None:
+        """Wait until the reliable subscribers acknowledged everything (ACK_TIMEOUT at most)."""
+        end = time.monotonic() + ACK_TIMEOUT
+        for topic, pub in self._topic_pubs.items():
+            left = max(0.0, end - time.monotonic())
+            if not pub.wait_for_all_acked(Duration(nanoseconds=int(left * 1e9))):
+                self.get_logger().warning(f'{topic}: not every message was acknowledged by '
+                                          f'its reliable subscribers within {ACK_TIMEOUT} s')
 
     def _publish(self, message, pass_index: int) -> None:
         data = message.data
