@@ -96,7 +96,10 @@ def test_scale_group_is_a_symmetry_of_the_equations():
     np.testing.assert_allclose(b.theta, a.theta, atol=1e-7)
 
 
-@pytest.mark.parametrize('spec', registry.EFFECT_SPECS, ids=lambda e: e.id)
+CATALOGUED = [registry.EFFECT[i] for i in registry.EFFECT_IDS]
+
+
+@pytest.mark.parametrize('spec', CATALOGUED, ids=lambda e: e.id)
 def test_effect_null_value_is_the_base_model(spec):
     base = BoardParams.paper_experiment()
     e = EFFECTS[spec.id]
@@ -127,7 +130,7 @@ def test_static_friction_is_a_relative_excess_everywhere():
     assert e.magnitude(drawn.params) == pytest.approx(rel)
 
 
-@pytest.mark.parametrize('spec', registry.EFFECT_SPECS, ids=lambda e: e.id)
+@pytest.mark.parametrize('spec', CATALOGUED, ids=lambda e: e.id)
 def test_the_lab_hides_effects_the_fit_and_the_doctor_can_reach(spec):
     """The magnitudes the lab draws lie inside the fit's and the doctor's bounds (the lab used
     to draw sensor_latency at 20-50 ms while both bounded it at +-30 ms)."""
@@ -157,7 +160,7 @@ def test_the_report_shows_every_effect_parameter_with_its_unit():
 
 def test_the_lab_and_the_doctor_share_the_effect_ids():
     assert truth.EFFECT_IDS == tuple(EFFECTS) == registry.EFFECT_IDS
-    assert truth.EFFECT_FIELDS == {e.id: e.param for e in registry.EFFECT_SPECS}
+    assert truth.EFFECT_FIELDS == {e.id: e.param for e in CATALOGUED}
     for spec in registry.EFFECT_SPECS:
         assert spec.param in field_names()
         assert dataclasses.is_dataclass(spec.transform)

@@ -109,7 +109,8 @@ class Effect:
                 'needs': list(self.needs)}
 
 
-EFFECTS: Mapping[str, Effect] = {s.id: Effect.from_spec(s) for s in registry.EFFECT_SPECS}
+EFFECTS: Mapping[str, Effect] = {i: Effect.from_spec(registry.EFFECT[i])
+                               for i in registry.EFFECT_IDS}
 
 EFFECT_IDS: tuple[str, ...] = tuple(EFFECTS)
 

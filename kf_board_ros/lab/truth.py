@@ -22,8 +22,9 @@ from typing import Any
 from kf_board_ros.lab.errors import TruthError
 from kf_board_ros.model import registry
 
-# The effect ids of interfaces.md and the BoardParams field each one sets (the registry's).
-EFFECT_FIELDS: dict[str, str] = {e.id: e.param for e in registry.EFFECT_SPECS}
+# The effect ids of interfaces.md (the registry's catalogued ones) and the BoardParams field each
+# one sets.
+EFFECT_FIELDS: dict[str, str] = {i: registry.EFFECT[i].param for i in registry.EFFECT_IDS}
 EFFECT_IDS: tuple[str, ...] = tuple(EFFECT_FIELDS)
 
 # Magnitude ranges (low, high) the lab hides each effect at (the registry's lab_draw, in the
@@ -31,7 +32,8 @@ EFFECT_IDS: tuple[str, ...] = tuple(EFFECT_FIELDS)
 # chosen so that the effect moves the board by millimetres to centimetres over a ~10 s
 # experiment of the LEGO board (Sec. 3.2): detectable over 0.2 mm mocap noise, inside the fit
 # bounds, but not a different machine. lab_signed ones (floor_slope) get a random sign.
-EFFECT_RANGES: dict[str, tuple[float, float]] = {e.id: e.lab_draw for e in registry.EFFECT_SPECS}
+EFFECT_RANGES: dict[str, tuple[float, float]] = {i: registry.EFFECT[i].lab_draw
+                                                 for i in registry.EFFECT_IDS}
 
 # Relative spread of the identified parameters between the truth and the twin's values.
 BASE_SPREAD = {'M': 0.08, 'm': 0.08, 'mu': 0.2}
@@ -131,7 +133,8 @@ class Truth:
 
 
 def active_effects(params: Any) -> list[str]:
-    """Effect ids whose parameters differ from the paper's model in ``params`` (BoardParams)."""
+    """Effect ids whose parameters differ from the paper's model in ``params`` (BoardParams;
+    every registry effect, catalogued or not)."""
     return [e.id for e in registry.EFFECT_SPECS
             if abs(e.transform.magnitude(params, e.param)) > 1e-12]
 

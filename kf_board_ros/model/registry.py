@@ -22,7 +22,10 @@ An :class:`EffectSpec` is one effect id of interfaces.md: the BoardParams field 
 ``transform`` (how a magnitude maps onto that field, and what the null value is), the
 ``plausible`` magnitudes of a physical instance (the doctor's screening and trials), the
 magnitudes the virtual lab hides (``lab_draw``, with ``lab_signed``: a random sign), and the
-doctor's prose. Static friction's magnitude is the relative excess (mu_s - mu) / mu:
+doctor's prose. ``catalogued``: the effect is in interfaces.md's vocabulary (the doctor names it,
+the lab hides it); a model-form effect outside it (e.g. one that refines another) reaches
+BoardParams, the nodes, the fit, the report and the truth files, but no diagnosis yet.
+Static friction's magnitude is the relative excess (mu_s - mu) / mu:
 ``transform=RelativeExcess('mu')``, declared here and nowhere special-cased.
 """
 from __future__ import annotations
@@ -282,6 +285,7 @@ class EffectSpec:
     lab_signed: bool = False
     needs: tuple[str, ...] = ()
     bounds: tuple[float, float] | None = None
+    catalogued: bool = True
 
     @property
     def parameter(self) -> Parameter:
@@ -369,7 +373,8 @@ EFFECT_SPECS: tuple[EffectSpec, ...] = (
 )
 
 EFFECT: Mapping[str, EffectSpec] = {e.id: e for e in EFFECT_SPECS}
-EFFECT_IDS: tuple[str, ...] = tuple(EFFECT)
+#: the effect ids of interfaces.md: what the doctor names and the lab hides
+EFFECT_IDS: tuple[str, ...] = tuple(e.id for e in EFFECT_SPECS if e.catalogued)
 
 
 def effect_of_parameter(name: str) -> EffectSpec | None:
