@@ -23,8 +23,9 @@ available as ``gravity_sign_erratum`` to show that it breaks the energy balance)
 
 Friction F on the board, by mode:
     STICK  v = 0, vdot = 0, F = F_req = A omegadot - Qx, valid while |F_req| <= mu_s N, N > 0
-    SLIP_POS / SLIP_NEG  F = -s mu_k(s) N (s = +1 / -1), solved with the asymmetric matrix
-        of Eq. 18 (the friction depends on omegadot through N)
+    SLIP_POS / SLIP_NEG  F = -s mu(s, v) N (s = +1 / -1), solved with the asymmetric matrix
+        of Eq. 18 (the friction depends on omegadot through N); mu(s, v) = mu_k(s) + (mu_s(s)
+        - mu_k(s)) exp(-(v / v_s)^2) with v_s = stribeck_velocity (0: mu_k, Coulomb)
     FLIGHT  N <= 0 (contact_loss 'free'): F = 0
 """
 from __future__ import annotations
@@ -50,7 +51,8 @@ P_M, P_MS, P_R, P_L, P_I, P_DC, P_G, P_MU, P_MUS, P_PHI = range(10)
  P_TORQUE, P_SPEED) = range(10, 30)
 # derived constants, computed once by pack() so that the right-hand side does not repeat them
 (P_CPHI, P_SPHI, P_GX, P_GZ, P_LAM, P_MT, P_MIN, P_TGUIDE, P_DAMP, P_INVLAM) = range(30, 40)
-N_PARAMS = 40
+P_VSTRIBECK = 40
+N_PARAMS = 41
 
 CONTACT_FREE = 0
 CONTACT_LITERAL = 1
@@ -104,6 +106,7 @@ def pack(params: BoardParams) -> np.ndarray:
     pv[P_TGUIDE] = (params.guide_friction * params.m * (1.0 - params.rod_mass_fraction)
                     * params.g * math.cos(params.slider_angle))
     pv[P_DAMP] = params.motor_torque_speed + params.d_c
+    pv[P_VSTRIBECK] = params.stribeck_velocity
     return pv
 
 
@@ -242,6 +245,18 @@ def friction_coefficients(s, pv):
 
 
 @njit(nogil=True)
+def slip_coefficient(v, muk, mus, pv):
+    """Friction coefficient of a slip at board velocity v [m/s] (Stribeck): mu_k + (mu_s -
+    mu_k) exp(-(v / v_s)^2), falling from the static mu_s at rest to the kinetic mu_k; v_s = 0:
+    mu_k (the Coulomb law, bit for bit)."""
+    vs = pv[P_VSTRIBECK]
+    if vs > 0.0:
+        z = v / vs
+        return muk + (mus - muk) * math.exp(-z * z)
+    return muk
+
+
+@njit(nogil=True)
 def accelerations(mode, y, u_cmd, pv):
     """Accelerations and contact forces in a given mode.
 
@@ -308,6 +323,7 @@ def _accelerations_geom(mode, y, u_cmd, pv, geom):
     else:
         s = 1.0 if mode == SLIP_POS else -1.0
         muk, mus = friction_coefficients(s, pv)
+        muk = slip_coefficient(v, muk, mus, pv)
         b1 = q_x - s * muk * (mt * gz + G2 * w * w)
         if speed_drive:
             wdot = 0.0

@@ -151,6 +151,9 @@ PARAMETERS: tuple[Parameter, ...] = (
     _p('motor_torque_speed', 0.0, 'N m s/rad', 'torque-speed slope of the motor',
        '(applied = gain*u - slope*omega)', valid=(0.0, 10.0), fit_bounds=(0.0, 0.5),
        linear_scale=0.001, scale_group=True),
+    _p('stribeck_velocity', 0.0, 'm/s', 'Stribeck velocity of the static-to-kinetic '
+       'transition', '(slip friction mu + (mu_s - mu) exp(-(v/v_s)^2); 0: Coulomb)',
+       valid=(0.0, 1.0), fit_bounds=(0.0, 0.05), linear_scale=0.002),
     _p('ellipse_alpha', 0.025 * math.cos(_PI / 6), 'm', 'ellipse mechanism: horizontal '
        'semi-axis alpha', valid=(0.0, 10.0)),
     _p('ellipse_beta', 0.025 * math.sin(_PI / 6), 'm', 'ellipse mechanism: vertical semi-axis '
@@ -370,6 +373,15 @@ EFFECT_SPECS: tuple[EffectSpec, ...] = (
         'speed ripple fixes the total crank damping d_c + k_w, and with d_c known k_w; only '
         'a motor current measurement separates it from a change of d_c',
         needs=('staircase', 'calibration', 'total_mass')),
+    # a refinement of static_friction (no effect without mu_s > mu): not in the doctor's
+    # vocabulary until its refit frees v_s with mu_s
+    EffectSpec(
+        'stribeck_friction', 'stribeck_velocity', (0.002, 0.01), (0.003, 0.01), True,
+        'the friction coefficient falls from the static mu_s at rest to the kinetic mu over '
+        'a slip speed v_s (Stribeck), instead of jumping at breakaway',
+        'static_friction (a smaller excess mu_s - mu imitates the slower fall on average)',
+        'the constant-torque take (the board accelerates slowly out of each stick phase)',
+        catalogued=False),
 )
 
 EFFECT: Mapping[str, EffectSpec] = {e.id: e for e in EFFECT_SPECS}
