@@ -19,11 +19,17 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
-from kf_board_ros.lab.errors import Interrupted, LabError, TruthError
+from kf_board_ros.lab.errors import LabError, TruthError
+from kf_board_ros.lab.exit_codes import (
+    bad_input, guarded, stage_failed, STOPPED, usage_error)
 from kf_board_ros.model.errors import ModelError
 from kf_board_ros.model.gait import trajectory_gait
 from kf_board_ros.model.params import BoardParams, load_params
 from kf_board_ros.model.simulator import simulate
+
+COMMAND = 'virtual_lab'
+# the exit status of a run by the exception that ended it (the module doc)
+EXIT_CODES = (STOPPED, bad_input(TruthError), stage_failed(LabError, ModelError, OSError))
 
 
 def twin_summary(params: BoardParams, t_end: float = 20.0) -> str:
@@ -99,25 +105,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Command-line entry point (see the module doc for the exit status)."""
     args = build_parser().parse_args(argv)
     out = Path(args.out)
-    try:
-        twin_step(out / 'twin' if not args.twin_only else out, args.params,
-                  figures=not args.no_figures)
-    except (ModelError, OSError) as err:
-        print(f'virtual_lab: error: {err}', file=sys.stderr)
-        return 2
-    if args.twin_only:
-        return 0
+    status, _ = guarded(COMMAND, (bad_input(ModelError, OSError),), lambda: twin_step(
+        out / 'twin' if not args.twin_only else out, args.params, figures=not args.no_figures))
+    if status or args.twin_only:
+        return status
     if not 0.05 <= args.time_scale <= 10:
-        print('virtual_lab: error: --time-scale must be within [0.05, 10]', file=sys.stderr)
-        return 2
+        return usage_error(COMMAND, '--time-scale must be within [0.05, 10]')
     from kf_board_ros.lab.pipeline import LabOptions, LabPipeline
     from kf_board_ros.lab.supervisor import Supervisor
     stamp = datetime.datetime.now(datetime.timezone.utc).strftime('%Y%m%d-%H%M%S')
     run_dir = Path(args.run_dir) if args.run_dir else out / f'run-{stamp}'
     if run_dir.exists() and any(run_dir.iterdir()):
-        print(f'virtual_lab: error: run directory {run_dir} exists and is not empty',
-              file=sys.stderr)
-        return 2
+        return usage_error(COMMAND, f'run directory {run_dir} exists and is not empty')
     options = LabOptions(
         run_dir=run_dir, truth_file=Path(args.truth), effect=args.effect, seed=args.seed,
         experiment=Path(args.experiment), validation=Path(args.validation),
@@ -126,26 +125,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.effect is not None:
         print(f'virtual_lab: hidden truth drawn with --effect {args.effect} --seed {args.seed}')
     echo = (lambda name, line: print(f'    {name}: {line}', flush=True)) if args.verbose else None
-    try:
-        sup = Supervisor(domain_id=args.domain_id, log_dir=run_dir / 'logs', echo=echo)
-    except LabError as err:
-        print(f'virtual_lab: error: {err}', file=sys.stderr)
-        return 2
+    status, sup = guarded(COMMAND, (bad_input(LabError),), lambda: Supervisor(
+        domain_id=args.domain_id, log_dir=run_dir / 'logs', echo=echo))
+    if status:
+        return status
     print(f'virtual lab run in {run_dir} (ROS_DOMAIN_ID={sup.domain_id}, discovery LOCALHOST; '
           f'child logs in {run_dir / "logs"})', flush=True)
-    status = 0
     with sup.signals():
         try:
-            result = LabPipeline(options, sup, say=lambda s: print(s, flush=True)).run()
-        except Interrupted as err:
-            print(f'virtual_lab: {err}: stopping every child', file=sys.stderr, flush=True)
-            status = 130
-        except TruthError as err:
-            print(f'virtual_lab: error: {err}', file=sys.stderr)
-            status = 2
-        except (LabError, ModelError, OSError) as err:
-            print(f'virtual_lab: FAILED: {err}', file=sys.stderr, flush=True)
-            status = 3
+            status, result = guarded(COMMAND, EXIT_CODES, lambda: LabPipeline(
+                options, sup, say=lambda s: print(s, flush=True)).run())
         finally:
             codes = sup.stop_all()
             sup.close()

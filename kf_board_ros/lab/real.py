@@ -29,7 +29,9 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 
 from kf_board_ros.lab import processes
-from kf_board_ros.lab.errors import Interrupted, LabError, StageError
+from kf_board_ros.lab.errors import LabError, StageError
+from kf_board_ros.lab.exit_codes import (
+    bad_input, ExitCode, guarded, stage_failed, STOPPED, usage_error)
 from kf_board_ros.lab.pipeline import NAMESPACE, LabOptions, LabPipeline
 from kf_board_ros.lab.preflight import (
     BrickAddress, Check, MotiveAddress, all_ok, check_brick, check_motive)
@@ -45,6 +47,13 @@ class PreflightError(LabError):
         failed = [c for c in self.checks if not c.ok]
         super().__init__('pre-flight failed: ' + '; '.join(
             f'{c.name} ({c.measured})' for c in failed))
+
+
+COMMAND = 'real_lab'
+PREFLIGHT_FAILED = 4
+# the exit status of a run by the exception that ended it (the module doc)
+EXIT_CODES = (STOPPED, ExitCode((PreflightError,), PREFLIGHT_FAILED, '{err}'),
+              stage_failed(StageError, LabError, ModelError, OSError))
 
 
 @dataclasses.dataclass
@@ -228,37 +237,22 @@ def _options(args: argparse.Namespace) -> RealOptions:
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point (see the module doc for the exit status)."""
     args = build_parser().parse_args(argv)
-    try:
-        options = _options(args)
-    except ValueError as err:
-        print(f'real_lab: error: {err}', file=sys.stderr)
-        return 2
+    status, options = guarded(COMMAND, (bad_input(ValueError),), lambda: _options(args))
+    if status:
+        return status
     if options.run_dir.exists() and any(options.run_dir.iterdir()):
-        print(f'real_lab: error: run directory {options.run_dir} exists and is not empty',
-              file=sys.stderr)
-        return 2
+        return usage_error(COMMAND, f'run directory {options.run_dir} exists and is not empty')
     echo = (lambda name, line: print(f'    {name}: {line}', flush=True)) if args.verbose else None
-    try:
-        sup = Supervisor(domain_id=args.domain_id, log_dir=options.run_dir / 'logs', echo=echo)
-    except LabError as err:
-        print(f'real_lab: error: {err}', file=sys.stderr)
-        return 2
+    status, sup = guarded(COMMAND, (bad_input(LabError),), lambda: Supervisor(
+        domain_id=args.domain_id, log_dir=options.run_dir / 'logs', echo=echo))
+    if status:
+        return status
     print(f'real lab run in {options.run_dir} (ROS_DOMAIN_ID={sup.domain_id}; child logs in '
           f'{options.run_dir / "logs"})', flush=True)
-    status = 0
-    result = None
     with sup.signals():
         try:
-            result = RealLabPipeline(options, sup, say=lambda s: print(s, flush=True)).run()
-        except Interrupted as err:
-            print(f'real_lab: {err}: stopping every child', file=sys.stderr, flush=True)
-            status = 130
-        except PreflightError as err:
-            print(f'real_lab: {err}', file=sys.stderr, flush=True)
-            status = 4
-        except (StageError, LabError, ModelError, OSError) as err:
-            print(f'real_lab: FAILED: {err}', file=sys.stderr, flush=True)
-            status = 3
+            status, result = guarded(COMMAND, EXIT_CODES, lambda: RealLabPipeline(
+                options, sup, say=lambda s: print(s, flush=True)).run())
         finally:
             sup.close()
     if status == 0 and result is not None and result.report_md is not None:
