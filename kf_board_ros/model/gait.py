@@ -13,6 +13,15 @@ import numpy as np
 from kf_board_ros.model.dynamics import FLIGHT, STICK
 from kf_board_ros.model.errors import SimulationError
 
+# the steady window starts after SETTLE_FRACTION of the run, at least SETTLE_MIN [s] and at
+# most SETTLE_MAX_FRACTION of it
+SETTLE_FRACTION = 0.4
+SETTLE_MIN = 1.0
+SETTLE_MAX_FRACTION = 0.8
+MIN_SAMPLES = 10
+# without contact modes, a sample step of |dx1| below this [m] counts as stuck
+REST_STEP = 1e-9
+
 
 @dataclasses.dataclass(frozen=True)
 class GaitMetrics:
@@ -78,10 +87,11 @@ def gait_metrics(t: np.ndarray, x1: np.ndarray, theta: np.ndarray, omega: np.nda
             'literal' contact policy integrates through such phases without a mode change).
     """
     t = np.asarray(t, float)
-    if t.size < 10:
-        raise SimulationError('gait_metrics: need at least 10 samples')
+    if t.size < MIN_SAMPLES:
+        raise SimulationError(f'gait_metrics: need at least {MIN_SAMPLES} samples')
     if settle is None:
-        settle = min(max(1.0, 0.4 * (t[-1] - t[0])), 0.8 * (t[-1] - t[0])) + t[0]
+        span = t[-1] - t[0]
+        settle = min(max(SETTLE_MIN, SETTLE_FRACTION * span), SETTLE_MAX_FRACTION * span) + t[0]
     tc = cycle_times(t, theta, settle)
     if tc.size < 3:
         raise SimulationError('gait_metrics: fewer than two whole crank turns in the steady '
@@ -102,7 +112,7 @@ def gait_metrics(t: np.ndarray, x1: np.ndarray, theta: np.ndarray, omega: np.nda
             no_contact |= np.asarray(normal)[sel] <= 0.0
         flight = float(np.mean(no_contact))
     else:
-        stick = float(np.mean(np.abs(dx) < 1e-9))
+        stick = float(np.mean(np.abs(dx) < REST_STEP))
         flight = float('nan')
     return GaitMetrics(
         crank_speed=mean_w, gait_frequency=1.0 / period,
