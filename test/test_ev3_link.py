@@ -160,9 +160,11 @@ def test_driver_applies_torque_and_reports_angle(endpoints):
     endpoint = endpoints(TcpEndpoint(brick))
     watchdog = CommandWatchdog(0.5)
     driver = Ev3Driver(tcp_link(endpoint), MOTOR, 0.3, watchdog)
-    watchdog.update(1.0, time.monotonic())                           # clamped to 0.3 N m
     samples = []
     for _ in range(60):
+        # a command stream (clamped to 0.3 N m) with each tick: 60 ticks of 5 ms took longer
+        # than the 0.5 s command timeout on a loaded machine, and the last ticks stopped
+        watchdog.update(1.0, time.monotonic())
         samples.append(driver.tick(time.monotonic(), drive=True))
         time.sleep(0.005)
     sample = samples[-1]
