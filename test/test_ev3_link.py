@@ -159,7 +159,8 @@ def test_driver_applies_torque_and_reports_angle(endpoints):
     brick = VirtualBrick(bench_plant(MOTOR, damping=0.1), MOTOR, time.monotonic)
     endpoint = endpoints(TcpEndpoint(brick))
     watchdog = CommandWatchdog(0.5)
-    driver = Ev3Driver(tcp_link(endpoint), MOTOR, 0.3, watchdog)
+    # the emulator answers from a thread of this process: at load 20 a reply took > 0.1 s
+    driver = Ev3Driver(tcp_link(endpoint, reply_timeout=1.0), MOTOR, 0.3, watchdog)
     samples = []
     for _ in range(60):
         # a command stream (clamped to 0.3 N m) with each tick: 60 ticks of 5 ms took longer
