@@ -40,11 +40,12 @@ import numpy as np
 from kf_board_ros.doctor.diagnostics import Diagnostics, describe_unexplained, diagnose_residuals
 from kf_board_ros.doctor.effects import EFFECTS, Effect
 from kf_board_ros.doctor.errors import DiagnosisError
-from kf_board_ros.doctor.shooting import (CHANNELS, PRIOR, Linearization, Priors, WindowSet,
-                                          linearize, predict_windows, residual_vector)
+from kf_board_ros.doctor.shooting import (CHANNELS, Linearization, linearize, predict_windows,
+                                          residual_vector, WindowSet)
 from kf_board_ros.ident.data import FitData, noise_estimate, prepare
 from kf_board_ros.ident.errors import IdentError
 from kf_board_ros.ident.fit import default_free, fit, score
+from kf_board_ros.ident.measurement import Prior, priors as prior_terms
 from kf_board_ros.ident.report import encoder_resolution
 from kf_board_ros.model.errors import ModelError
 from kf_board_ros.model.params import BoardParams
@@ -444,7 +445,7 @@ def compare_heldout(base: Heldout, ext: Heldout, sigma: Mapping[str, float],
     return out
 
 
-def residual_tests(result, params: BoardParams, train: FitData, priors: Priors,
+def residual_tests(result, params: BoardParams, train: FitData, priors: Sequence[Prior],
                    cfg: DoctorConfig) -> tuple[Diagnostics, bool, list[str]]:
     """The misfit test of the base fit (diagnostics.Diagnostics.detected) applied to another
     fit: its in-sample residual against the noise. Returns (statistics, beyond noise?,
@@ -457,11 +458,9 @@ def residual_tests(result, params: BoardParams, train: FitData, priors: Priors,
     except (ModelError, DiagnosisError) as err:
         return None, True, [f'the extended model could not be simulated: {err}']
     r = residual_vector(pred, wset.sigma, params, priors)
-    channel = np.concatenate([np.full(pred.t[c].size, i) for i, c in enumerate(CHANNELS)]
-                             + [np.full(priors.count, PRIOR)])
-    t = np.concatenate([pred.t[c] for c in CHANNELS] + [np.full(priors.count, np.nan)])
+    layout = pred.layout(len(priors))
     lin = Linearization(r=r, J=np.zeros((r.size, 0)), names=(), effect_columns={},
-                        effect_steps={}, channel=channel, t=t, prediction=pred,
+                        effect_steps={}, channel=layout.channel, t=layout.t, prediction=pred,
                         n_params=int(result.n_params))
     d = diagnose_residuals(lin, train)
     detected, reasons = d.detected(z_max=cfg.z_max, lb_alpha=cfg.lb_alpha,
@@ -478,7 +477,7 @@ def _absorbed(lin: Linearization, j: np.ndarray, base_names: Sequence[str], step
         if name.startswith('window'):
             continue
         c = float(beta[i]) * delta_plausible
-        if name in base_names:  # columns are per relative change
+        if lin.relative[i]:  # columns per relative change (log-fitted parameters)
             value = params.mu_static if name == 'mu_s' else float(getattr(params, name))
             c *= max(abs(value), 1e-3)
         out[name] = c
@@ -521,8 +520,8 @@ def _effect_free(e: Effect, params: BoardParams) -> tuple[str, tuple[float, floa
     return e.param, e.fit_bounds(params)
 
 
-def _line_search(e: Effect, base, s: Screen, train: FitData, wset: WindowSet, priors: Priors,
-                 rtol: float) -> tuple[float, float]:
+def _line_search(e: Effect, base, s: Screen, train: FitData, wset: WindowSet,
+                 priors: Sequence[Prior], rtol: float) -> tuple[float, float]:
     """Start value of the effect parameter for its refit: the best residual over a grid of
     plausible magnitudes (both signs where physical) and the score-test step, with the base
     parameters and window states held (static friction: with mu lowered too). Returns
@@ -663,7 +662,7 @@ def _channel_text(channels: Mapping[str, dict] | None) -> str:
     return ', '.join(out)
 
 
-def _remaining(rf: Refit, train: FitData, priors: Priors, cfg: DoctorConfig
+def _remaining(rf: Refit, train: FitData, priors: Sequence[Prior], cfg: DoctorConfig
                ) -> tuple[bool, str | None, dict]:
     """Is the extended model's misfit still beyond noise? The base fit's misfit test on its
     in-sample residual, and the held-out tail's chi-square excess (windows refitted)."""
@@ -682,7 +681,7 @@ def _remaining(rf: Refit, train: FitData, priors: Priors, cfg: DoctorConfig
 
 
 def _second_stage(best: Refit, refits: Sequence[Refit], base_free: Mapping, cands, cfg,
-                  refit, say, train: FitData, priors: Priors) -> dict | None:
+                  refit, say, train: FitData, priors: Sequence[Prior]) -> dict | None:
     """Refit the cause jointly with each of the next ``second_k`` refitted effects (by BIC);
     the pair is kept when it fits the training span better than the cause alone (by bic_min)
     and predicts the held-out data better beyond noise on a channel than the cause alone,
@@ -786,11 +785,11 @@ def diagnose(experiment, params0: BoardParams, *, calibration=None,
     timings['base_fit'] = time.perf_counter() - t0
     base_params = _with_latency(base)
     base_rss = 2.0 * base.cost
-    priors = Priors.from_inputs(calibration, total_mass)
+    priors = prior_terms(calibration, total_mass)
     t1 = time.perf_counter()
     wset = WindowSet.from_fit(base)
     try:
-        lin = linearize(train, base.params, wset, priors, list(base_free),
+        lin = linearize(train, base, priors, list(base_free),
                         {k: (e.param, e.probe(base.params)) for k, e in cands.items()})
     except (ModelError, DiagnosisError) as err:
         raise DiagnosisError(f'linearisation at the base fit failed: {err}') from err
