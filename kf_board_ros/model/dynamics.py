@@ -17,7 +17,9 @@ with A = sum m_j xi_j', Jm = sum m_j (xi_j'^2 + eta_j'^2), G1 = sum m_j eta_j',
 G2 = sum m_j eta_j'', Qx = -sum m_j xi_j'' omega^2 - c v - M_t g_x,
 Qtheta = u_app - d_c omega - tau_guide - g_z G1 - g_x A - sum m_j (xi_j' xi_j'' + eta_j' eta_j'')
 omega^2, M_t = M + m (weight), M_in = M_t + wheel_inertia, (g_x, g_z) = g (sin, cos) of the
-floor slope. For one slider mass this is the paper's Eq. 18 term by term, except the gravity
+floor slope, u_app = k u - (k_w + k u k_c) omega the motor's torque (:func:`applied_torque`: gain
+k, command u, a damping k_w independent of the command and one k u k_c proportional to it).
+For one slider mass this is the paper's Eq. 18 term by term, except the gravity
 term of the crank row: +m r g sin(varphi) X(theta) (NOTES erratum 1; the printed sign is
 available as ``gravity_sign_erratum`` to show that it breaks the energy balance).
 
@@ -52,7 +54,8 @@ P_M, P_MS, P_R, P_L, P_I, P_DC, P_G, P_MU, P_MUS, P_PHI = range(10)
 # derived constants, computed once by pack() so that the right-hand side does not repeat them
 (P_CPHI, P_SPHI, P_GX, P_GZ, P_LAM, P_MT, P_MIN, P_TGUIDE, P_DAMP, P_INVLAM) = range(30, 40)
 P_VSTRIBECK = 40
-N_PARAMS = 41
+P_KCMD = 41
+N_PARAMS = 42
 
 CONTACT_FREE = 0
 CONTACT_LITERAL = 1
@@ -107,7 +110,17 @@ def pack(params: BoardParams) -> np.ndarray:
                     * params.g * math.cos(params.slider_angle))
     pv[P_DAMP] = params.motor_torque_speed + params.d_c
     pv[P_VSTRIBECK] = params.stribeck_velocity
+    pv[P_KCMD] = params.motor_speed_drop
     return pv
+
+
+def applied_torque(params: BoardParams, command: float, omega: float) -> float:
+    """Torque the motor applies to the crank [N m] at a command [N m] and crank rate omega
+    [rad/s]: torque_gain * command * (1 - motor_speed_drop * omega) - motor_torque_speed *
+    omega (a damping proportional to the command, as fast-decay PWM gives, beside one
+    independent of it, as back-EMF under slow-decay PWM gives)."""
+    u_in = params.torque_gain * command
+    return u_in - (params.motor_torque_speed + u_in * params.motor_speed_drop) * omega
 
 
 @njit(nogil=True)
@@ -299,7 +312,10 @@ def _accelerations_geom(mode, y, u_cmd, pv, geom):
     grav_theta = -gz * G1
     if pv[P_ERRATUM] > 0.5:
         grav_theta = gz * G1
-    q_theta = u_in - pv[P_DAMP] * w - tau_guide + grav_theta - gx * A \
+    damp = pv[P_DAMP]
+    if pv[P_KCMD] > 0.0:    # the motor's damping proportional to the command (fast decay)
+        damp += u_in * pv[P_KCMD]
+    q_theta = u_in - damp * w - tau_guide + grav_theta - gx * A \
         - C * w * w
     q_x = -B * w * w - pv[P_VISC] * v - mt * gx
     if mode == STICK:
@@ -342,7 +358,7 @@ def _accelerations_geom(mode, y, u_cmd, pv, geom):
         p_diss = pv[P_VISC] * v * v - f * v
     else:
         p_in = u_in * w
-        p_diss = pv[P_DAMP] * w * w + tau_guide * w + pv[P_VISC] * v * v - f * v
+        p_diss = damp * w * w + tau_guide * w + pv[P_VISC] * v * v - f * v
     return vdot, wdot, n, f, f_req, p_in, p_diss
 
 

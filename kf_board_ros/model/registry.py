@@ -151,6 +151,9 @@ PARAMETERS: tuple[Parameter, ...] = (
     _p('motor_torque_speed', 0.0, 'N m s/rad', 'torque-speed slope of the motor',
        '(applied = gain*u - slope*omega)', valid=(0.0, 10.0), fit_bounds=(0.0, 0.5),
        linear_scale=0.001, scale_group=True),
+    _p('motor_speed_drop', 0.0, 's/rad', 'command-proportional motor torque drop per crank '
+       'speed', '(fast-decay PWM: applied = gain*u*(1 - drop*omega); drop = 1/omega0)',
+       valid=(0.0, 1.0), fit_bounds=(0.0, 0.1), linear_scale=0.002),
     _p('stribeck_velocity', 0.0, 'm/s', 'Stribeck velocity of the static-to-kinetic '
        'transition', '(slip friction mu + (mu_s - mu) exp(-(v/v_s)^2); 0: Coulomb)',
        valid=(0.0, 1.0), fit_bounds=(0.0, 0.05), linear_scale=0.002),
@@ -373,6 +376,19 @@ EFFECT_SPECS: tuple[EffectSpec, ...] = (
         'speed ripple fixes the total crank damping d_c + k_w, and with d_c known k_w; only '
         'a motor current measurement separates it from a change of d_c',
         needs=('staircase', 'calibration', 'total_mass')),
+    # the other law of a DC motor under PWM (interfaces.md: motor_torque_speed covers both);
+    # under its own id until the doctor reports a law's family (doctor.py, interfaces.md)
+    EffectSpec(
+        'motor_torque_speed_proportional', 'motor_speed_drop', (0.012, 0.03), (0.015, 0.025),
+        True,
+        'motor torque falling with the crank speed in proportion to the command (fast-decay '
+        'PWM): applied = k u (1 - omega / omega0), a crank damping k u / omega0 that grows '
+        'with the command level',
+        'torque (a free constant torque at one level); motor_torque_speed and d_c (the same '
+        'damping at one command level)',
+        _STAIRCASE + ': the torque drop grows with the level (here) or stays the same '
+        '(motor_torque_speed), together with ' + _PULLEY,
+        needs=('staircase', 'calibration', 'total_mass'), catalogued=False),
     # a refinement of static_friction (no effect without mu_s > mu): not in the doctor's
     # vocabulary until its refit frees v_s with mu_s
     EffectSpec(

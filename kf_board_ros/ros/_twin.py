@@ -19,6 +19,7 @@ from typing import Any
 
 from kf_board_ros.model.errors import ContactLostError, ParameterError, SimulationError
 from kf_board_ros.model import registry
+from kf_board_ros.model.dynamics import applied_torque
 from kf_board_ros.model.params import BoardParams
 from kf_board_ros.model.simulator import BoardStepper
 
@@ -234,8 +235,7 @@ class Twin:
                           friction=s.friction_force, mode=s.mode)
 
     def _applied_torque(self) -> float:
-        p = self._params
-        return p.torque_gain * self.torque_command - p.motor_torque_speed * self._stepper.omega
+        return applied_torque(self._params, self.torque_command, self._stepper.omega)
 
     # ----------------------------------------------------------------- inputs
     def set_torque_input(self, value: float, now: float = 0.0) -> bool:
