@@ -147,3 +147,20 @@ def test_fit_options_are_one_typed_object():
         fit(prepare(run.experiment), TRUTH, free={}, options=opts, no_such_option=1)
     with pytest.raises(FitError, match='total mass'):
         mm.priors(None, -1.0)
+
+
+def test_the_synthetic_effort_follows_the_motor_law():
+    """joint effort = k u (1 - k_c omega) - k_w omega: at one command level a line in the
+    crank rate with intercept k u and slope -(k_w + k u k_c) (fast-decay PWM and back-EMF)."""
+    k, k_c, k_w = 1.2, 0.01, 0.002
+    p = TRUTH.replace(torque_gain=k, motor_speed_drop=k_c, motor_torque_speed=k_w)
+    crank = synthesize(p, 2.0, np.random.default_rng(6)).experiment.crank
+    slope, intercept = np.polyfit(crank.velocity, crank.effort, 1)
+    u = k * p.torque
+    assert abs(intercept / u - 1) < 1e-3
+    assert abs(slope / -(k_w + u * k_c) - 1) < 2e-2
+    # the stepper the lab's truth board and the emulators report from: the same law
+    from kf_board_ros.model.simulator import BoardStepper
+    w = 12.0
+    stepper = BoardStepper(p, y0=np.array([0.0, 0.0, 0.0, w, 0.0, 0.0]))
+    assert stepper.applied_torque == pytest.approx(u * (1 - k_c * w) - k_w * w, rel=1e-12)

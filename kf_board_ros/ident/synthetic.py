@@ -28,6 +28,7 @@ import numpy as np
 
 from kf_board_ros.bag.experiment import Experiment, JointSeries, PoseSeries, ScalarSeries
 from kf_board_ros.ident.errors import IdentError
+from kf_board_ros.model.dynamics import applied_torque
 from kf_board_ros.model.params import BoardParams
 from kf_board_ros.model.simulator import simulate, Trajectory
 
@@ -196,7 +197,7 @@ def synthesize(params: BoardParams, duration: float, rng: np.random.Generator, *
         theta = q * np.round(theta / q)
     dq = math.radians(1.0)
     omega = dq * np.round(truth.omega[ie] / dq)
-    applied = params.torque_gain * truth.torque[ie] - params.motor_torque_speed * truth.omega[ie]
+    applied = applied_torque(params, truth.torque[ie], truth.omega[ie])
     stamp_e = t0 + t_out[ie] + sensors.encoder_jitter * rng.standard_normal(ie.size)
     crank = JointSeries.from_arrays(stamp_e, theta, omega, applied,
                                     recv=stamp_e + sensors.transport_delay)

@@ -28,7 +28,7 @@ import numpy as np
 
 from kf_board_ros.model._jit import njit
 from kf_board_ros.model.dynamics import (
-    accelerations, CONTACT_LITERAL, CONTACT_STOP, FLIGHT, friction_coefficients,
+    accelerations, applied_torque, CONTACT_LITERAL, CONTACT_STOP, FLIGHT, friction_coefficients,
     mass_positions, MODE_NAMES, P_CONTACT, P_DRIVE, P_SPEED, P_TORQUE, pack, rhs, rhs_sc,
     sample_sc, sincos_near, SLIP_NEG, SLIP_POS, STICK)
 from kf_board_ros.model.errors import ContactLostError, SimulationError
@@ -882,9 +882,8 @@ class BoardStepper:
 
     @property
     def applied_torque(self) -> float:
-        """Torque acting on the crank (gain and torque-speed curve applied) [N m]."""
-        p = self._params
-        return p.torque_gain * self._torque - p.motor_torque_speed * self.omega
+        """Torque acting on the crank (the motor law, dynamics.applied_torque) [N m]."""
+        return applied_torque(self._params, self._torque, self.omega)
 
     def slider_position(self) -> tuple[float, float]:
         """(x2, z2): slider centre in world [m] (REP-103: x forward, z up)."""
