@@ -9,6 +9,7 @@ import os
 import signal
 import subprocess
 import sys
+import weakref
 
 import pytest
 
@@ -44,14 +45,41 @@ os.environ.setdefault('AMENT_PREFIX_PATH', sys.prefix)
 
 
 @pytest.fixture
-def ros_context():
-    """Yield an initialised rclpy Context private to one test."""
+def ros_context(monkeypatch):
+    """Yield an initialised rclpy Context private to one test; its nodes die with the test.
+
+    A node keeps its context's DDS participant (and so its publishers) on the graph until the
+    node is destroyed, even after the context is shut down. A failed test's traceback keeps its
+    locals alive: its nodes then answered the next test's discovery (a best-effort board/pose
+    publisher of a failed test showed up in the next test's recording). So every node created
+    in this context during the test is destroyed at its end.
+    """
     rclpy = pytest.importorskip('rclpy')
+    from rclpy.node import Node
     context = rclpy.context.Context()
     rclpy.init(context=context)
+    nodes, destroyed = [], weakref.WeakSet()
+    node_init, node_destroy = Node.__init__, Node.destroy_node
+
+    def tracking_init(self, *args, **kwargs):
+        node_init(self, *args, **kwargs)
+        if self.context is context:
+            nodes.append(weakref.ref(self))
+
+    def tracking_destroy(self):
+        node_destroy(self)
+        destroyed.add(self)
+    monkeypatch.setattr(Node, '__init__', tracking_init)
+    monkeypatch.setattr(Node, 'destroy_node', tracking_destroy)
     try:
         yield context
     finally:
+        for ref in nodes:
+            node = ref()
+            if node is not None and node not in destroyed:
+                node_destroy(node)   # the base: a node whose own __init__ raised is half built
+        monkeypatch.setattr(Node, '__init__', node_init)
+        monkeypatch.setattr(Node, 'destroy_node', node_destroy)
         rclpy.try_shutdown(context=context)
 
 
