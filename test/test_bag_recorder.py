@@ -28,9 +28,13 @@ class Plant:
         self.types = PoseStamped, JointState, Float64, String
         self.pose = self.node.create_publisher(PoseStamped, '/kf_board/board/pose',
                                                qos_profile_sensor_data)
-        self.joint = self.node.create_publisher(JointState, '/kf_board/joint_states', 10)
-        self.torque = self.node.create_publisher(Float64, '/kf_board/motor/torque_command', 10)
-        self.extra = self.node.create_publisher(String, '/extra', 10)
+        # reliable KEEP_LAST 10 lets the writer overwrite what a starved recorder has not yet
+        # acknowledged: at load 15-20 a recording missed 6 commands in the middle (71 after
+        # 64); the tests count every message, so the plant keeps a second of them
+        self.joint = self.node.create_publisher(JointState, '/kf_board/joint_states', 1000)
+        self.torque = self.node.create_publisher(Float64, '/kf_board/motor/torque_command',
+                                                 1000)
+        self.extra = self.node.create_publisher(String, '/extra', 1000)
         self.n = 0
 
     def wait_for(self, proc, pubs=None, timeout=20.0):
