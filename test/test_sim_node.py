@@ -319,8 +319,10 @@ def test_reset_service_puts_the_board_back(ros_context, executor):
     executor.add_node(probe.node)
     client = probe.node.create_client(Trigger, f'{NS}/sim_node/reset')
     node = start(ros_context, executor, [*SIM_5X, ('x1_0', 0.25)])
-    assert spin_until(executor, lambda: node._twin.sample().x1 > 0.26
-                      and probe.msgs['board/pose'], STARTUP_TIMEOUT)
+    # the received poses, not the twin's state, must have passed 0.26 (the pose in flight when
+    # the twin passed it read 0.2588 at load 13)
+    assert spin_until(executor, lambda: probe.msgs['board/pose']
+                      and probe.msgs['board/pose'][-1].pose.position.x > 0.26, STARTUP_TIMEOUT)
     assert client.wait_for_service(timeout_sec=10.0)
     future = client.call_async(Trigger.Request())
     assert spin_until(executor, future.done, 10.0)
