@@ -14,7 +14,8 @@ from kf_board_ros.model.dynamics import (
     accelerations, CONTACT_STOP, FLIGHT, P_CONTACT, pack, SLIP_NEG, SLIP_POS, STICK)
 from kf_board_ros.model.errors import ContactLostError, SimulationError
 from kf_board_ros.model.params import BoardParams
-from kf_board_ros.model.simulator import _contact_mode, _choose_mode, _guards, _initial_state
+from kf_board_ros.model.simulator import (
+    _choose_mode, _contact_mode, _guards, _initial_state, GRID_EPS, STATE_SCALE)
 
 
 def simulate_reference(params: BoardParams, t_end: float, *, dt_out: float = 1e-3,
@@ -31,8 +32,8 @@ def simulate_reference(params: BoardParams, t_end: float, *, dt_out: float = 1e-
     mode = int(_choose_mode(y, u, pv))
     if mode == STICK:
         y[2] = 0.0
-    atol_v = np.array([1e-2, 1.0, 1e-1, 10.0, 1e-2, 1e-2]) * (rtol if atol is None else atol)
-    n = int(np.floor(t_end / dt_out + 1e-9)) + 1
+    atol_v = STATE_SCALE * (rtol if atol is None else atol)
+    n = int(np.floor(t_end / dt_out + GRID_EPS)) + 1
     t_grid = np.arange(n) * dt_out
     ts: list[np.ndarray] = []
     ys: list[np.ndarray] = []

@@ -23,6 +23,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections.abc import Callable
+from typing import NamedTuple
 
 import numpy as np
 
@@ -35,12 +36,12 @@ from kf_board_ros.model.errors import ContactLostError, SimulationError
 from kf_board_ros.model.params import BoardParams
 
 NY = 6
-# status codes of the kernel
-ST_DONE = 0
-ST_EVENTS_FULL = 1
-ST_CONTACT_STOP = 2
-ST_ZENO = 3
-ST_STEP_UNDERFLOW = 4
+# status codes of the kernel (KernelResult.status; plain ints: numba reads them as constants)
+ST_DONE = 0                 # reached t_end
+ST_EVENTS_FULL = 1          # the event buffer is full: call again from where it stopped
+ST_CONTACT_STOP = 2         # the contact was lost under contact_loss 'stop'
+ST_ZENO = 3                 # more than ZENO_MAX_SWITCHES switches without time advancing
+ST_STEP_UNDERFLOW = 4       # the step size fell below _H_MIN, or max_steps were taken
 # event kinds
 EV_VELOCITY_ZERO = 0
 EV_BREAKAWAY = 1
@@ -53,14 +54,116 @@ EVENT_NAMES = ('velocity_zero', 'breakaway', 'contact_lost', 'touchdown')
 # to (issue 14). The fits (ident, doctor) pass their own rtol; BoardStepper (sim_node,
 # emulators, the lab's truth board) keeps 1e-8.
 DEFAULT_RTOL = 1e-6
-# state scales for the absolute tolerance: atol_i = rtol * scale_i
-_SCALE = np.array([1e-2, 1.0, 1e-1, 10.0, 1e-2, 1e-2])
+# state scales for the absolute tolerance: atol_i = rtol * scale_i (model.reference too)
+STATE_SCALE = np.array([1e-2, 1.0, 1e-1, 10.0, 1e-2, 1e-2])
+# step sizes [s]: the first step tried (a run's start), the smallest one a rejection may leave
+H_START = 1e-4
+_H_MIN = 1e-14
+# a step shorter than _T_EPS (1 + |t|) is no step: the input breakpoint is reached already
+_T_EPS = 1e-15
+# step size control: safety factor, rejection floor, PI exponents (Gustafsson; e^-alpha
+# e_old^beta), error norm floor, growth bounds per accepted step
+_SAFETY = 0.9
+_FAC_REJECT_MIN = 0.1
+_PI_ALPHA = 0.17
+_PI_BETA = 0.04
+_ERR_MIN = 1e-10
+_ERR_OLD_START = 1e-4                   # e_old of the first step
+_LOG_ERR_OLD_MIN = -9.210340371976184   # floor of log e_old: log(1e-4) (2 ulp below it)
+_FAC_MIN = 0.2
+_FAC_MAX = 5.0
+# event location: Illinois iterations and the bracket width (relative to 1 + |t|) they stop
+# at; the probe for a guard that rises and falls back within a step: evenly spaced points,
+# then points 2^-k of the step after its start
+_ROOT_MAX_ITER = 100
+_ROOT_RTOL = 1e-14
+_PROBE_POINTS = 16
+_PROBE_HALVINGS = (5, 45)
+# Zeno guard: more than ZENO_MAX_SWITCHES events, each after less than _ZENO_DT [s]
+ZENO_MAX_SWITCHES = 50
+_ZENO_DT = 1e-12
+# event buffer of simulate(): capacity _EVENTS_BASE + _EVENTS_PER_S * t_end (it is refilled
+# when full); BoardStepper's per call; step limits of a call
+_EVENTS_BASE = 256
+_EVENTS_PER_S = 200
+_STEPPER_EVENTS = 64
+MAX_STEPS = 50_000_000
+_STEPPER_MAX_STEPS = 10_000_000
+# output grid of simulate() (and model.reference): floor(t_end / dt_out + GRID_EPS) + 1
+# samples; t_out may end _GRID_END_EPS [s] after t_end
+GRID_EPS = 1e-9
+_GRID_END_EPS = 1e-12
+
+
+class TorqueTable(NamedTuple):
+    """The kernel's commanded torque: times t [s] (increasing; empty: pv's constant torque),
+    values u [N m], interp 0 (zero-order hold) or 1 (linear)."""
+
+    t: np.ndarray
+    u: np.ndarray
+    interp: int
+
+
+class Outputs(NamedTuple):
+    """The kernel's output buffers on the grid t [s] (shape (n,)): state y (n, NY), mode,
+    normal force [N], friction on the board [N], slider centre x2, z2 [m], mechanical energy
+    [J]."""
+
+    t: np.ndarray
+    y: np.ndarray
+    mode: np.ndarray
+    normal: np.ndarray
+    friction: np.ndarray
+    x2: np.ndarray
+    z2: np.ndarray
+    energy: np.ndarray
+
+
+class EventBuffer(NamedTuple):
+    """The kernel's event buffers (capacity len(t)): time [s], kind (EV_*), modes before and
+    after, state (cap, NY)."""
+
+    t: np.ndarray
+    kind: np.ndarray
+    mode_from: np.ndarray
+    mode_to: np.ndarray
+    y: np.ndarray
+
+
+class KernelResult(NamedTuple):
+    """What _integrate returns: status (ST_*), where it stopped (t, y, mode), output samples
+    and events written, the step size to continue with, steps taken and rejected."""
+
+    status: int
+    t: float
+    y: np.ndarray
+    mode: int
+    n_out: int
+    n_events: int
+    h: float
+    n_steps: int
+    n_rejected: int
+
+
+def _event_buffer(cap: int) -> EventBuffer:
+    return EventBuffer(np.zeros(cap), np.zeros(cap, dtype=np.int64),
+                       np.zeros(cap, dtype=np.int64), np.zeros(cap, dtype=np.int64),
+                       np.zeros((cap, NY)))
+
+
+def _outputs(t_out: np.ndarray) -> Outputs:
+    n = t_out.shape[0]
+    return Outputs(t_out, np.zeros((n, NY)), np.zeros(n, dtype=np.int64),
+                   *(np.zeros(n) for _ in range(5)))
 
 
 # --------------------------------------------------------------------------- kernel pieces
 @njit(nogil=True)
-def _input(t, tu, uu, interp, pv):
-    """Commanded torque at t: constant (no table), zero-order hold (interp 0) or linear (1)."""
+def _input(t, torque, pv):
+    """Commanded torque at t from the TorqueTable: pv's constant (empty table), zero-order hold
+    (interp 0) or linear (1)."""
+    tu = torque.t
+    uu = torque.u
     n = tu.shape[0]
     if n == 0:
         return pv[P_TORQUE]
@@ -69,7 +172,7 @@ def _input(t, tu, uu, interp, pv):
     if t >= tu[n - 1]:
         return uu[n - 1]
     i = np.searchsorted(tu, t, side='right') - 1
-    if interp == 0:
+    if torque.interp == 0:
         return uu[i]
     w = (t - tu[i]) / (tu[i + 1] - tu[i])
     return uu[i] + w * (uu[i + 1] - uu[i])
@@ -250,13 +353,13 @@ def _probe_positive(which, mode, t0, y0, f0, t1, y1, f1, u, pv, ytmp, work):
     Used when a mode was entered on its guard's boundary (g = 0, not armed): a guard that
     rises and falls back within the first step has a real root inside it.
     """
-    for k in range(1, 16):
-        tk = t0 + (t1 - t0) * k / 16.0
+    for k in range(1, _PROBE_POINTS):
+        tk = t0 + (t1 - t0) * k / float(_PROBE_POINTS)
         gk = _guard_at(which, mode, t0, y0, f0, t1, y1, f1, tk, u, pv, ytmp, work)
         if gk > 0.0:
             return tk, gk
     # a short rise right after the start (positive initial slope): look ever closer to t0
-    for k in range(5, 45):
+    for k in range(_PROBE_HALVINGS[0], _PROBE_HALVINGS[1]):
         tk = t0 + (t1 - t0) * 0.5 ** k
         if tk <= t0:
             break
@@ -272,7 +375,7 @@ def _locate_from(which, mode, t0, y0, f0, t1, y1, f1, a, fa, b, fb, u, pv, ytmp,
     g(a) = fa > 0 >= g(b) = fb (a is the step start, or a later point from _probe_positive)."""
     side = 0
     tm = b
-    for _ in range(100):
+    for _ in range(_ROOT_MAX_ITER):
         tm = (a * fb - b * fa) / (fb - fa)
         if not (tm > a and tm < b):
             tm = 0.5 * (a + b)
@@ -289,12 +392,19 @@ def _locate_from(which, mode, t0, y0, f0, t1, y1, f1, a, fa, b, fb, u, pv, ytmp,
             if side == 1:
                 fa *= 0.5
             side = 1
-        if b - a <= 1e-14 * (1.0 + abs(b)):
+        if b - a <= _ROOT_RTOL * (1.0 + abs(b)):
             break
     return b
 
 
-_STOP = -2      # _mode_after_jump: the contact is lost under CONTACT_STOP
+_STOP = -2      # a mode chooser's answer: the contact is lost under CONTACT_STOP
+
+
+@njit(nogil=True, inline='always')
+def _breakaway_mode(y, u, pv):
+    """The slip a stick breaks into: the way the needed friction pushes (-sign F_req)."""
+    vdot, wdot, nn, ff, freq, pin, pdis = accelerations(STICK, y, u, pv)
+    return SLIP_NEG if freq > 0.0 else SLIP_POS
 
 
 @njit(nogil=True)
@@ -307,8 +417,7 @@ def _mode_after_jump(mode, y, u, pv):
     if ga > 0.0 and gb > 0.0:
         return mode
     if mode == STICK and ga <= 0.0:
-        vdot, wdot, nn, ff, freq, pin, pdis = accelerations(STICK, y, u, pv)
-        return SLIP_NEG if freq > 0.0 else SLIP_POS
+        return _breakaway_mode(y, u, pv)
     if mode == FLIGHT:
         return _contact_mode(y, u, pv)
     if gb <= 0.0 and pv[P_CONTACT] == CONTACT_STOP:
@@ -327,42 +436,185 @@ def _jump_kind(old, new):
 
 
 @njit(nogil=True)
-def _record(n_ev, t, kind, old, new, y, ev_t, ev_kind, ev_from, ev_to, ev_y):
-    """Append one switching event if there is room; return the new event count."""
-    if n_ev >= ev_t.shape[0]:
+def _record(ev, n_ev, t, kind, old, new, y):
+    """Append one switching event to the EventBuffer ``ev`` if there is room; return the new
+    event count."""
+    if n_ev >= ev.t.shape[0]:
         return n_ev
-    ev_t[n_ev] = t
-    ev_kind[n_ev] = kind
-    ev_from[n_ev] = old
-    ev_to[n_ev] = new
+    ev.t[n_ev] = t
+    ev.kind[n_ev] = kind
+    ev.mode_from[n_ev] = old
+    ev.mode_to[n_ev] = new
     for i in range(NY):
-        ev_y[n_ev, i] = y[i]
+        ev.y[n_ev, i] = y[i]
     return n_ev + 1
 
 
+@njit(nogil=True, inline='always')
+def _apply_jump(mode, y, u, pv, t, ev, n_ev):
+    """A jump of the input to ``u`` at time t in ``mode``: (the mode from here on, or _STOP;
+    the event count, a mode change recorded as an event)."""
+    new = _mode_after_jump(mode, y, u, pv)
+    if new != mode and new != _STOP:
+        n_ev = _record(ev, n_ev, t, _jump_kind(mode, new), mode, new, y)
+    return new, n_ev
+
+
+@njit(nogil=True, inline='always')
+def _mode_after_event(kind, mode, y, u, pv):
+    """The mode after a located event of ``kind`` in ``mode`` at state y (the board at rest:
+    v set to 0), or _STOP for a contact lost under CONTACT_STOP."""
+    if kind == EV_VELOCITY_ZERO:
+        y[2] = 0.0
+        return _choose_mode(y, u, pv)
+    if kind == EV_BREAKAWAY:
+        y[2] = 0.0
+        return _breakaway_mode(y, u, pv)
+    if kind == EV_CONTACT_LOST:
+        if pv[P_CONTACT] == CONTACT_STOP:
+            return _STOP
+        if pv[P_CONTACT] != CONTACT_LITERAL:
+            return FLIGHT
+        return mode
+    return _contact_mode(y, u, pv)
+
+
+@njit(nogil=True, inline='always')
+def _enter(mode, y, u, pv, k1):
+    """Start integrating ``mode`` at y: k1 = f(y), and the guards (g_a, g_b) there (a guard
+    arms once it is positive)."""
+    rhs(mode, y, u, pv, k1)
+    return _guards(mode, y, u, pv)
+
+
+@njit(nogil=True, inline='always')
+def _leaves(armed, g0, g1, check_unarmed):
+    """Does a guard going from g0 (step start) to g1 (step end) leave its mode in the step?
+
+    An armed guard leaves where it reaches 0. A mode entered on its guard's boundary (g = 0,
+    not yet armed) whose guard goes negative has left its valid set too: either within the
+    step (a root after an interior positive stretch) or at once (the switch happens at the
+    step's start). Without this a slip started at v = 0 that decelerates the wrong way would
+    never be caught. ``check_unarmed`` False: that check is skipped (the contact guard under
+    'literal', which only reports).
+    """
+    if armed:
+        return g1 <= 0.0
+    return check_unarmed and g1 < 0.0 and g1 < g0
+
+
+@njit(nogil=True, inline='always')
+def _crossing_time(which, armed, g0, g1, mode, t, y, k1, t_new, ynew, k7, u, pv, ytmp, work):
+    """Where guard ``which`` (0: g_a, 1: g_b), which _leaves() the mode, reaches 0 in the step
+    (t, y, k1) to (t_new, ynew, k7) (its stages in ``work``, _dp_step; ytmp: scratch): from
+    the step's start for an armed guard, else after its positive stretch (t itself when
+    there is none)."""
+    if armed:
+        return _locate_from(which, mode, t, y, k1, t_new, ynew, k7, t, g0, t_new, g1, u, pv,
+                            ytmp, work)
+    tp, gp = _probe_positive(which, mode, t, y, k1, t_new, ynew, k7, u, pv, ytmp, work)
+    if tp < 0.0:
+        return t
+    return _locate_from(which, mode, t, y, k1, t_new, ynew, k7, tp, gp, t_new, g1, u, pv, ytmp,
+                        work)
+
+
+@njit(nogil=True, inline='always')
+def _first_event(mode, cross_a, ta, cross_b, tb, t_new):
+    """The first guard crossing of a step: (event kind, its time), (-1, t_new) if none."""
+    if not (cross_a or cross_b):
+        return -1, t_new
+    which_a = cross_a and (not cross_b or ta <= tb)
+    if mode == FLIGHT:
+        kind = EV_TOUCHDOWN
+    elif which_a:
+        kind = EV_BREAKAWAY if mode == STICK else EV_VELOCITY_ZERO
+    else:
+        kind = EV_CONTACT_LOST
+    return kind, (ta if which_a else tb)
+
+
+@njit(nogil=True, inline='always')
+def _step_to(mode, t, y, k1, hs, u, pv, ynew, k7, err, work, sy, cy):
+    """Redo the step from (t, y) with size hs >= 0 (to an event): fills ynew and k7 (as
+    _dp_step); returns sin, cos of ynew[1]."""
+    if hs > 0.0:
+        n7, fr7, s7, c7 = _dp_step(mode, t, y, k1, hs, u, pv, ynew, k7, err, work, sy, cy)
+        return s7, c7
+    for i in range(NY):
+        ynew[i] = y[i]
+        k7[i] = k1[i]
+    return sy, cy
+
+
+@njit(nogil=True, inline='always')
+def _error_norm(err, y, ynew, atol, rtol):
+    """RMS of the step's error estimate in units of atol_i + rtol max(|y_i|, |ynew_i|)."""
+    e = 0.0
+    for i in range(NY):
+        sc = atol[i] + rtol * max(abs(y[i]), abs(ynew[i]))
+        e += (err[i] / sc) ** 2
+    return math.sqrt(e / NY)
+
+
+@njit(nogil=True, inline='always')
+def _h_rejected(h_use, e):
+    """The step size after rejecting a step of size h_use with error norm e (> 1 or NaN)."""
+    fac = _SAFETY * e ** -0.2 if math.isfinite(e) else _FAC_REJECT_MIN
+    return h_use * max(_FAC_REJECT_MIN, fac)
+
+
+@njit(nogil=True, inline='always')
+def _h_accepted(h_use, e, log_e_old):
+    """The next step size after an accepted step of size h_use with error norm e: PI control
+    (Gustafsson; beta 0.04 as in Hairer's dopri5), which rejects 411 instead of 681 of ~3700
+    steps in 10 s of Sec. 3.1 (0.9 e^-0.17 e_old^0.04 by one log and one exp instead of two
+    pow calls). Returns (h_next, log e for the next call)."""
+    log_e = math.log(max(e, _ERR_MIN))
+    fac = _SAFETY * math.exp(-_PI_ALPHA * log_e + _PI_BETA * log_e_old)
+    h_next = h_use * min(_FAC_MAX, max(_FAC_MIN, fac))
+    return h_next, max(log_e, _LOG_ERR_OLD_MIN)
+
+
+@njit(nogil=True, inline='always')
+def _next_stop(t, t_end, tu):
+    """Where the step from t must stop: t_end or the next input breakpoint before it."""
+    t_stop = t_end
+    nu = tu.shape[0]
+    if nu > 0:
+        j = np.searchsorted(tu, t, side='right')
+        if j < nu and tu[j] < t_stop:
+            t_stop = tu[j]
+    return t_stop
+
+
 @njit(nogil=True)
-def _integrate(y0, mode0, t0, t_end, pv, tu, uu, interp, t_out, rtol, h_init, out_y,
-               out_mode, out_n, out_f, out_x2, out_z2, out_e, ev_t, ev_kind, ev_from, ev_to,
-               ev_y, max_steps, input_jumped):
+def _integrate(y0, mode0, t0, t_end, h_init, input_jumped, pv, torque, rtol, max_steps, out,
+               ev):
     """Integrate the hybrid model from t0 to t_end.
 
-    mode0: the mode at t0 (-1: chosen from the state); ``input_jumped``: the input changed at
-    t0 (a stepper's new torque), so mode0 is re-checked as at a table breakpoint.
-
-    Outputs on the grid t_out (increasing, within (t0, t_end]) go to out_y (n, 6), out_mode,
-    out_n (normal force), out_f (friction), out_x2, out_z2 (mass position), out_e (mechanical
-    energy); events go to ev_* (capacity len(ev_t)).
-    Returns (status, t, y, mode, n_out, n_events, h, n_steps, n_rejected).
+    y0: state at t0; mode0: the mode at t0 (-1: chosen from the state); h_init: the first
+    step size to try (<= 0: H_START); ``input_jumped``: the input changed at t0 (a stepper's
+    new torque), so mode0 is re-checked as at a table breakpoint. pv: dynamics.pack();
+    torque: the TorqueTable; max_steps: limit of the steps of this call.
+    Outputs on the grid out.t (increasing, within (t0, t_end]) go to ``out`` (Outputs), the
+    events to ``ev`` (EventBuffer; the call returns ST_EVENTS_FULL when it is full).
+    torque, out and ev come as plain tuples of their fields (tuple(table)): numba dispatches
+    a call with plain tuples in ~2 us less than one with named tuples (BoardStepper calls
+    this once per advance).
+    Returns a KernelResult.
     """
+    torque = TorqueTable(*torque)
+    ev = EventBuffer(*ev)
     atol = np.empty(NY)
     for i in range(NY):
-        atol[i] = rtol * _SCALE[i]
+        atol[i] = rtol * STATE_SCALE[i]
     speed_drive = pv[P_DRIVE] > 0.5
     y = y0.copy()
     if speed_drive:
         y[3] = pv[P_SPEED]
     t = t0
-    u = _input(t, tu, uu, interp, pv)
+    u = _input(t, torque, pv)
     mode = mode0
     if mode < 0:
         mode = _choose_mode(y, u, pv)
@@ -373,135 +625,91 @@ def _integrate(y0, mode0, t0, t_end, pv, tu, uu, interp, t_out, rtol, h_init, ou
     ynew = np.empty(NY)
     err = np.empty(NY)
     ytmp = np.empty(NY)
-    work = np.empty((6, NY))
-    rc = np.empty((4, NY))
-    n_out = 0
+    work = np.empty((6, NY))        # the stages k2..k6 and a stage state (_dp_step)
+    rc = np.empty((4, NY))          # dense output coefficients (_dense_coeffs)
+    tu = torque.t
+    t_out, out_y, out_mode, out_n, out_f, out_x2, out_z2, out_e = out    # Outputs' fields
     n_ev = 0
     if mode0 >= 0 and input_jumped:
         # resumed in a given mode (a stepper's next advance) with a new input: the jump of the
         # input may leave that mode invalid, as at a table breakpoint (a board stuck at rest
         # must break away when a torque step makes the needed friction exceed mu N at once)
-        new = _mode_after_jump(mode, y, u, pv)
+        new, n_ev = _apply_jump(mode, y, u, pv, t, ev, n_ev)
         if new == _STOP:
-            return ST_CONTACT_STOP, t, y, mode, 0, 0, h_init, 0, 0
-        if new != mode:
-            n_ev = _record(n_ev, t, _jump_kind(mode, new), mode, new, y, ev_t, ev_kind,
-                           ev_from, ev_to, ev_y)
-            mode = new
-    rhs(mode, y, u, pv, k1)
-    ga, gb = _guards(mode, y, u, pv)
+            return KernelResult(ST_CONTACT_STOP, t, y, mode, 0, 0, h_init, 0, 0)
+        mode = new
+    ga, gb = _enter(mode, y, u, pv, k1)
     arm_a = ga > 0.0
     arm_b = gb > 0.0
     h = h_init
     if h <= 0.0:
-        h = 1e-4
+        h = H_START
     # sin, cos of y[1], kept with y (the only places y[1] changes are accepted steps)
     sy = math.sin(y[1])
     cy = math.cos(y[1])
     n_steps = 0
     n_rej = 0
-    log_e_old = math.log(1e-4)
+    log_e_old = math.log(_ERR_OLD_START)
     zeno = 0
-    cap = ev_t.shape[0]
-    i_out = 0
-    nt = t_out.shape[0]
-    nu = tu.shape[0]
+    n_out = 0
     while t < t_end:
         if n_steps >= max_steps:
-            return ST_STEP_UNDERFLOW, t, y, mode, n_out, n_ev, h, n_steps, n_rej
+            return KernelResult(ST_STEP_UNDERFLOW, t, y, mode, n_out, n_ev, h, n_steps, n_rej)
         # the step must not cross the end nor an input breakpoint
-        t_stop = t_end
-        if nu > 0:
-            j = np.searchsorted(tu, t, side='right')
-            if j < nu and tu[j] < t_stop:
-                t_stop = tu[j]
+        t_stop = _next_stop(t, t_end, tu)
         hit_stop = False
         h_use = h
         if t + h_use >= t_stop:
             h_use = t_stop - t
             hit_stop = True
-        if h_use < 1e-15 * (1.0 + abs(t)):
+        if h_use < _T_EPS * (1.0 + abs(t)):
             # at a breakpoint already: move on without a step
             t = t_stop
-            u = _input(t, tu, uu, interp, pv)
+            u = _input(t, torque, pv)
             rhs(mode, y, u, pv, k1)
             continue
         n7, fr7, s7, c7 = _dp_step(mode, t, y, k1, h_use, u, pv, ynew, k7, err, work, sy, cy)
         n_steps += 1
-        e = 0.0
-        for i in range(NY):
-            sc = atol[i] + rtol * max(abs(y[i]), abs(ynew[i]))
-            e += (err[i] / sc) ** 2
-        e = math.sqrt(e / NY)
+        e = _error_norm(err, y, ynew, atol, rtol)
         if e > 1.0 or not math.isfinite(e):
             n_rej += 1
-            fac = 0.9 * e ** -0.2 if math.isfinite(e) else 0.1
-            h = h_use * max(0.1, fac)
-            if h < 1e-14:
-                return ST_STEP_UNDERFLOW, t, y, mode, n_out, n_ev, h, n_steps, n_rej
+            h = _h_rejected(h_use, e)
+            if h < _H_MIN:
+                return KernelResult(ST_STEP_UNDERFLOW, t, y, mode, n_out, n_ev, h, n_steps,
+                                    n_rej)
             continue
         t_new = t + h_use
-        # guards at the step end
+        # guards at the step end; a crossing ends the step at the first event
         ga_new, gb_new = _guards_nf(mode, ynew, n7, fr7, pv)
-        cross_a = arm_a and ga_new <= 0.0
-        cross_b = arm_b and gb_new <= 0.0
-        # A mode entered on its guard's boundary (g = 0, not yet armed) whose guard goes
-        # negative has left its valid set: either within the step (a root after an interior
-        # positive stretch) or at once (the switch happens at the step's start). Without this a
-        # slip started at v = 0 that decelerates the wrong way would never be caught.
+        cross_a = _leaves(arm_a, ga, ga_new, True)
         ta = t_new
-        tb = t_new
-        if not arm_a and ga_new < 0.0 and ga_new < ga:
-            tp, gp = _probe_positive(0, mode, t, y, k1, t_new, ynew, k7, u, pv, ytmp, work)
-            ta = t if tp < 0.0 else _locate_from(0, mode, t, y, k1, t_new, ynew, k7, tp, gp,
-                                                 t_new, ga_new, u, pv, ytmp, work)
-            cross_a = True
-        elif cross_a:
-            ta = _locate_from(0, mode, t, y, k1, t_new, ynew, k7, t, ga, t_new, ga_new, u, pv,
-                              ytmp, work)
+        if cross_a:
+            ta = _crossing_time(0, arm_a, ga, ga_new, mode, t, y, k1, t_new, ynew, k7, u, pv,
+                                ytmp, work)
         # (under 'literal' the contact guard only reports: N < 0 is integrated through)
-        if not arm_b and gb_new < 0.0 and gb_new < gb and pv[P_CONTACT] != CONTACT_LITERAL:
-            tp, gp = _probe_positive(1, mode, t, y, k1, t_new, ynew, k7, u, pv, ytmp, work)
-            tb = t if tp < 0.0 else _locate_from(1, mode, t, y, k1, t_new, ynew, k7, tp, gp,
-                                                 t_new, gb_new, u, pv, ytmp, work)
-            cross_b = True
-        elif cross_b:
-            tb = _locate_from(1, mode, t, y, k1, t_new, ynew, k7, t, gb, t_new, gb_new, u, pv,
-                              ytmp, work)
-        kind = -1
-        if cross_a or cross_b:
-            which_a = cross_a and (not cross_b or ta <= tb)
-            t_ev = ta if which_a else tb
-            if mode == FLIGHT:
-                kind = EV_TOUCHDOWN
-            elif which_a:
-                kind = EV_BREAKAWAY if mode == STICK else EV_VELOCITY_ZERO
-            else:
-                kind = EV_CONTACT_LOST
+        cross_b = _leaves(arm_b, gb, gb_new, pv[P_CONTACT] != CONTACT_LITERAL)
+        tb = t_new
+        if cross_b:
+            tb = _crossing_time(1, arm_b, gb, gb_new, mode, t, y, k1, t_new, ynew, k7, u, pv,
+                                ytmp, work)
+        kind, t_ev = _first_event(mode, cross_a, ta, cross_b, tb, t_new)
+        if kind >= 0:
             # redo the step exactly to the event
-            hs = t_ev - t
-            if hs > 0.0:
-                n7, fr7, s7, c7 = _dp_step(mode, t, y, k1, hs, u, pv, ynew, k7, err, work, sy,
-                                           cy)
-            else:
-                s7 = sy
-                c7 = cy
-                for i in range(NY):
-                    ynew[i] = y[i]
-                    k7[i] = k1[i]
+            s7, c7 = _step_to(mode, t, y, k1, t_ev - t, u, pv, ynew, k7, err, work, sy, cy)
             t_new = t_ev
             hit_stop = False
-        # outputs within (t, t_new]
+        # outputs within (t, t_new] (here, not in a helper: one taking these 14 arrays made a
+        # run 7 % slower inlined, 17 % as a call)
         have_rc = False
-        while i_out < nt and t_out[i_out] <= t_new:
-            if t_out[i_out] >= t_new:
+        while n_out < t_out.shape[0] and t_out[n_out] <= t_new:
+            if t_out[n_out] >= t_new:
                 for i in range(NY):
                     ytmp[i] = ynew[i]
-            elif t_out[i_out] > t:
+            elif t_out[n_out] > t:
                 if not have_rc:
                     _dense_coeffs(t, y, k1, t_new, ynew, k7, work, rc)
                     have_rc = True
-                _dense_rc(t, t_new - t, y, rc, t_out[i_out], ytmp)
+                _dense_rc(t, t_new - t, y, rc, t_out[n_out], ytmp)
             else:
                 for i in range(NY):
                     ytmp[i] = y[i]
@@ -510,16 +718,15 @@ def _integrate(y0, mode0, t0, t_end, pv, tu, uu, interp, t_out, rtol, h_init, ou
             st, ct = sincos_near(ytmp[1], y[1], sy, cy)
             nn, ff, x2, z2, en = sample_sc(mode, ytmp, u, pv, st, ct)
             for i in range(NY):
-                out_y[i_out, i] = ytmp[i]
-            out_mode[i_out] = mode
-            out_n[i_out] = nn
-            out_f[i_out] = ff
-            out_x2[i_out] = x2
-            out_z2[i_out] = z2
-            out_e[i_out] = en
-            i_out += 1
+                out_y[n_out, i] = ytmp[i]
+            out_mode[n_out] = mode
+            out_n[n_out] = nn
+            out_f[n_out] = ff
+            out_x2[n_out] = x2
+            out_z2[n_out] = z2
+            out_e[n_out] = en
             n_out += 1
-        if t_new - t > 1e-12:
+        if t_new - t > _ZENO_DT:
             zeno = 0
         t = t_new
         for i in range(NY):
@@ -530,35 +737,22 @@ def _integrate(y0, mode0, t0, t_end, pv, tu, uu, interp, t_out, rtol, h_init, ou
         if kind >= 0:
             # switching (at an input breakpoint the new input applies from here on)
             old = mode
-            u = _input(t, tu, uu, interp, pv)
-            if kind == EV_VELOCITY_ZERO:
-                y[2] = 0.0
-                mode = _choose_mode(y, u, pv)
-            elif kind == EV_BREAKAWAY:
-                y[2] = 0.0
-                vdot, wdot, nn, ff, freq, pin, pdis = accelerations(STICK, y, u, pv)
-                mode = SLIP_NEG if freq > 0.0 else SLIP_POS
-            elif kind == EV_CONTACT_LOST:
-                if pv[P_CONTACT] == CONTACT_STOP:
-                    n_ev = _record(n_ev, t, kind, old, old, y, ev_t, ev_kind, ev_from, ev_to,
-                                   ev_y)
-                    return ST_CONTACT_STOP, t, y, mode, n_out, n_ev, h, n_steps, n_rej
-                if pv[P_CONTACT] != CONTACT_LITERAL:
-                    mode = FLIGHT
-            else:
-                mode = _contact_mode(y, u, pv)
+            u = _input(t, torque, pv)
+            mode = _mode_after_event(kind, old, y, u, pv)
+            if mode == _STOP:
+                n_ev = _record(ev, n_ev, t, kind, old, old, y)
+                return KernelResult(ST_CONTACT_STOP, t, y, old, n_out, n_ev, h, n_steps, n_rej)
             if mode == STICK:
                 y[2] = 0.0
-            n_ev = _record(n_ev, t, kind, old, mode, y, ev_t, ev_kind, ev_from, ev_to, ev_y)
+            n_ev = _record(ev, n_ev, t, kind, old, mode, y)
             zeno += 1
-            if zeno > 50:
-                return ST_ZENO, t, y, mode, n_out, n_ev, h, n_steps, n_rej
-            rhs(mode, y, u, pv, k1)
-            ga, gb = _guards(mode, y, u, pv)
+            if zeno > ZENO_MAX_SWITCHES:
+                return KernelResult(ST_ZENO, t, y, mode, n_out, n_ev, h, n_steps, n_rej)
+            ga, gb = _enter(mode, y, u, pv, k1)
             arm_a = ga > 0.0
             arm_b = gb > 0.0
-            if n_ev >= cap:
-                return ST_EVENTS_FULL, t, y, mode, n_out, n_ev, h, n_steps, n_rej
+            if n_ev >= ev.t.shape[0]:
+                return KernelResult(ST_EVENTS_FULL, t, y, mode, n_out, n_ev, h, n_steps, n_rej)
         else:
             ga = ga_new
             gb = gb_new
@@ -566,34 +760,24 @@ def _integrate(y0, mode0, t0, t_end, pv, tu, uu, interp, t_out, rtol, h_init, ou
                 arm_a = True
             if gb > 0.0:
                 arm_b = True
-            if hit_stop and nu > 0:
-                u_next = _input(t, tu, uu, interp, pv)
+            if hit_stop and tu.shape[0] > 0:
+                u_next = _input(t, torque, pv)
                 if u_next != u:
                     u = u_next
-                    rhs(mode, y, u, pv, k1)
                     # a jump of the input may leave the mode invalid: re-choose
-                    new = _mode_after_jump(mode, y, u, pv)
+                    new, n_ev = _apply_jump(mode, y, u, pv, t, ev, n_ev)
                     if new == _STOP:
-                        return ST_CONTACT_STOP, t, y, mode, n_out, n_ev, h, n_steps, n_rej
-                    if new != mode:
-                        n_ev = _record(n_ev, t, _jump_kind(mode, new), mode, new, y, ev_t,
-                                       ev_kind, ev_from, ev_to, ev_y)
-                        mode = new
-                        rhs(mode, y, u, pv, k1)
-                    ga, gb = _guards(mode, y, u, pv)
+                        return KernelResult(ST_CONTACT_STOP, t, y, mode, n_out, n_ev, h,
+                                            n_steps, n_rej)
+                    mode = new
+                    ga, gb = _enter(mode, y, u, pv, k1)
                     arm_a = ga > 0.0
                     arm_b = gb > 0.0
-            # next step size: PI control (Gustafsson; beta 0.04 as in Hairer's dopri5), which
-            # rejects 411 instead of 681 of ~3700 steps in 10 s of Sec. 3.1
-            # (0.9 e^-0.17 e_old^0.04 by one log and one exp instead of two pow calls)
-            log_e = math.log(max(e, 1e-10))
-            fac = 0.9 * math.exp(-0.17 * log_e + 0.04 * log_e_old)
-            log_e_old = max(log_e, -9.210340371976184)     # log(1e-4)
-            h_next = h_use * min(5.0, max(0.2, fac))
+            h_next, log_e_old = _h_accepted(h_use, e, log_e_old)
             h = max(h, h_next) if hit_stop else h_next
         if speed_drive:
             y[3] = pv[P_SPEED]
-    return ST_DONE, t, y, mode, n_out, n_ev, h, n_steps, n_rej
+    return KernelResult(ST_DONE, t, y, mode, n_out, n_ev, h, n_steps, n_rej)
 
 
 # --------------------------------------------------------------------------- results
@@ -655,20 +839,19 @@ class Trajectory:
 TorqueInput = float | Callable[[float], float] | tuple[np.ndarray, np.ndarray] | None
 
 
-def _torque_table(torque: TorqueInput, t0: float, t_end: float, interp: str
-                  ) -> tuple[np.ndarray, np.ndarray, int]:
+def _torque_table(torque: TorqueInput, t0: float, t_end: float, interp: str) -> TorqueTable:
     """Convert a torque input to the kernel's table (empty: use params.torque)."""
     empty = np.zeros(0)
     if torque is None:
-        return empty, empty, 0
+        return TorqueTable(empty, empty, 0)
     if isinstance(torque, (int, float)):
-        return np.array([t0]), np.array([float(torque)]), 0
+        return TorqueTable(np.array([t0]), np.array([float(torque)]), 0)
     if callable(torque):
         tu = np.linspace(t0, t_end, max(2, int(math.ceil((t_end - t0) * 1000.0)) + 1))
         uu = np.array([float(torque(float(ti))) for ti in tu])
         if not np.all(np.isfinite(uu)):
             raise SimulationError('torque(t) returned a non-finite value')
-        return tu, uu, 1
+        return TorqueTable(tu, uu, 1)
     tu, uu = (np.asarray(a, dtype=float) for a in torque)
     if tu.ndim != 1 or tu.shape != uu.shape or tu.size == 0:
         raise SimulationError('torque table: times and values must be 1-D of equal length')
@@ -676,7 +859,7 @@ def _torque_table(torque: TorqueInput, t0: float, t_end: float, interp: str
         raise SimulationError('torque table: non-finite entries')
     if np.any(np.diff(tu) <= 0):
         raise SimulationError('torque table: times must increase strictly')
-    return tu, uu, (0 if interp == 'zoh' else 1)
+    return TorqueTable(tu, uu, 0 if interp == 'zoh' else 1)
 
 
 def _initial_state(params: BoardParams) -> np.ndarray:
@@ -691,7 +874,7 @@ def _initial_state(params: BoardParams) -> np.ndarray:
 def simulate(params: BoardParams, t_end: float, *, dt_out: float = 1e-3,
              torque: TorqueInput = None, interp: str = 'zoh', rtol: float = DEFAULT_RTOL,
              y0: np.ndarray | None = None, t_out: np.ndarray | None = None,
-             max_steps: int = 50_000_000) -> Trajectory:
+             max_steps: int = MAX_STEPS) -> Trajectory:
     """Simulate the board from t = 0 to t_end [s].
 
     Args:
@@ -711,74 +894,64 @@ def simulate(params: BoardParams, t_end: float, *, dt_out: float = 1e-3,
     if not (0 < rtol < 1e-2):
         raise SimulationError(f'rtol must be in (0, 1e-2), got {rtol!r}')
     pv = pack(params)
-    tu, uu, kind = _torque_table(torque, 0.0, t_end, interp)
+    table = _torque_table(torque, 0.0, t_end, interp)
     if t_out is None:
-        n = int(math.floor(t_end / dt_out + 1e-9)) + 1
+        n = int(math.floor(t_end / dt_out + GRID_EPS)) + 1
         t_out = np.arange(n) * dt_out
     t_out = np.ascontiguousarray(t_out, dtype=float)
-    if t_out.size and (t_out[0] < 0 or t_out[-1] > t_end + 1e-12 or np.any(np.diff(t_out) < 0)):
+    if t_out.size and (t_out[0] < 0 or t_out[-1] > t_end + _GRID_END_EPS
+                       or np.any(np.diff(t_out) < 0)):
         raise SimulationError('t_out must be increasing within [0, t_end]')
     y = _initial_state(params) if y0 is None else np.asarray(y0, dtype=float).copy()
-    n_out = t_out.size
-    out_y = np.zeros((n_out, NY))
-    out_mode = np.zeros(n_out, dtype=np.int64)
-    out_n = np.zeros(n_out)
-    out_f = np.zeros(n_out)
-    out_x2 = np.zeros(n_out)
-    out_z2 = np.zeros(n_out)
-    out_e = np.zeros(n_out)
-    cap = 256 + int(200 * t_end)
-    evs: list[tuple[np.ndarray, ...]] = []
+    out = _outputs(t_out)
+    cap = _EVENTS_BASE + int(_EVENTS_PER_S * t_end)
+    evs: list[EventBuffer] = []
     t = 0.0
     mode = -1
-    h = 1e-4
+    h = H_START
     done = 0
     steps = 0
     rejected = 0
     # the first output (t = 0) is the initial state
     while True:
-        ev_t = np.zeros(cap)
-        ev_kind = np.zeros(cap, dtype=np.int64)
-        ev_from = np.zeros(cap, dtype=np.int64)
-        ev_to = np.zeros(cap, dtype=np.int64)
-        ev_y = np.zeros((cap, NY))
-        (status, t, y, mode, n_o, n_e, h, n_s, n_r) = _integrate(
-            y, mode, t, float(t_end), pv, tu, uu, kind, t_out[done:], rtol, h,
-            out_y[done:], out_mode[done:], out_n[done:], out_f[done:], out_x2[done:],
-            out_z2[done:], out_e[done:], ev_t, ev_kind, ev_from, ev_to, ev_y, max_steps, False)
-        done += n_o
-        steps += n_s
-        rejected += n_r
-        evs.append((ev_t[:n_e], ev_kind[:n_e], ev_from[:n_e], ev_to[:n_e], ev_y[:n_e]))
-        if status == ST_EVENTS_FULL:
+        ev = _event_buffer(cap)
+        res = _integrate(y, mode, t, float(t_end), h, False, pv, tuple(table), rtol,
+                         max_steps, tuple(a[done:] for a in out), tuple(ev))
+        t, y, mode, h = res.t, res.y, res.mode, res.h
+        done += res.n_out
+        steps += res.n_steps
+        rejected += res.n_rejected
+        evs.append(EventBuffer(*(a[:res.n_events] for a in ev)))
+        if res.status == ST_EVENTS_FULL:
             continue
-        if status == ST_CONTACT_STOP:
-            n_val = accelerations(mode, y, float(_input(t, tu, uu, kind, pv)), pv)[2]
+        if res.status == ST_CONTACT_STOP:
+            n_val = accelerations(mode, y, float(_input(t, table, pv)), pv)[2]
             raise ContactLostError(t, n_val)
-        if status == ST_ZENO:
-            raise SimulationError(f'more than 50 mode switches without time advancing at '
-                                  f't = {t:.9f} s (Zeno behaviour); state {y[:4]}')
-        if status == ST_STEP_UNDERFLOW:
+        if res.status == ST_ZENO:
+            raise SimulationError(f'more than {ZENO_MAX_SWITCHES} mode switches without time '
+                                  f'advancing at t = {t:.9f} s (Zeno behaviour); state {y[:4]}')
+        if res.status == ST_STEP_UNDERFLOW:
             raise SimulationError(f'step size underflow or step limit at t = {t:.9f} s')
         break
     events = Events(*(np.concatenate([e[i] for e in evs]) for i in range(5)))
-    ys = out_y[:done]
+    ys = out.y[:done]
     return Trajectory(t=t_out[:done], x1=ys[:, 0].copy(), v=ys[:, 2].copy(),
-                      theta=ys[:, 1].copy(), omega=ys[:, 3].copy(), x2=out_x2[:done],
-                      z2=out_z2[:done], normal=out_n[:done], friction=out_f[:done],
-                      mode=out_mode[:done], torque=_torques(t_out[:done], tu, uu, kind, pv),
-                      work_in=ys[:, 4].copy(), work_diss=ys[:, 5].copy(), energy=out_e[:done],
-                      events=events, params=params, n_steps=steps, n_rejected=rejected)
+                      theta=ys[:, 1].copy(), omega=ys[:, 3].copy(), x2=out.x2[:done],
+                      z2=out.z2[:done], normal=out.normal[:done], friction=out.friction[:done],
+                      mode=out.mode[:done], torque=_torques(t_out[:done], table, pv),
+                      work_in=ys[:, 4].copy(), work_diss=ys[:, 5].copy(),
+                      energy=out.energy[:done], events=events, params=params, n_steps=steps,
+                      n_rejected=rejected)
 
 
 @njit(nogil=True)
-def _torques(t, tu, uu, kind, pv):
-    """Commanded torque on the output grid."""
-    if tu.shape[0] == 0:
+def _torques(t, table, pv):
+    """Commanded torque on the output grid (from the TorqueTable)."""
+    if table.t.shape[0] == 0:
         return np.full(t.shape[0], pv[P_TORQUE])
     torque = np.empty(t.shape[0])
     for i in range(t.shape[0]):
-        torque[i] = _input(t[i], tu, uu, kind, pv)
+        torque[i] = _input(t[i], table, pv)
     return torque
 
 
@@ -799,18 +972,12 @@ class BoardStepper:
         self._y = _initial_state(params) if y0 is None else np.asarray(y0, float).copy()
         self._t = 0.0
         self._mode = -1
-        self._h = 1e-4
-        self._empty = np.zeros(0)
-        self._out_y = np.zeros((0, NY))
-        self._out_i = np.zeros(0, dtype=np.int64)
-        self._cap = 64
-        self._ev_t = np.zeros(self._cap)
-        self._ev_kind = np.zeros(self._cap, dtype=np.int64)
-        self._ev_from = np.zeros(self._cap, dtype=np.int64)
-        self._ev_to = np.zeros(self._cap, dtype=np.int64)
-        self._ev_y = np.zeros((self._cap, NY))
-        self._tu = np.zeros(1)
-        self._uu = np.zeros(1)
+        self._h = H_START
+        self._no_outputs = _outputs(np.zeros(0))
+        self._ev = _event_buffer(_STEPPER_EVENTS)
+        self._table = TorqueTable(np.zeros(1), np.zeros(1), 0)     # the held torque from _t
+        # the kernel's buffers as it takes them (plain tuples of the same arrays)
+        self._buffers = (tuple(self._table), tuple(self._no_outputs), tuple(self._ev))
         self.event_counts = dict.fromkeys(EVENT_NAMES, 0)
         # switching events (time [s], kind) located during the last advance() call
         self.last_events: list[tuple[float, str]] = []
@@ -833,27 +1000,28 @@ class BoardStepper:
         if dt == 0:
             return
         self.last_events = []
-        jumped = self._torque != self._uu[0]
-        self._tu[0] = self._t
-        self._uu[0] = self._torque
+        table = self._table
+        jumped = self._torque != table.u[0]
+        table.t[0] = self._t
+        table.u[0] = self._torque
         t_end = self._t + dt
         while True:
-            (status, t, y, mode, n_o, n_e, h, n_s, n_r) = _integrate(
-                self._y, self._mode, self._t, t_end, self._pv, self._tu, self._uu, 0,
-                self._empty, self._rtol, self._h, self._out_y, self._out_i, self._empty,
-                self._empty, self._empty, self._empty, self._empty, self._ev_t, self._ev_kind,
-                self._ev_from, self._ev_to, self._ev_y, 10_000_000, jumped)
+            torque, out, ev = self._buffers
+            res = _integrate(self._y, self._mode, self._t, t_end, self._h, jumped, self._pv,
+                             torque, self._rtol, _STEPPER_MAX_STEPS, out, ev)
             jumped = False        # a resume after a full event buffer: the same input
-            self._t, self._y, self._mode, self._h = float(t), y, int(mode), float(h)
-            for k, te in zip(self._ev_kind[:n_e], self._ev_t[:n_e]):
+            self._t, self._y, self._mode, self._h = (float(res.t), res.y, int(res.mode),
+                                                     float(res.h))
+            for k, te in zip(self._ev.kind[:res.n_events], self._ev.t[:res.n_events]):
                 self.event_counts[EVENT_NAMES[k]] += 1
                 self.last_events.append((float(te), EVENT_NAMES[k]))
-            if status == ST_EVENTS_FULL:
+            if res.status == ST_EVENTS_FULL:
                 continue
-            if status == ST_CONTACT_STOP:
+            if res.status == ST_CONTACT_STOP:
                 raise ContactLostError(self._t, self.normal_force)
-            if status != ST_DONE:
-                raise SimulationError(f'integration failed (status {status}) at t = {t}')
+            if res.status != ST_DONE:
+                raise SimulationError(f'integration failed (status {res.status}) at '
+                                      f't = {res.t}')
             break
         self._refresh_outputs()
 
