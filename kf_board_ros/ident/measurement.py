@@ -328,9 +328,11 @@ def predict_span(data: FitData, params: BoardParams, meas: Mapping[str, float],
     parameters (:func:`measurement`). Raises ModelError when the simulation fails."""
     tau = meas['sensor_latency']
     ib, is_, ie = samples.board, samples.slider, samples.encoder
-    tb = data.tb[ib] - tau - t0
-    tsl = data.ts[is_] - tau - t0
-    te = data.te[ie] - t0
+    stamps = {'x1': data.tb[ib], 'slider_x': data.ts[is_], 'theta': data.te[ie]}
+    stamps['slider_z'] = stamps['slider_x']
+    tb = stamps['x1'] - tau - t0
+    tsl = stamps['slider_x'] - tau - t0
+    te = stamps['theta'] - t0
     t_all = np.clip(np.concatenate([tb, tsl, te]), 0.0, duration)
     order = np.argsort(t_all, kind='stable')
     tr = simulate(params, duration, t_out=t_all[order], torque=torque_table(data, t0),
@@ -345,16 +347,14 @@ def predict_span(data: FitData, params: BoardParams, meas: Mapping[str, float],
             'slider_x': x2[rows['slider_x']] + meas['slider_offset_x'],
             'slider_z': z2[rows['slider_z']] + meas['slider_offset_z'],
             'theta': th[rows['theta']] + meas['encoder_offset']}
-    idx = {'x1': ib, 'slider_x': is_, 'slider_z': is_, 'theta': ie}
-    stamps = {'x1': data.tb, 'slider_x': data.ts, 'slider_z': data.ts, 'theta': data.te}
-    values = {'x1': data.x1, 'slider_x': data.sx, 'slider_z': data.sz, 'theta': data.theta}
+    values = {'x1': data.x1[ib], 'slider_x': data.sx[is_], 'slider_z': data.sz[is_],
+              'theta': data.theta[ie]}
     states: dict[str, dict[str, np.ndarray]] = {}
     if with_states:
         traj = {k: getattr(tr, k)[inv] for k in STATE_FIELDS}
         states = {c: {k: v[rows[c]] for k, v in traj.items()} for c in CHANNELS}
-    return SpanPrediction(t={c: stamps[c][idx[c]] for c in CHANNELS},
-                          y={c: values[c][idx[c]] for c in CHANNELS}, yhat=yhat,
-                          ref=x1[rows['slider_x']], states=states)
+    return SpanPrediction(t=stamps, y=values, yhat=yhat, ref=x1[rows['slider_x']],
+                          states=states)
 
 
 def predict_window(data: FitData, params: BoardParams, meas: Mapping[str, float], w: Window,
