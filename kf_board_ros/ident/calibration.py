@@ -29,6 +29,20 @@ from kf_board_ros.ident.errors import CalibrationError
 from kf_board_ros.ident.synthetic import SensorModel
 from kf_board_ros.model.params import BoardParams
 
+# a take: at least MIN_SAMPLES samples in the pull, moving at least MIN_PULL [m] and less
+# than MAX_DISPLACEMENT [m]
+MIN_SAMPLES = 10
+MIN_PULL = 5e-3
+MAX_DISPLACEMENT = 100.0
+# the end of the accelerated part: the peak of the speed smoothed over SPEED_SMOOTHING [s],
+# unless the speed at the end is still above SPEED_FALL of it (then the whole take)
+SPEED_SMOOTHING = 0.05
+SPEED_FALL = 0.9
+# the release guess: where the displacement first exceeds this part of its final value
+RELEASE_FRACTION = 0.05
+# floor of an acceleration's standard error in the Eq. 21 weights [m/s^2]
+MIN_ACCELERATION_SE = 1e-12
+
 
 @dataclasses.dataclass(frozen=True)
 class TakeFit:
@@ -90,7 +104,7 @@ class CalibrationResult:
         friction; the calibration priors compare this with the recording's estimate."""
         w = np.array([t.hanging_mass for t in self.takes])
         a = np.array([t.model_acceleration(params) for t in self.takes])
-        sa = np.array([max(t.acceleration_se, 1e-12) for t in self.takes])
+        sa = np.array([max(t.acceleration_se, MIN_ACCELERATION_SE) for t in self.takes])
         sig = (w + max(self.inertial_mass, 0.0)) * sa
         A = np.column_stack([a, np.ones_like(a)]) / sig[:, None]
         coef = np.linalg.lstsq(A, w * (params.g - a) / sig, rcond=None)[0]
@@ -185,8 +199,9 @@ def _take_arrays(take: Experiment | tuple[np.ndarray, np.ndarray], label: str
                                'equal length')
     good = np.isfinite(t) & np.isfinite(x)
     t, x = t[good], x[good]
-    if t.size < 10:
-        raise CalibrationError(f'calibration take {label}: {t.size} usable samples (need >= 10)')
+    if t.size < MIN_SAMPLES:
+        raise CalibrationError(f'calibration take {label}: {t.size} usable samples (need >= '
+                               f'{MIN_SAMPLES})')
     if np.any(np.diff(t) <= 0):
         raise CalibrationError(f'calibration take {label}: stamps are not strictly increasing')
     return t - t[0], x
@@ -197,7 +212,7 @@ def _acceleration_end(t: np.ndarray, x: np.ndarray) -> float:
     if t.size < 20:
         return float(t[-1])
     dt = float(np.median(np.diff(t)))
-    k = max(3, int(round(0.05 / max(dt, 1e-6))))
+    k = max(3, int(round(SPEED_SMOOTHING / max(dt, 1e-6))))
     kernel = np.ones(k) / k
     xs = np.convolve(x, kernel, mode='valid')
     ts = np.convolve(t, kernel, mode='valid')
@@ -206,7 +221,7 @@ def _acceleration_end(t: np.ndarray, x: np.ndarray) -> float:
     v = np.abs(np.gradient(xs, ts))
     i = int(np.argmax(v))
     # keep the whole take unless the speed clearly falls after its peak
-    if i >= v.size - 3 or v[-1] > 0.9 * v[i]:
+    if i >= v.size - 3 or v[-1] > SPEED_FALL * v[i]:
         return float(t[-1])
     return float(ts[i])
 
@@ -242,26 +257,25 @@ def fit_take(take: Experiment | tuple[np.ndarray, np.ndarray], hanging_mass: flo
                                f'{hanging_mass!r}')
     t, x = _take_arrays(take, label)
     moved = float(np.max(np.abs(x - x[0])))
-    if moved < 5e-3:
+    if moved < MIN_PULL:
         raise CalibrationError(f'calibration take {label}: the board moves {moved * 1e3:.2f} mm '
                                '(no pull recorded)')
     if end is None:
         end = _acceleration_end(t, x)
     sel = t <= end
     t, x = t[sel], x[sel]
-    if t.size < 10:
+    if t.size < MIN_SAMPLES:
         raise CalibrationError(f'calibration take {label}: {t.size} samples before the end of '
-                               'the pull (need >= 10)')
+                               f'the pull (need >= {MIN_SAMPLES})')
     disp = np.abs(x - x[0])
     span = float(disp.max())
-    if not span < 100.0:
+    if not span < MAX_DISPLACEMENT:
         raise CalibrationError(f'calibration take {label}: implausible board displacement '
                                f'{span:.3g} m (a take is under a few metres)')
-    if span < 5e-3:
+    if span < MIN_PULL:
         raise CalibrationError(f'calibration take {label}: the board moves {span * 1e3:.2f} mm '
                                '(no pull recorded)')
-    # release guess: where the displacement first exceeds 5 % of its final value
-    tr0 = float(t[np.argmax(disp > 0.05 * span)])
+    tr0 = float(t[np.argmax(disp > RELEASE_FRACTION * span)])
     # a guess from the second half: x ~ a/2 (t - tr)^2
     late = t > tr0
     a0 = 2.0 * span / max((t[-1] - tr0) ** 2, 1e-6)
@@ -305,7 +319,7 @@ def estimate(takes: Sequence[TakeFit], g: float = 9.81) -> CalibrationResult:
                                'takes with different hanging masses')
     w = np.array([t.hanging_mass for t in takes])
     a = np.array([t.acceleration for t in takes])
-    sa = np.array([max(t.acceleration_se, 1e-12) for t in takes])
+    sa = np.array([max(t.acceleration_se, MIN_ACCELERATION_SE) for t in takes])
     if np.ptp(w) <= 1e-6 * w.max():
         raise CalibrationError('calibration takes: the hanging masses must differ (Eq. 21)')
     if not (math.isfinite(g) and g > 0):
