@@ -183,3 +183,25 @@ def test_refit_starts_add_mid_plausible_on_the_line_search_side():
         for v, _mu in _starts(e, p, e.null_value(p), p.mu):
             lo, hi = e.fit_bounds(p)
             assert (lo <= v - p.mu <= hi) if e.param == 'mu_s' else (lo <= v <= hi)
+
+
+def test_lab_adopts_only_an_extension_that_passed_the_heldout_rule():
+    """The virtual lab's extended twin takes the doctor's extension only when the report shows
+    it passed the held-out rule (a cause, its ranking entry credible, a BIC gain)."""
+    from kf_board_ros.lab.pipeline import extension_rejected  # noqa: PLC0415
+    ok = {'discrepancy_detected': True, 'cause': 'static_friction',
+          'extended': {'effect': 'static_friction', 'params': {'mu_s': 0.15}},
+          'ranking': [{'effect': 'floor_slope', 'delta_bic': -900.0, 'heldout_credible': False},
+                      {'effect': 'static_friction', 'delta_bic': -400.0,
+                       'heldout_credible': True}]}
+    assert extension_rejected(ok) is None
+    assert 'no effect named' in extension_rejected(dict(ok, extended=None))
+    assert 'names no cause' in extension_rejected(dict(ok, cause='unexplained'))
+    assert 'names no cause' in extension_rejected(dict(ok, discrepancy_detected=False))
+    failed = dict(ok, ranking=[dict(ok['ranking'][1], heldout_credible=False)])
+    assert 'did not pass the held-out rule' in extension_rejected(failed)
+    assert 'did not pass the held-out rule' in extension_rejected(dict(ok, ranking=[]))
+    weak = dict(ok, ranking=[dict(ok['ranking'][1], delta_bic=-3.0)])
+    assert 'no significant BIC gain' in extension_rejected(weak)
+
+

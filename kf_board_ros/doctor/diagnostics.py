@@ -22,6 +22,7 @@ import numpy as np
 from scipy import stats
 
 from kf_board_ros.doctor.shooting import CHANNELS, Linearization, Prediction
+from kf_board_ros.ident.data import noise_estimate
 from kf_board_ros.model.dynamics import STICK
 from kf_board_ros.model.errors import SimulationError
 from kf_board_ros.model.gait import gait_metrics
@@ -216,8 +217,12 @@ def diagnose_residuals(lin: Linearization, data, *, lags: int = 20) -> Diagnosti
     xm = _smooth(pred.yhat['x1'][order], n_s)
     vm = np.gradient(xs, tbo)
     vh = np.gradient(xm, tbo)
-    sigma_v = 2.0 * float(np.std(np.diff(pred.y['x1'][order] - pred.yhat['x1'][order]))) / (
-        dt * math.sqrt(n_s)) if tbo.size > 3 else 0.0
+    # the velocity noise from the data's own noise level (third differences), not from the
+    # base fit's residual: a poor base fit (residuals of mm) raised the threshold to where
+    # most of a viscous-friction take counted as stuck (0.89) and the static friction refit's
+    # stick-phase starts ran where no stick phase dominates
+    sigma_x = noise_estimate(tbo, pred.y['x1'][order], 2e-5) if tbo.size > 8 else 0.0
+    sigma_v = 2.0 * math.sqrt(2.0) * sigma_x / (dt * math.sqrt(n_s)) if tbo.size > 3 else 0.0
     thr = max(3.0 * sigma_v, 2e-3)
     stick = {'measured_fraction': float(np.mean(np.abs(vm) < thr)),
              'model_fraction_same_estimator': float(np.mean(np.abs(vh) < thr)),

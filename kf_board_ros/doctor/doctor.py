@@ -616,7 +616,15 @@ def _starts(e: Effect, p: BoardParams, value: float, mu: float) -> list[tuple[fl
     return starts
 
 
-STUCK_STARTS = ((1 / 2.5, 0.9), (1 / 1.8, 1.1), (1 / 3.0, 1.0), (1 / 2.0, 1.2))
+#: (mu_k, mu_s) / the base fit's mu of the refit starts where stick phases dominate. The base
+#: fit imitates long stick phases in two ways: with mu raised to near mu_s (mu_s ~ 2-3 mu_k:
+#: the first four) or with mu near mu_k and the stick windows bent into the window states
+#: (mu_s ~ 1.5-1.8 mu_k, the lab's static friction: the last three). The likelihood is rugged
+#: there (every window's state can sit in a stick or a slip basin): on a lab recording with
+#: mu_s = 1.7 mu_k the refits from the first four ended at costs 2.4e4-6.2e4, from (0.85, 1.5)
+#: at 9.2e3 (the truth's own parameters: 3.6e4, windows refitted)
+STUCK_STARTS = ((1 / 2.5, 0.9), (1 / 1.8, 1.1), (1 / 3.0, 1.0), (1 / 2.0, 1.2),
+                (0.85, 1.5), (1.0, 1.4), (0.95, 1.7))
 
 
 def _stuck_starts(base, params0: BoardParams, base_free: Mapping) -> list[dict[str, float]]:

@@ -403,9 +403,12 @@ class LabPipeline:
             self.o.doctor_timeout)
         report = json.loads(self._need(out / 'report.json', 'doctor').read_text())
         self.result.doctor_report = report
-        self.result.extended_yaml = self._write_extended(report)
+        why = extension_rejected(report)
+        self.result.extended_yaml = self._write_extended(report if why is None else {})
         self._progress(f'  doctor: cause {report.get("cause")!r}, gain '
-                       f'{_fmt(report.get("gain"))} (its own held-out split)')
+                       f'{_fmt(report.get("gain"))} (its own held-out split); extended twin: '
+                       + ('the doctor\'s extension' if why is None else
+                          f'the identified model ({why})'))
         self._end('doctor', t)
 
     def _run_tool(self, name: str, module: str, args: list[Any], timeout: float) -> None:
@@ -516,6 +519,29 @@ class LabPipeline:
         self._progress('  live (ROS) RMSE of board x beside the replay: ' + ', '.join(
             f'{k} {v * 1e3:.2f} mm' for k, v in self.result.live_scores.items()))
         self._end('replay', t)
+
+
+def extension_rejected(report: dict[str, Any]) -> str | None:
+    """Why the doctor's extension must not become the extended twin (None: adopt it).
+
+    The doctor's held-out rule: a named cause whose refit predicts the held-out tail better
+    beyond noise on at least one channel and worse beyond noise on none (its ranking entry's
+    ``heldout_credible``), with a significant BIC gain. The lab checks the report instead of
+    trusting ``extended``: an extension the rule did not pass (or one it could not check)
+    stays out of the twin."""
+    ext = report.get('extended')
+    if not ext:
+        return 'no effect named'
+    cause = report.get('cause')
+    if not report.get('discrepancy_detected') or cause in (None, 'unexplained') or \
+            ext.get('effect') != cause:
+        return f'the report names no cause for its extension ({cause!r})'
+    entry = next((r for r in report.get('ranking') or [] if r.get('effect') == cause), None)
+    if entry is None or entry.get('heldout_credible') is not True:
+        return f'{cause} did not pass the held-out rule'
+    if not (isinstance(entry.get('delta_bic'), (int, float)) and entry['delta_bic'] < -10.0):
+        return f'{cause} has no significant BIC gain'
+    return None
 
 
 def _fmt(value: Any) -> str:
