@@ -205,3 +205,24 @@ def test_lab_adopts_only_an_extension_that_passed_the_heldout_rule():
     assert 'no significant BIC gain' in extension_rejected(weak)
 
 
+
+def test_advice_never_asks_for_what_the_take_already_has():
+    """The separating experiment given what the recording has: a staircase take is not told to
+    record a staircase, the floor_slope / direction_dependent_friction tie gets the
+    heading-reversed take, a missing part (pulley takes, weighing) is named alone."""
+    from kf_board_ros.doctor.doctor import separating_experiment  # noqa: PLC0415
+    constant = {'staircase': False, 'calibration': False, 'total_mass': False}
+    stair = dict(constant, staircase=True)
+    full = {'staircase': True, 'calibration': True, 'total_mass': True}
+    assert 'torque staircase' in separating_experiment(['slider_guide_friction'], constant)
+    for effect in ('sensor_latency', 'slider_guide_friction'):
+        text = separating_experiment([effect], stair)
+        assert 'other operating points than this staircase' in text
+    motor = separating_experiment(['motor_torque_speed'], stair)
+    assert 'pulley' in motor and 'weighed' in motor and 'torque staircase' not in motor
+    assert 'torque staircase' not in separating_experiment(['wheel_inertia'], full)
+    for have in (constant, stair):
+        tie = separating_experiment(['floor_slope', 'direction_dependent_friction'], have)
+        assert 'turned around' in tie
+    assert 'torque staircase' in separating_experiment(['rod_mass', 'wheel_inertia'], constant)
+    assert 'than this staircase' in separating_experiment(['rod_mass', 'wheel_inertia'], stair)

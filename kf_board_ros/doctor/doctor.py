@@ -53,6 +53,35 @@ from kf_board_ros.model.params import BoardParams
 _STAIRCASE_TEXT = ('takes at other operating points (a torque staircase up to higher crank '
                    'speeds: the effects then act with different weights, and the normal force '
                    'varies more within a cycle)')
+_WIDER_TEXT = ('takes at other operating points than this staircase (levels beyond its range, '
+               'up to higher crank speeds: the effects then act with different weights, and '
+               'the normal force varies more within a cycle)')
+_REVERSED_TEXT = ('a take with the board turned around (heading reversed): a floor slope turns '
+                  'with the floor and changes sign in the board frame, a direction-dependent '
+                  'friction turns with the board and does not')
+_HEADING_PAIR = frozenset({'floor_slope', 'direction_dependent_friction'})
+_NEEDS_TEXT = {'staircase': 'a torque staircase (several command levels, e.g. 4 steps of 2-3 s)',
+               'calibration': 'pulley calibration takes (paper Eq. 20-21, two or more hanging '
+                              'masses: the inertial mass M + m + wheels)',
+               'total_mass': 'the board weighed (the gravitational mass M + m)'}
+
+
+def separating_experiment(effects: Sequence[str], have: Mapping[str, bool]) -> str:
+    """The experiment that separates ``effects`` (one confounded effect, or the effects of a
+    tie) given what this recording already has (``have``: 'staircase', 'calibration',
+    'total_mass' -> bool): never a staircase for a take that already is one."""
+    if _HEADING_PAIR <= set(effects):
+        return _REVERSED_TEXT
+    if len(effects) > 1:
+        return _WIDER_TEXT if have.get('staircase') else _STAIRCASE_TEXT
+    e = EFFECTS[effects[0]]
+    missing = [n for n in e.needs if not have.get(n)]
+    if missing:
+        return ' plus '.join(_NEEDS_TEXT.get(n, n) for n in missing)
+    if e.needs or have.get('staircase'):
+        # everything its separating experiment asks for is here already
+        return _WIDER_TEXT
+    return e.experiment
 
 
 @dataclasses.dataclass(frozen=True)
@@ -257,6 +286,10 @@ class Diagnosis:
                     'heldout_gain': (1.0 - rf.heldout_rmse_m / self.base_heldout_rmse_m
                                      if self.base_heldout_rmse_m > 0 else None)}
                    for rf in sorted(self.refits, key=lambda x: x.delta_bic)]
+        # the separating experiments as recommended for this recording (what it already has
+        # is not advised again)
+        separating = {r['effect']: r['experiment'] for r in self.recommendations
+                      if not r['why'].endswith('equivalent here')}
         return _jsonable({
             'discrepancy_detected': self.discrepancy_detected,
             'cause': self.cause,
@@ -278,7 +311,8 @@ class Diagnosis:
                             'detectability': s.detectability,
                             'explained_fraction': s.explained_fraction,
                             'description': EFFECTS[s.effect].absorbed_by,
-                            'experiment': EFFECTS[s.effect].experiment}
+                            'experiment': separating.get(s.effect,
+                                                         EFFECTS[s.effect].experiment)}
                            for s in self.confounded],
             'equally_explained_by': self.ties,
             'recommendations': self.recommendations,
@@ -814,7 +848,9 @@ def diagnose(experiment, params0: BoardParams, *, calibration=None,
                                       prior_max=cfg.prior_max)
     say(f'misfit: {"yes" if detected else "no"} (chi2 excess {diag.chi2_excess:.1f}); '
         f'base held-out RMSE {base_ho * 1e3:.3f} mm')
-    recommendations = [{'effect': s.effect, 'experiment': EFFECTS[s.effect].experiment,
+    have = {'staircase': not data.constant_torque, 'calibration': calibration is not None,
+            'total_mass': total_mass is not None}
+    recommendations = [{'effect': s.effect, 'experiment': separating_experiment([s.effect], have),
                         'why': f'{s.effect} is absorbed by '
                                f'{EFFECTS[s.effect].absorbed_by} in this recording'}
                        for s in screens if s.confounded]
@@ -972,7 +1008,9 @@ def diagnose(experiment, params0: BoardParams, *, calibration=None,
             reasons.append(f'{", ".join(ties)} explain(s) the data almost as well as '
                            f'{best.effect} (BIC within {tie:.0f}): confounded in this '
                            'recording')
-            recommendations.append({'effect': best.effect, 'experiment': _STAIRCASE_TEXT,
+            recommendations.append({'effect': best.effect,
+                                    'experiment': separating_experiment([best.effect, *ties],
+                                                                        have),
                                     'why': f'{best.effect} and {", ".join(ties)} are nearly '
                                            'equivalent here'})
     timings['total'] = time.perf_counter() - t0
