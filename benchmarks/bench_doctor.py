@@ -1,6 +1,7 @@
 """Benchmark of the model doctor (prints; asserts nothing).
 
-1. Wall time of a full diagnosis of a 20 s experiment (goal < 2 min on 2 cores).
+1. Wall and CPU time of a full diagnosis of a 20 s experiment, as the machine is and with one
+   core kept busy by another process (goal < 60 s wall on 2 cores either way).
 2. A confusion table over random trials: every effect id (and 'none') hidden at a random
    plausible magnitude (kf_board_ros.doctor.trials), diagnosed blind; rows = hidden effect,
    columns = named cause; per-effect detection rate, mean held-out gain, mean wall time.
@@ -15,7 +16,8 @@ model), with the verdicts of alt_truth.verdict: right (or a tie including it), n
 unexplained, partial (a cause not there, with remaining_discrepancy) and **false** (a cause not
 there, presented as the whole story).
 
-``--quick`` (CI): the 20 s timing with a constant take, then one trial each of three effects.
+``--quick`` (CI): the 20 s timing with a constant take (``--busy``: also with one core kept busy,
+as the full run always does), then one trial each of three effects.
 Protocol 'staircase' is the doctor's recommended take: a 4-level torque staircase, with pulley
 takes and the weighed mass for wheel_inertia and motor_torque_speed; 'constant' is one
 constant-torque take (the three torque/mass-like effects are then expected as 'confounded').
@@ -23,6 +25,8 @@ constant-torque take (the three torque/mass-like effects are then expected as 'c
 from __future__ import annotations
 
 import argparse
+import os
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -54,6 +58,13 @@ def one(rng, effect: str | None, duration: float, protocol: str):
     one.cpu = time.process_time() - c      # CPU seconds of the last diagnosis (all threads)
     named = d.cause if d.discrepancy_detected else 'none'
     return named, d.gain, wall, [s.effect for s in d.confounded], trial.effects
+
+
+def _busy_core() -> subprocess.Popen:
+    """Another process keeping one core busy (a spinning interpreter; killed by the caller)."""
+    # it spins until its parent is gone, should the benchmark be killed before its cleanup
+    return subprocess.Popen([sys.executable, '-c', 'import os\np = os.getppid()\n'
+                             'while os.getppid() == p:\n    pass'])
 
 
 VERDICTS = ('right', 'none', 'unexplained', 'partial', 'false', 'error')
@@ -118,6 +129,9 @@ def main(argv=None) -> int:
     ap.add_argument('--scheduler', default='local',
                     help='engine for the --alt trials: local (a cluster of processes on this '
                          'machine, default), serial, threads, or a Dask scheduler address')
+    ap.add_argument('--busy', action='store_true',
+                    help='with --quick: repeat the 20 s timing with one core kept busy (the '
+                         'full run always does)')
     ap.add_argument('--workers', type=int, default=None,
                     help='local worker processes (default: the cores)')
     args = ap.parse_args(argv)
@@ -129,15 +143,24 @@ def main(argv=None) -> int:
         alt_table(names, args.trials, args.seed, args.duration, args.scheduler,
                   args.workers)
         return 0
-    rng = np.random.default_rng(args.seed)
-
-    # 1. timing of a 20 s diagnosis
-    t = time.perf_counter()
-    named, gain, wall, conf, eff = one(rng, 'viscous_friction', 20.0, 'constant')
-    print(f'full diagnosis of a 20 s constant-torque experiment ({eff}): {wall:.1f} s wall, '
-          f'{one.cpu:.1f} s CPU (goal < 60 s); named {named}, gain '
-          f'{gain if gain is None else round(gain, 3)}; '
-          f'generation + diagnosis {time.perf_counter() - t:.1f} s', flush=True)
+    # 1. timing of a 20 s diagnosis: as the machine is, then with one core kept busy by
+    # another process (issue 11: < 60 s on 2 cores while another process loads one)
+    for busy in (False, True) if (args.busy or not args.quick) else (False,):
+        t = time.perf_counter()
+        hog = _busy_core() if busy else None
+        try:
+            named, gain, wall, conf, eff = one(np.random.default_rng(args.seed),
+                                               'viscous_friction', 20.0, 'constant')
+        finally:
+            if hog is not None:
+                hog.kill()
+                hog.wait()
+        print(f'full diagnosis of a 20 s constant-torque experiment ({eff}), '
+              f'{"one core kept busy by another process" if busy else "as the machine is"} '
+              f'(load {os.getloadavg()[0]:.1f}): {wall:.1f} s wall, {one.cpu:.1f} s CPU '
+              f'(goal < 60 s wall); named {named}, gain '
+              f'{gain if gain is None else round(gain, 3)}; '
+              f'generation + diagnosis {time.perf_counter() - t:.1f} s', flush=True)
 
     # 2. confusion table
     effects = (['sensor_latency', 'rod_mass', 'viscous_friction'] if args.quick
