@@ -46,7 +46,7 @@ def lab_like_run(rng: np.random.Generator):
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(900)
+@pytest.mark.timeout(1500)   # ~150 s CPU; 942 s wall at load 19 hit 900
 def test_lab_static_friction_with_torque_ripple_never_a_wrong_cause():
     """With the driver's torque ripple the truth's own parameters fit the recording far
     beyond noise (cost 3.1e4; the lab's recording: RSS/n = 30), as on the lab: the refit
