@@ -30,7 +30,14 @@ ADAPTERS = {'lab/graph.py': "the lab's probe node (readiness from the ROS graph)
 CORE = ('model', 'ident', 'doctor', 'mocap', 'ev3', 'bag', 'viz')
 
 
+# Modules of kf_board_ros/ros/ that are ROS-free so the core may read them: each node's
+# parameter names, which the model loader skips in shared parameters files (checked below).
+ROS_FREE = {'kf_board_ros.ros.parameter_names': 'ros/parameter_names.py'}
+
+
 def _is_ros(module):
+    if module in ROS_FREE:
+        return False
     return module.split('.')[0] in ROS_MODULES or module.startswith('kf_board_ros.ros')
 
 
@@ -61,3 +68,10 @@ def test_core_modules_do_not_import_the_ros_adapters(path):
 
 def test_there_are_pure_modules():
     assert len(PURE) >= 10
+
+
+@pytest.mark.parametrize('rel', [*ROS_FREE.values(), 'ros/__init__.py'])
+def test_ros_free_tables_of_the_nodes_import_nothing(rel):
+    # the core imports them (and so the package kf_board_ros.ros): no ROS, no other module
+    bad = [m for m in _imports(PKG / rel) if m != '__future__']
+    assert not bad, f'{rel} imports {bad}'

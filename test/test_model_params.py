@@ -78,3 +78,12 @@ def test_frozen():
         p.M = 1.0  # type: ignore[misc]
     with pytest.raises(ParameterError, match='nonsense'):
         p.replace(nonsense=1)
+
+
+def test_the_loader_skips_each_nodes_own_parameters_and_nothing_else():
+    from kf_board_ros.ros.parameter_names import NODES
+    for node, names in NODES.items():
+        p = BoardParams.from_mapping({'M': 0.3, **{n: 1.0 for n in names}})
+        assert p.M == 0.3, node
+    with pytest.raises(ParameterError, match='^rate: unknown parameter'):
+        BoardParams.from_mapping({'M': 0.3, 'rate': 1.0}, ignore=())

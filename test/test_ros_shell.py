@@ -178,7 +178,10 @@ def test_a_shared_params_file_serves_several_nodes(ros_context, tmp_path):
 
 
 def test_every_declared_parameter_is_known_package_wide(ros_context, tmp_path, bag):
-    """Shared files rely on one list of every node's names (model/params.py)."""
+    """Shared files rely on each node's table (ros/parameter_names.py); every node checks at
+    start-up that it declared exactly its table, and each node is built here under the name
+    its table is filed under."""
+    from kf_board_ros.ros.parameter_names import NODES
     from kf_board_ros.ros.identification_node import IdentificationNode
     from kf_board_ros.ros.mocap_node import MocapNode
     from kf_board_ros.ros.motor_driver_node import MotorDriverNode
@@ -201,9 +204,24 @@ def test_every_declared_parameter_is_known_package_wide(ros_context, tmp_path, b
     try:
         missing = {node.get_name(): sorted(set(node._parameters) - known) for node in built}
         assert not any(missing.values()), missing
+        for node in built:
+            assert NODES[node.get_name()] is type(node).parameter_names
     finally:
         for node in built:
             node.destroy_node()
+
+
+def test_a_node_declaring_other_parameters_than_its_table_does_not_start(ros_context):
+    """The table cannot drift from the node: a declared name missing from it (or a name of it
+    the node does not declare) stops the node at start-up, naming the difference."""
+    from kf_board_ros.ros.torque_profile_node import TorqueProfileNode
+
+    class Drifted(TorqueProfileNode):
+        parameter_names = (*TorqueProfileNode.parameter_names[1:], 'gone_parameter')
+
+    with pytest.raises(RuntimeError, match=r"not in the table \['torque_profile_times'\], "
+                                           r"not declared \['gone_parameter'\]"):
+        Drifted(context=ros_context)
 
 
 # ------------------------------------------------------------------ run time: ros2 param set

@@ -311,6 +311,8 @@ def test_the_twin_slider_sits_at_the_end_of_the_drawn_rod(rig, spawn):
 def test_one_params_file_serves_the_viz_node_and_the_others():
     """Every board_viz_node parameter is a known node parameter of the package, so sim_node
     and the tools ignore it in a shared params file instead of refusing it."""
-    from kf_board_ros.model.params import field_names, NODE_PARAMETER_NAMES
-    from kf_board_ros.ros.board_viz_node import PARAMETERS
-    assert set(PARAMETERS) - set(field_names()) <= NODE_PARAMETER_NAMES
+    from kf_board_ros.model.params import field_names
+    from kf_board_ros.ros.board_viz_node import BoardVizNode, PARAMETERS
+    from kf_board_ros.ros.parameter_names import NODES, node_parameter_names
+    assert set(PARAMETERS) - set(field_names()) <= node_parameter_names()
+    assert NODES['board_viz_node'] is BoardVizNode.parameter_names

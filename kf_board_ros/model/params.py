@@ -20,35 +20,8 @@ import yaml
 
 from kf_board_ros.model import registry
 from kf_board_ros.model.errors import ParameterError
-
-# Parameters that belong to nodes and tools, not to the model: a parameters file may carry them
-# beside the model's and the model loader leaves them alone. A key in neither set is an error.
-NODE_PARAMETER_NAMES = frozenset({
-    'use_sim_time', 'rate', 'sim_time', 'rate_factor', 'frame_id', 'publish_odom',
-    'publish_contact', 'duration', 'applied_torque_timeout', 'max_applied_torque',
-    # motor_driver_node
-    'backend', 'transport', 'host', 'port', 'serial_device', 'baudrate', 'motor_port',
-    'gear_ratio', 'command_timeout', 'max_torque', 'autostart', 'stall_torque',
-    'no_load_speed', 'torque_speed_curve', 'velocity_filter', 'connect_timeout',
-    'reply_timeout', 'serial_number', 'wifi_handshake', 'wifi_discovery', 'beacon_bind',
-    'beacon_port', 'reconnect_max_delay', 'compensate_back_emf', 'diagnostics_period',
-    'power_dither',
-    # mocap_node
-    'server_address', 'local_address', 'multicast', 'multicast_group', 'command_port',
-    'data_port', 'rigid_bodies', 'up_axis', 'keepalive_period',
-    # recorder / replayer / identification
-    'output', 'storage', 'topics', 'bag', 'start_offset', 'loop', 'clock', 'clock_rate',
-    'restamp', 'window', 'fit_period', 'params_out', 'total_mass',
-    'calibration_mass', 'calibration_mass_se', 'command_at_effort', 'plant_namespace',
-    'flush_period', 'min_free_bytes', 'fsync', 'depth', 'delay', 'wait_for_subscribers',
-    'recover', 'start_delay', 'ready_topics',
-    # torque profile of an experiment (staircase): times [s] and commanded torques [N m]
-    'torque_profile_times', 'torque_profile_values',
-    # board_viz_node
-    'sources', 'colors', 'path_length', 'path_min_step', 'spacing', 'publish_tf',
-    'crank_offset', 'board_size', 'slider_size',
-})
-
+# each node's own parameter names (a ROS-free table beside the nodes; see its docstring)
+from kf_board_ros.ros.parameter_names import node_parameter_names
 
 class _BoardParamsBase:
     """Validation and helpers of :class:`BoardParams` (its fields come from the registry)."""
@@ -107,10 +80,13 @@ class _BoardParamsBase:
 
     @classmethod
     def from_mapping(cls, values: Mapping[str, Any], *,
-                     ignore: Iterable[str] = NODE_PARAMETER_NAMES) -> BoardParams:
-        """Build from a flat mapping; node keys in ``ignore`` are skipped, others rejected."""
+                     ignore: Iterable[str] | None = None) -> BoardParams:
+        """Build from a flat mapping; keys in ``ignore`` are skipped, other non-model keys
+        rejected. ``ignore`` None: the parameters of the kf_board_ros nodes (a parameters file
+        shared by nodes and the offline tools holds them beside the model's).
+        """
         names = set(field_names())
-        skip = set(ignore)
+        skip = node_parameter_names() if ignore is None else set(ignore)
         kwargs = {}
         for key, value in values.items():
             if key in names:

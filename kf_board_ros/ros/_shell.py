@@ -39,7 +39,8 @@ from rclpy.parameter import Parameter
 from rclpy.signals import SignalHandlerOptions
 import yaml
 
-from kf_board_ros.model.params import field_names, NODE_PARAMETER_NAMES
+from kf_board_ros.model.params import field_names
+from kf_board_ros.ros.parameter_names import node_parameter_names
 
 #: parameters rclpy itself declares or reads.
 ROS_PARAMETERS = frozenset({'use_sim_time', 'start_type_description_service'})
@@ -59,7 +60,7 @@ class UnknownParameterError(StartupError):
 
 def package_parameter_names() -> frozenset[str]:
     """Every parameter name of a kf_board_ros node or of the model (shared params files)."""
-    return NODE_PARAMETER_NAMES | frozenset(field_names()) | ROS_PARAMETERS
+    return node_parameter_names() | frozenset(field_names()) | ROS_PARAMETERS
 
 
 def _declared_type(spec: tuple) -> Parameter.Type | None:
@@ -93,6 +94,10 @@ class ShellNode:
     """
 
     exit_code = 0
+    #: the node's own parameter names (its table in kf_board_ros.ros.parameter_names); what it
+    #: declares besides model parameters must be exactly these (checked at start-up; None: a
+    #: node outside the package, not checked)
+    parameter_names: tuple[str, ...] | None = None
     #: result of the last trigger_configure/trigger_activate (lifecycle nodes)
     last_transition: TransitionCallbackReturn | None = None
 
@@ -149,8 +154,28 @@ class ShellNode:
                         f'(it has: {", ".join(sorted(names - ROS_PARAMETERS))})')
         return None
 
+    def check_parameter_table(self, declared: Iterable[str] | None = None) -> None:
+        """Raise RuntimeError (a bug, not a user error) when the node declared other own
+        parameters than its table ``parameter_names`` (model parameters aside; no table: no
+        check).
+
+        ``declared``: the node's parameter names (default: those declared so far).
+        """
+        if self.parameter_names is None:
+            return
+        names = set(self._parameters if declared is None else declared)
+        own = names - ROS_PARAMETERS - set(field_names())
+        table = set(self.parameter_names)
+        if own != table:
+            raise RuntimeError(
+                f'{self.get_name()}: declared parameters differ from its table in '
+                f'kf_board_ros/ros/parameter_names.py: not in the table '
+                f'{sorted(own - table)}, not declared {sorted(table - own)}')
+
     def refuse_unknown_parameters(self) -> None:
-        """Raise UnknownParameterError naming a given parameter the node does not declare."""
+        """Raise UnknownParameterError naming a given parameter the node does not declare
+        (after checking the declared ones against the node's table)."""
+        self.check_parameter_table()
         problem = self.unknown_parameter()
         if problem is not None:
             raise UnknownParameterError(problem)

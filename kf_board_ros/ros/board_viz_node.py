@@ -31,6 +31,7 @@ from visualization_msgs.msg import Marker, MarkerArray
 
 from kf_board_ros.model.params import BoardParams
 from kf_board_ros.ros._shell import run, ShellNode
+from kf_board_ros.ros.parameter_names import BOARD_VIZ_NODE
 from kf_board_ros.viz.errors import VizError
 from kf_board_ros.viz.scene import build_sources, Geometry, SHAPE_NAMES, SourceScene, TOPICS
 
@@ -87,6 +88,8 @@ def _tf_broadcaster(node: Node) -> Any | None:
 
 class BoardVizNode(ShellNode, Node):
     """Subscribes each source's plant topics; publishes MarkerArray (and /tf) at ``rate``."""
+
+    parameter_names = BOARD_VIZ_NODE
 
     def __init__(self, **kwargs: Any) -> None:
         super().__init__(NODE_NAME, **kwargs)

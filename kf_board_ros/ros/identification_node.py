@@ -40,6 +40,7 @@ from kf_board_ros.ident.live import calibration_prior, identify_buffer, LiveBuff
 from kf_board_ros.model.errors import ModelError
 from kf_board_ros.model.params import BoardParams, to_ros_yaml
 from kf_board_ros.ros._shell import run, ShellNode
+from kf_board_ros.ros.parameter_names import IDENTIFICATION_NODE
 
 MODEL_PARAMETERS = ('M', 'm', 'r', 'l', 'I', 'd_c', 'g', 'mu', 'slider_angle', 'torque',
                     'torque_gain')
@@ -68,6 +69,8 @@ def summary_line(report: dict) -> str:
 
 class IdentificationNode(ShellNode, Node):
     """Live identification (see module doc)."""
+
+    parameter_names = IDENTIFICATION_NODE
 
     def __init__(self, **kwargs: Any) -> None:
         super().__init__('identification_node', **kwargs)

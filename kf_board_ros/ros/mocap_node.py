@@ -36,6 +36,7 @@ from rclpy.validate_topic_name import validate_topic_name
 from kf_board_ros.mocap.client import NatNetClient, NatNetSession, PoseSample, UdpTransport
 from kf_board_ros.mocap.errors import MocapError
 from kf_board_ros.ros._shell import run, ShellNode
+from kf_board_ros.ros.parameter_names import MOCAP_NODE
 
 DEFAULT_RIGID_BODIES = ['board:board/pose', 'slider:slider/pose']
 
@@ -119,6 +120,8 @@ def fill_pose(msg: PoseStamped, sample: PoseSample, frame_id: str) -> PoseStampe
 
 class MocapNode(ShellNode, LifecycleNode):
     """NatNet ingest node (see module doc)."""
+
+    parameter_names = MOCAP_NODE
 
     def __init__(self, **kwargs: Any) -> None:
         super().__init__('mocap_node', **kwargs)

@@ -37,6 +37,7 @@ from kf_board_ros.ev3.link import Backoff, Ev3Link
 from kf_board_ros.ev3.motor import DcMotorModel
 from kf_board_ros.ev3.transport import hid_available, make_transport
 from kf_board_ros.ros._shell import run, ShellNode
+from kf_board_ros.ros.parameter_names import MOTOR_DRIVER_NODE
 
 #: How long stopping waits for subscribers to acknowledge the sim back end's zero torque [s].
 _ZERO_ACK_TIMEOUT = 0.5
@@ -92,6 +93,8 @@ PARAMETERS: dict[str, tuple[Any, str, tuple[float, float] | None]] = {
 
 class MotorDriverNode(ShellNode, LifecycleNode):
     """Lifecycle shell around :class:`SimActuator` / :class:`Ev3Driver`."""
+
+    parameter_names = MOTOR_DRIVER_NODE
 
     def __init__(self, **kwargs: Any) -> None:
         super().__init__('motor_driver_node', **kwargs)

@@ -42,6 +42,7 @@ from kf_board_ros.bag.errors import BagWriteError
 from kf_board_ros.bag.experiment import SENSOR_DATA_TOPICS, TOPIC_TYPES, full_topic
 from kf_board_ros.bag.writer import STORAGES, BagSink, make_qos, sensor_data_qos
 from kf_board_ros.ros._shell import run, ShellNode
+from kf_board_ros.ros.parameter_names import RECORDER_NODE
 
 READ_ONLY = ('output', 'storage', 'plant_namespace', 'topics', 'min_free_bytes', 'fsync', 'depth',
              'ready_topics')
@@ -83,6 +84,8 @@ def bag_qos_of(profile) -> object:
 
 class RecorderNode(ShellNode, Node):
     """Records topics to a bag; see the module docstring for parameters and durability."""
+
+    parameter_names = RECORDER_NODE
 
     def __init__(self, **kwargs) -> None:
         super().__init__('recorder', **kwargs)

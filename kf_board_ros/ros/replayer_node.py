@@ -47,6 +47,7 @@ from kf_board_ros.bag.reader import read_raw
 from kf_board_ros.bag.replay import Player, ReplayPlan, restamp
 from kf_board_ros.bag.writer import jazzy_typestore
 from kf_board_ros.ros._shell import run, ShellNode
+from kf_board_ros.ros.parameter_names import REPLAYER_NODE
 from kf_board_ros.ros.recorder_node import message_class
 
 
@@ -69,6 +70,8 @@ def _rclpy_qos(bag_qos: list) -> QoSProfile:
 
 class ReplayerNode(ShellNode, Node):
     """Publishes a bag; see the module docstring."""
+
+    parameter_names = REPLAYER_NODE
 
     def __init__(self, **kwargs) -> None:
         super().__init__('replayer', **kwargs)

@@ -33,6 +33,7 @@ from kf_board_ros.model import registry
 from kf_board_ros.model.errors import ParameterError
 from kf_board_ros.model.params import BoardParams, field_names
 from kf_board_ros.ros._shell import run, ShellNode
+from kf_board_ros.ros.parameter_names import SIM_NODE
 from kf_board_ros.ros._twin import (
     ContactLoss, MODEL_CHOICES, MODEL_RANGES, model_field_kinds,
     model_params_from_values, NODE_PARAMETERS, node_parameter_error, NS_PER_S, SimTimePacer,
@@ -80,6 +81,8 @@ class SimNode(ShellNode, Node):
 
     Keyword arguments go to rclpy Node (context, namespace, parameter_overrides, cli_args).
     """
+
+    parameter_names = SIM_NODE
 
     def __init__(self, **kwargs: Any) -> None:
         super().__init__(NODE_NAME, **kwargs)
@@ -194,6 +197,7 @@ class SimNode(ShellNode, Node):
         # ignored silently) is refused, as the model loader refuses it.
         overrides = {name: getattr(p, 'value', p) for name, p in
                      getattr(self, '_parameter_overrides', {}).items()}
+        self.check_parameter_table(declared=(*field_names(), *NODE_PARAMETERS))
         unknown = self.unknown_parameter(declared=(*field_names(), *NODE_PARAMETERS))
         if unknown is not None:
             raise ParameterError(unknown)

@@ -24,10 +24,13 @@ from std_msgs.msg import Float64
 
 from kf_board_ros.model.profile import ProfileError, TorqueProfile
 from kf_board_ros.ros._shell import run, ShellNode
+from kf_board_ros.ros.parameter_names import TORQUE_PROFILE_NODE
 
 
 class TorqueProfileNode(ShellNode, Node):
     """Publishes the profile's command at ``rate``; raises ProfileError on a bad profile."""
+
+    parameter_names = TORQUE_PROFILE_NODE
 
     def __init__(self, **kwargs: Any) -> None:
         super().__init__('torque_profile_node', **kwargs)
