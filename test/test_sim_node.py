@@ -323,13 +323,15 @@ def test_reset_service_puts_the_board_back(ros_context, executor):
     # the twin passed it read 0.2588 at load 13)
     assert spin_until(executor, lambda: probe.msgs['board/pose']
                       and probe.msgs['board/pose'][-1].pose.position.x > 0.26, STARTUP_TIMEOUT)
-    assert client.wait_for_service(timeout_sec=10.0)
+    # a spinning wait: a blocking wait_for_service stalls the twin, whose catch-up burst
+    # afterwards can outrun its publishers' queues of 10
+    assert spin_until(executor, client.service_is_ready, STARTUP_TIMEOUT)
+    poses = probe.msgs['board/pose']
     future = client.call_async(Trigger.Request())
-    assert spin_until(executor, future.done, 10.0)
+    assert spin_until(executor, future.done, STARTUP_TIMEOUT)
     assert future.result().success and 'reset' in future.result().message
     t_reset = node._twin.t      # the twin may have stepped on after the reset: an upper bound
-    poses = probe.msgs['board/pose']
-    assert spin_until(executor, lambda: stamp_s(poses[-1]) > t_reset + 0.05, 10.0)
+    assert spin_until(executor, lambda: stamp_s(poses[-1]) > t_reset + 0.05, STARTUP_TIMEOUT)
     xs = [m.pose.position.x for m in poses]
     jumps = [k for k in range(1, len(xs)) if xs[k] < xs[k - 1] - 0.005]
     assert len(jumps) == 1, 'the board jumps back exactly once'
