@@ -85,5 +85,6 @@ def test_the_loader_skips_each_nodes_own_parameters_and_nothing_else():
     for node, names in NODES.items():
         p = BoardParams.from_mapping({'M': 0.3, **{n: 1.0 for n in names}})
         assert p.M == 0.3, node
+    assert BoardParams.from_mapping({'M': 0.3, 'use_sim_time': True}).M == 0.3   # rclpy's own
     with pytest.raises(ParameterError, match='^rate: unknown parameter'):
         BoardParams.from_mapping({'M': 0.3, 'rate': 1.0}, ignore=())

@@ -40,10 +40,7 @@ from rclpy.signals import SignalHandlerOptions
 import yaml
 
 from kf_board_ros.model.params import field_names
-from kf_board_ros.ros.parameter_names import node_parameter_names
-
-#: parameters rclpy itself declares or reads.
-ROS_PARAMETERS = frozenset({'use_sim_time', 'start_type_description_service'})
+from kf_board_ros.ros.parameter_names import node_parameter_names, ROS_PARAMETERS
 #: how often the spin loop looks at the stop flag [s] (the latency of a Ctrl-C).
 _POLL = 0.1
 _DOUBLE_OF = {Parameter.Type.INTEGER: Parameter.Type.DOUBLE,

@@ -31,6 +31,9 @@ TORQUE_PROFILE_NODE = ('torque_profile_times', 'torque_profile_values', 'duratio
 BOARD_VIZ_NODE = ('sources', 'colors', 'frame_id', 'rate', 'path_length', 'path_min_step',
                   'spacing', 'publish_tf', 'crank_offset', 'board_size', 'slider_size')
 
+#: parameters rclpy itself declares or reads on every node (a shared file may set them)
+ROS_PARAMETERS = frozenset({'use_sim_time', 'start_type_description_service'})
+
 #: node name -> its table
 NODES: dict[str, tuple[str, ...]] = {
     'sim_node': SIM_NODE, 'motor_driver_node': MOTOR_DRIVER_NODE, 'mocap_node': MOCAP_NODE,
@@ -40,5 +43,6 @@ NODES: dict[str, tuple[str, ...]] = {
 
 
 def node_parameter_names() -> frozenset[str]:
-    """Every parameter name of some kf_board_ros node (model parameters not included)."""
-    return frozenset(name for names in NODES.values() for name in names)
+    """Every parameter name of some kf_board_ros node, rclpy's own included (model
+    parameters not included)."""
+    return ROS_PARAMETERS | frozenset(name for names in NODES.values() for name in names)
