@@ -407,7 +407,7 @@ class LabPipeline:
         self.result.extended_yaml = self._write_extended(report if why is None else {})
         self._progress(f'  doctor: cause {report.get("cause")!r}, gain '
                        f'{_fmt(report.get("gain"))} (its own held-out split); extended twin: '
-                       + ('the doctor\'s extension' if why is None else
+                       + ("the doctor's extension" if why is None else
                           f'the identified model ({why})'))
         self._end('doctor', t)
 
