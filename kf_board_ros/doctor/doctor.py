@@ -44,8 +44,8 @@ from kf_board_ros.doctor.shooting import (CHANNELS, Linearization, linearize, pr
                                           residual_vector, WindowSet)
 from kf_board_ros.ident.data import FitData, noise_estimate, prepare
 from kf_board_ros.ident.errors import IdentError
-from kf_board_ros.ident.fit import default_free, fit, score
-from kf_board_ros.ident.measurement import Prior, priors as prior_terms
+from kf_board_ros.ident.fit import FitResult, default_free, fit, score
+from kf_board_ros.ident.measurement import Prediction, Prior, priors as prior_terms
 from kf_board_ros.ident.report import encoder_resolution
 from kf_board_ros.model.errors import ModelError
 from kf_board_ros.model.params import BoardParams
@@ -179,7 +179,7 @@ class Refit:
     board's free run, and the held-out chi-square with the windows' states re-estimated."""
 
     effect: str
-    result: object
+    result: FitResult
     params: BoardParams
     value: float
     delta_bic: float
@@ -227,7 +227,7 @@ class Diagnosis:
     discrepancy_detected: bool
     cause: str | None
     reasons: list[str]
-    base: object
+    base: FitResult
     base_params: BoardParams
     base_heldout_rmse_m: float
     extended: Refit | None
@@ -242,7 +242,7 @@ class Diagnosis:
     timings: dict[str, float]
     inputs: dict
     ties: list[str] = dataclasses.field(default_factory=list)
-    prediction: object = None
+    prediction: Prediction | None = None
     base_heldout: Heldout | None = None
     remaining: bool | None = None
     remaining_description: str | None = None
@@ -768,35 +768,63 @@ def _second_stage(best: Refit, refits: Sequence[Refit], base_free: Mapping, cand
     return out
 
 
-def diagnose(experiment, params0: BoardParams, *, calibration=None,
-             total_mass: float | None = None, config: DoctorConfig | None = None,
-             effects: Sequence[str] | None = None, log=None,
-             align_commands: bool = False) -> Diagnosis:
-    """Run the doctor on one recording.
+@dataclasses.dataclass
+class BaseStage:
+    """Stage 1, the base fit on the training span: the recording, its split, the noise levels,
+    the fit options every later fit shares, the base fit and its parameters."""
 
-    Args:
-        experiment: a kf_board_ros.bag Experiment (or an ident FitData).
-        params0: known constants and starting values.
-        calibration: ident CalibrationResult of pulley takes (or None).
-        total_mass: weighed M + m [kg] (or None).
-        config: DoctorConfig; effects: the candidate ids (default: all of effects.EFFECTS).
-        log: callable(str) for progress lines (or None).
-        align_commands: move command steps to the joint samples whose effort shows them
-            (kf_board_ros.ident.data.prepare; right for motor_driver_node's ev3 back end).
-    """
-    cfg = config or DoctorConfig()
-    say = log or (lambda _msg: None)
-    if params0.mu_s is not None and params0.mu_s <= params0.mu:
-        # a parameters file states mu_s = mu explicitly: the base model has no static excess
-        params0 = params0.replace(mu_s=None)
-    timings: dict[str, float] = {}
-    t0 = time.perf_counter()
-    try:
-        data = experiment if isinstance(experiment, FitData) else \
-            prepare(experiment, align_commands=align_commands)
-    except IdentError as err:
-        raise DiagnosisError(f'cannot use the recording: {err}') from err
-    cands = {k: EFFECTS[k] for k in (effects or EFFECTS)}
+    params0: BoardParams
+    data: FitData
+    train: FitData
+    t_split: float
+    sigma: dict[str, float]
+    fit_kw: dict
+    base_free: dict
+    base: FitResult
+    base_params: BoardParams
+    priors: Sequence[Prior]
+    hopeless: bool
+
+    @property
+    def rss(self) -> float:
+        """The base fit's residual sum of squares (whitened)."""
+        return 2.0 * self.base.cost
+
+
+@dataclasses.dataclass
+class ScreenStage:
+    """Stages 2-3 at the base fit: the linearisation, the misfit test, the score screen of
+    every candidate, the base model's held-out free run."""
+
+    wset: WindowSet
+    lin: Linearization
+    diag: Diagnostics
+    screens: list[Screen]
+    free_run: dict[str, float]
+    detected: bool
+    reasons: list[str]
+    recommendations: list[dict]
+    have: dict[str, bool]
+
+
+@dataclasses.dataclass
+class Selection:
+    """Stage 5: the cause among the refits (None: unexplained), the refits that passed the
+    rule (``good``), the ties, and the extension's remaining misfit and second stage."""
+
+    best: Refit | None
+    good: list[Refit]
+    ties: list[str]
+    remaining: bool
+    remaining_description: str | None
+    remaining_tests: dict | None
+    second: dict | None
+
+
+def base_stage(data: FitData, params0: BoardParams, calibration, total_mass: float | None,
+               cfg: DoctorConfig, say) -> BaseStage:
+    """Split the recording, estimate the noise, fit the base model on the training span (with
+    the identification fit's robust warm-up restart when it ends far from any sensible fit)."""
     t_lo, t_hi = data.t_start, data.t_end
     if not 0.05 <= cfg.holdout <= 0.6:
         raise DiagnosisError(f'holdout must be in [0.05, 0.6], got {cfg.holdout}')
@@ -823,81 +851,63 @@ def diagnose(experiment, params0: BoardParams, *, calibration=None,
                 base = again
     except (IdentError, ModelError) as err:
         raise DiagnosisError(f'base fit failed: {err}') from err
-    hopeless = 2.0 * base.cost > cfg.hopeless_ratio * base.n_residuals
-    timings['base_fit'] = time.perf_counter() - t0
-    base_params = _with_latency(base)
-    base_rss = 2.0 * base.cost
-    priors = prior_terms(calibration, total_mass)
-    t1 = time.perf_counter()
+    return BaseStage(params0, data, train, t_split, sigma, fit_kw, base_free, base,
+                     _with_latency(base), prior_terms(calibration, total_mass),
+                     2.0 * base.cost > cfg.hopeless_ratio * base.n_residuals)
+
+
+def screen_stage(st: BaseStage, cands: Mapping[str, Effect], cfg: DoctorConfig,
+                 calibration, total_mass: float | None) -> ScreenStage:
+    """Linearise at the base fit, test its misfit against the noise, screen every candidate,
+    and predict the held-out tail with the base model (free run)."""
+    base = st.base
     wset = WindowSet.from_fit(base)
     try:
-        lin = linearize(train, base, priors, list(base_free),
+        lin = linearize(st.train, base, st.priors, list(st.base_free),
                         {k: (e.param, e.probe(base.params)) for k, e in cands.items()})
     except (ModelError, DiagnosisError) as err:
         raise DiagnosisError(f'linearisation at the base fit failed: {err}') from err
-    diag = diagnose_residuals(lin, train)
-    screens = screen(lin, base.params, list(base_free), cands, cfg.detect_min,
+    diag = diagnose_residuals(lin, st.train)
+    screens = screen(lin, base.params, list(st.base_free), cands, cfg.detect_min,
                      cfg.explained_min, cfg.lm_strong)
-    timings['screening'] = time.perf_counter() - t1
     try:
-        base_free_run = {c: float(v) for c, v in score(base, data)['rmse'].items()}
+        free_run = {c: float(v) for c, v in score(base, st.data)['rmse'].items()}
     except (IdentError, ModelError) as err:
         raise DiagnosisError(f'held-out prediction failed: {err}') from err
-    base_ho = base_free_run['x1']
     detected, reasons = diag.detected(z_max=cfg.z_max, lb_alpha=cfg.lb_alpha,
                                       prior_max=cfg.prior_max)
-    say(f'misfit: {"yes" if detected else "no"} (chi2 excess {diag.chi2_excess:.1f}); '
-        f'base held-out RMSE {base_ho * 1e3:.3f} mm')
-    have = {'staircase': not data.constant_torque, 'calibration': calibration is not None,
+    have = {'staircase': not st.data.constant_torque, 'calibration': calibration is not None,
             'total_mass': total_mass is not None}
     recommendations = [{'effect': s.effect, 'experiment': separating_experiment([s.effect], have),
                         'why': f'{s.effect} is absorbed by '
                                f'{EFFECTS[s.effect].absorbed_by} in this recording'}
                        for s in screens if s.confounded]
-    inputs = {'source': data.source, 'duration_s': t_hi - t_lo,
-              'constant_torque': bool(data.constant_torque),
-              'calibration': calibration is not None, 'total_mass': total_mass,
-              'holdout': cfg.holdout, 'base_free': list(base_free), 'sigma': sigma}
-    common = dict(base=base, base_params=base_params, base_heldout_rmse_m=base_ho,
-                  screens=screens, diagnostics=diag, recommendations=recommendations,
-                  data=data, train=train, t_split=t_split, timings=timings, inputs=inputs,
-                  prediction=lin.prediction)
-    if not detected:
-        timings['total'] = time.perf_counter() - t0
-        return Diagnosis(discrepancy_detected=False, cause=None, reasons=reasons, extended=None,
-                         refits=[], description=None, remaining=False, **common)
-    if hopeless:
-        # no extension of a model that cannot follow the recording at all can be trusted
-        reasons.append(f'the base model cannot follow this recording at all (RSS '
-                       f'{2 * base.cost:.3g} for {base.n_residuals} residuals, also after a '
-                       'robust restart): check the recording and the parameters file; no '
-                       'effect is screened')
-        timings['total'] = time.perf_counter() - t0
-        return Diagnosis(discrepancy_detected=True, cause='unexplained', reasons=reasons,
-                         extended=None, refits=[], description=describe_unexplained(diag),
-                         remaining=True, **common)
-    # refit the strongest identifiable candidates
-    ranked = sorted((s for s in screens if s.eligible and s.lm >= cfg.lm_min),
-                    key=lambda s: -s.lm)[:cfg.top_k]
-    # always refitted (static friction): its score and detectability come from a secant at
-    # the base fit's window states, where a threshold effect can look absent
-    ranked += [s for s in screens if s.effect in cfg.always_refit and s not in ranked]
-    n = lin.n
-    chi2, nc, ex, yhat = _heldout_windowed(base_params, data, t_split, sigma, cfg)
-    base_h = Heldout(base_free_run, chi2, nc, ex, yhat)
-    common['base_heldout'] = base_h
-    base_hw = base_h.windowed_total
-    inputs['heldout_windowed_base_chi2'] = base_hw
-    refits: list[Refit] = []
-    t2 = time.perf_counter()
+    return ScreenStage(wset, lin, diag, screens, free_run, detected, reasons, recommendations,
+                       have)
 
-    def refit(effect_ids: tuple[str, ...], starts: list[dict], free: dict) -> Refit | None:
+
+class Refitter:
+    """Stage 4's fits: an effect set refitted from several starts (the lowest cost kept) and
+    tested on the held-out tail against the base model (:func:`compare_heldout`)."""
+
+    def __init__(self, st: BaseStage, base_h: Heldout, n: int, cands: Mapping[str, Effect],
+                 cfg: DoctorConfig, say) -> None:
+        self.st = st
+        self.base_h = base_h
+        self.n = n
+        self.cands = cands
+        self.cfg = cfg
+        self.say = say
+
+    def __call__(self, effect_ids: tuple[str, ...], starts: list[dict], free: dict
+                 ) -> Refit | None:
         """Fit from each start, keep the lowest cost, test it on the held-out tail."""
+        st, cfg, say = self.st, self.cfg, self.say
         res = None
-        for st in starts:
+        for start in starts:
             try:
-                trial = fit(train, params0, free=free, start=st, max_nfev=cfg.refit_nfev,
-                            **fit_kw)
+                trial = fit(st.train, st.params0, free=free, start=start,
+                            max_nfev=cfg.refit_nfev, **st.fit_kw)
             except (IdentError, ModelError) as err:
                 say(f'  refit of {"+".join(effect_ids)} failed: {err}')
                 continue
@@ -907,95 +917,110 @@ def diagnose(experiment, params0: BoardParams, *, calibration=None,
             return None
         p_ext = _with_latency(res)
         try:
-            h = heldout_tests(res, p_ext, data, t_split, sigma, cfg)
+            h = heldout_tests(res, p_ext, st.data, st.t_split, st.sigma, cfg)
         except DiagnosisError as err:
             say(f'  refit of {"+".join(effect_ids)}: {err}')
             return None
-        lr = base_rss - 2.0 * res.cost
+        lr = st.rss - 2.0 * res.cost
         k = len(effect_ids)
-        rf = Refit(effect_ids[0], res, p_ext, cands[effect_ids[0]].value(p_ext),
-                   -lr + k * math.log(n), lr, h.free_rmse['x1'], h.windowed_total, h,
-                   compare_heldout(base_h, h, sigma, cfg), effect_ids)
+        rf = Refit(effect_ids[0], res, p_ext, self.cands[effect_ids[0]].value(p_ext),
+                   -lr + k * math.log(self.n), lr, h.free_rmse['x1'], h.windowed_total, h,
+                   compare_heldout(self.base_h, h, st.sigma, cfg), effect_ids)
         say(f'  delta BIC {rf.delta_bic:.1f}, held-out RMSE {rf.heldout_rmse_m * 1e3:.3f} mm, '
             f'held-out chi-square (windows refitted) {rf.heldout_windowed:.0f} (base '
-            f'{base_hw:.0f}); better beyond noise on '
+            f'{self.base_h.windowed_total:.0f}); better beyond noise on '
             f'{[c for c, v in rf.channels.items() if v["improved"]]}, worse on '
             f'{[c for c, v in rf.channels.items() if v["worsened"]]}')
         return rf
 
-    st_meas = diag.stick['measured_fraction']
-    stick_dominated = st_meas > 0.3      # the board stands still a third of the time or more
+
+def refit_stage(st: BaseStage, sc: ScreenStage, refitter: Refitter,
+                cands: Mapping[str, Effect], cfg: DoctorConfig, say) -> list[Refit]:
+    """Refit the strongest eligible candidates (and the threshold effects whatever their
+    score), each from its line search, the middle of its plausible range and, for static
+    friction where stick phases dominate, the spread starts."""
+    ranked = sorted((s for s in sc.screens if s.eligible and s.lm >= cfg.lm_min),
+                    key=lambda s: -s.lm)[:cfg.top_k]
+    # always refitted (static friction): its score and detectability come from a secant at
+    # the base fit's window states, where a threshold effect can look absent
+    ranked += [s for s in sc.screens if s.effect in cfg.always_refit and s not in ranked]
+    stick_dominated = sc.diag.stick['measured_fraction'] > 0.3   # still a third of the time
+    refits = []
     for s in ranked:
         e = cands[s.effect]
-        name, bounds = _effect_free(e, base.params)
-        free = dict(base_free)
+        name, bounds = _effect_free(e, st.base.params)
+        free = dict(st.base_free)
         free[name] = bounds
-        v0, rss0, mu0 = _line_search(e, base, s, train, wset, priors, cfg.rtol)
+        v0, rss0, mu0 = _line_search(e, st.base, s, st.train, sc.wset, st.priors, cfg.rtol)
         say(f'refit {s.effect} (LM {s.lm:.0f}; start {e.param} = {v0:.4g}, RSS {rss0:.0f})')
-        starts = [_start_for(e, base, v, mu) for v, mu in _starts(e, base.params, v0, mu0)]
+        starts = [_start_for(e, st.base, v, mu) for v, mu in _starts(e, st.base.params, v0, mu0)]
         if e.param == 'mu_s' and stick_dominated:
-            starts += _stuck_starts(base, params0, base_free)
-            say(f'  stick phases dominate (measured {diag.stick["measured_fraction"]:.2f}, '
-                f'base model {diag.stick["model_fraction_same_estimator"]:.2f}): '
+            starts += _stuck_starts(st.base, st.params0, st.base_free)
+            say(f'  stick phases dominate (measured {sc.diag.stick["measured_fraction"]:.2f}, '
+                f'base model {sc.diag.stick["model_fraction_same_estimator"]:.2f}): '
                 f'{len(starts)} starts')
-        rf = refit((s.effect,), starts, free)
+        rf = refitter((s.effect,), starts, free)
         if rf is not None:
             refits.append(rf)
-    timings['refits'] = time.perf_counter() - t2
-    best = None
+    return refits
 
-    def credible(rf: Refit) -> bool:
-        # no false cause by construction: a significant in-sample gain AND a held-out
-        # prediction better beyond noise on one channel and worse beyond noise on none
-        return rf.delta_bic < -cfg.bic_min and rf.credible_heldout
+
+def _beats(rf: Refit, best: Refit, cfg: DoctorConfig) -> bool:
+    """Two held-out tests: the chi-square with the windows refitted (the dynamics on data no
+    fit saw) and the free run's board RMSE (the twin's long-horizon prediction). A contender
+    displaces the best in-sample fit only where both agree: clearly better on one (by
+    heldout_decides), not worse on the other."""
+    k = 1.0 - cfg.heldout_decides
+    w_rf, w_best = rf.heldout_windowed, best.heldout_windowed
+    f_rf, f_best = rf.heldout_rmse_m, best.heldout_rmse_m
+    return (w_rf < k * w_best and f_rf <= f_best) or (f_rf < k * f_best and w_rf <= w_best)
+
+
+def select_stage(st: BaseStage, refits: list[Refit], refitter: Refitter,
+                 cands: Mapping[str, Effect], cfg: DoctorConfig, reasons: list[str],
+                 recommendations: list[dict], have: Mapping[str, bool], say,
+                 timings: dict[str, float]) -> Selection:
+    """The cause: no false cause by construction (a significant in-sample gain AND a held-out
+    prediction better beyond noise on one channel and worse beyond noise on none); among
+    those, the best BIC unless the held-out tests favour another; then the extension's
+    remaining misfit, the second stage, and the ties. Appends to ``reasons`` and
+    ``recommendations``."""
     for rf in refits:
         if rf.delta_bic < -cfg.bic_min and not rf.credible_heldout:
             reasons.append(f'{rf.effect} fits the training span better (delta BIC '
                            f'{rf.delta_bic:.0f}) but does not predict the held-out data '
                            'better beyond noise on any channel without worsening one: '
                            f'{_channel_text(rf.channels)}')
-    good = [rf for rf in sorted(refits, key=lambda x: x.delta_bic) if credible(rf)]
+    good = [rf for rf in sorted(refits, key=lambda x: x.delta_bic)
+            if rf.delta_bic < -cfg.bic_min and rf.credible_heldout]
+    best = None
     if good:
         best = good[0]
         # near-equivalent in-sample: the held-out error (data no fit saw) decides
         margin = max(cfg.tie_bic, cfg.contender_fraction * abs(best.delta_bic))
         contenders = [rf for rf in good if rf.delta_bic - best.delta_bic < margin]
-        # two held-out tests: the chi-square with the windows refitted (the dynamics on data
-        # no fit saw) and the free run's board RMSE (the twin's long-horizon prediction). A
-        # contender displaces the best in-sample fit only where both agree: clearly better on
-        # one (by heldout_decides), not worse on the other
-        def beats(rf: Refit) -> bool:
-            k = 1.0 - cfg.heldout_decides
-            w_rf, w_best = rf.heldout_windowed, best.heldout_windowed
-            f_rf, f_best = rf.heldout_rmse_m, best.heldout_rmse_m
-            return (w_rf < k * w_best and f_rf <= f_best) or (f_rf < k * f_best and w_rf <= w_best)
-        better = [rf for rf in contenders if rf is not best and beats(rf)]
+        better = [rf for rf in contenders if rf is not best and _beats(rf, best, cfg)]
         if better:
             winner = min(better, key=lambda x: (x.heldout_windowed, x.heldout_rmse_m))
             say(f'{best.effect} fits the training span best (delta BIC {best.delta_bic:.0f} vs '
                 f'{winner.delta_bic:.0f}); both held-out tests favour {winner.effect}')
             best = winner
-    remaining = True
-    remaining_description = None
-    remaining_tests = None
-    second = None
+    remaining, remaining_description, remaining_tests, second = True, None, None, None
     if best is not None:
-        remaining, remaining_description, remaining_tests = _remaining(best, train, priors, cfg)
+        remaining, remaining_description, remaining_tests = _remaining(best, st.train,
+                                                                       st.priors, cfg)
         say(f'extended with {best.effect}: misfit beyond noise remains: '
             f'{"yes" if remaining else "no"}')
         if remaining:
             # the next stage: the cause jointly with a second effect
             t3 = time.perf_counter()
-            second = _second_stage(best, refits, base_free, cands, cfg, refit, say, train,
-                                   priors)
+            second = _second_stage(best, refits, st.base_free, cands, cfg, refitter, say,
+                                   st.train, st.priors)
             if second is not None and second['accepted']:
                 remaining = second['remaining_discrepancy']
                 remaining_description = second.get('remaining_description')
                 remaining_tests = second.get('remaining_tests')
             timings['second_stage'] = time.perf_counter() - t3
-    common.update(remaining=remaining, remaining_description=remaining_description,
-                  remaining_tests=remaining_tests, second_stage=second)
-    description = None if best is not None else describe_unexplained(diag)
     ties = []
     if best is None:
         reasons.append('no candidate effect gives a significant BIC gain and a held-out '
@@ -1013,10 +1038,89 @@ def diagnose(experiment, params0: BoardParams, *, calibration=None,
                                                                         have),
                                     'why': f'{best.effect} and {", ".join(ties)} are nearly '
                                            'equivalent here'})
-    timings['total'] = time.perf_counter() - t0
-    if best is not None:   # named: the data did separate it
+        # named: the data did separate it
         recommendations[:] = [r for r in recommendations if r['effect'] != best.effect
                               or r['why'].endswith('equivalent here')]
+    return Selection(best, good, ties, remaining, remaining_description, remaining_tests,
+                     second)
+
+
+def diagnose(experiment, params0: BoardParams, *, calibration=None,
+             total_mass: float | None = None, config: DoctorConfig | None = None,
+             effects: Sequence[str] | None = None, log=None,
+             align_commands: bool = False) -> Diagnosis:
+    """Run the doctor on one recording: :func:`base_stage`, :func:`screen_stage`,
+    :func:`refit_stage`, :func:`select_stage`.
+
+    Args:
+        experiment: a kf_board_ros.bag Experiment (or an ident FitData).
+        params0: known constants and starting values.
+        calibration: ident CalibrationResult of pulley takes (or None).
+        total_mass: weighed M + m [kg] (or None).
+        config: DoctorConfig; effects: the candidate ids (default: all of effects.EFFECTS).
+        log: callable(str) for progress lines (or None).
+        align_commands: move command steps to the joint samples whose effort shows them
+            (kf_board_ros.ident.data.prepare; right for motor_driver_node's ev3 back end).
+    """
+    cfg = config or DoctorConfig()
+    say = log or (lambda _msg: None)
+    if params0.mu_s is not None and params0.mu_s <= params0.mu:
+        # a parameters file states mu_s = mu explicitly: the base model has no static excess
+        params0 = params0.replace(mu_s=None)
+    timings: dict[str, float] = {}
+    t0 = time.perf_counter()
+    try:
+        data = experiment if isinstance(experiment, FitData) else \
+            prepare(experiment, align_commands=align_commands)
+    except IdentError as err:
+        raise DiagnosisError(f'cannot use the recording: {err}') from err
+    cands = {k: EFFECTS[k] for k in (effects or EFFECTS)}
+    st = base_stage(data, params0, calibration, total_mass, cfg, say)
+    timings['base_fit'] = time.perf_counter() - t0
+    t1 = time.perf_counter()
+    sc = screen_stage(st, cands, cfg, calibration, total_mass)
+    timings['screening'] = time.perf_counter() - t1
+    base_ho = sc.free_run['x1']
+    diag, reasons, recommendations = sc.diag, sc.reasons, sc.recommendations
+    say(f'misfit: {"yes" if sc.detected else "no"} (chi2 excess {diag.chi2_excess:.1f}); '
+        f'base held-out RMSE {base_ho * 1e3:.3f} mm')
+    inputs = {'source': data.source, 'duration_s': data.t_end - data.t_start,
+              'constant_torque': bool(data.constant_torque),
+              'calibration': calibration is not None, 'total_mass': total_mass,
+              'holdout': cfg.holdout, 'base_free': list(st.base_free), 'sigma': st.sigma}
+    common = dict(base=st.base, base_params=st.base_params, base_heldout_rmse_m=base_ho,
+                  screens=sc.screens, diagnostics=diag, recommendations=recommendations,
+                  data=data, train=st.train, t_split=st.t_split, timings=timings,
+                  inputs=inputs, prediction=sc.lin.prediction)
+    if not sc.detected:
+        timings['total'] = time.perf_counter() - t0
+        return Diagnosis(discrepancy_detected=False, cause=None, reasons=reasons, extended=None,
+                         refits=[], description=None, remaining=False, **common)
+    if st.hopeless:
+        # no extension of a model that cannot follow the recording at all can be trusted
+        reasons.append(f'the base model cannot follow this recording at all (RSS '
+                       f'{st.rss:.3g} for {st.base.n_residuals} residuals, also after a '
+                       'robust restart): check the recording and the parameters file; no '
+                       'effect is screened')
+        timings['total'] = time.perf_counter() - t0
+        return Diagnosis(discrepancy_detected=True, cause='unexplained', reasons=reasons,
+                         extended=None, refits=[], description=describe_unexplained(diag),
+                         remaining=True, **common)
+    chi2, nc, ex, yhat = _heldout_windowed(st.base_params, data, st.t_split, st.sigma, cfg)
+    base_h = Heldout(sc.free_run, chi2, nc, ex, yhat)
+    common['base_heldout'] = base_h
+    inputs['heldout_windowed_base_chi2'] = base_h.windowed_total
+    refitter = Refitter(st, base_h, sc.lin.n, cands, cfg, say)
+    t2 = time.perf_counter()
+    refits = refit_stage(st, sc, refitter, cands, cfg, say)
+    timings['refits'] = time.perf_counter() - t2
+    sel = select_stage(st, refits, refitter, cands, cfg, reasons, recommendations, sc.have,
+                       say, timings)
+    common.update(remaining=sel.remaining, remaining_description=sel.remaining_description,
+                  remaining_tests=sel.remaining_tests, second_stage=sel.second)
+    timings['total'] = time.perf_counter() - t0
+    best = sel.best
     return Diagnosis(discrepancy_detected=True, cause=best.effect if best else 'unexplained',
-                     reasons=reasons, extended=best, refits=refits, description=description,
-                     ties=ties, **common)
+                     reasons=reasons, extended=best, refits=refits,
+                     description=None if best is not None else describe_unexplained(diag),
+                     ties=sel.ties, **common)
