@@ -359,21 +359,32 @@ def test_sim_time_publishes_clock_and_stamps_follow_it(ros_context, executor):
     assert {stamp_s(m) for m in probe.msgs['board/pose']} <= set(clocks)
 
 
+# 20 Hz: a step (one integration over 50 ms, six messages) costs well under a millisecond of
+# CPU, so real time is cheap to keep and "as fast as possible" is far faster than real time
+# even at a tenth of a core. At the default 200 Hz with six publishes a step, max speed on a
+# loaded 2-core machine (load 13-20) was below 1.5 x real time and 2 x could not be kept:
+# the ratios measured the machine, not the pacing.
+SIM_PACE_RATE = ('rate', 20.0)
+
+
 def test_sim_time_rate_factor_zero_runs_faster_than_real_time(ros_context, executor):
-    node = start(ros_context, executor, [('sim_time', True), ('rate_factor', 0.0)])
-    assert spin_until(executor, lambda: node._twin.t > 0.05, STARTUP_TIMEOUT)
-    t0, wall0 = node._twin.t, time.monotonic()
-    spin_until(executor, lambda: False, 1.0)
-    assert (node._twin.t - t0) / (time.monotonic() - wall0) > 1.5
-
-
-def test_sim_time_rate_factor_paces_sim_time(ros_context, executor):
-    node = start(ros_context, executor, [('sim_time', True), ('rate_factor', 2.0)])
+    node = start(ros_context, executor, [('sim_time', True), ('rate_factor', 0.0),
+                                         SIM_PACE_RATE])
     assert spin_until(executor, lambda: node._twin.t > 0.05, STARTUP_TIMEOUT)
     t0, wall0 = node._twin.t, time.monotonic()
     spin_until(executor, lambda: False, 1.0)
     ratio = (node._twin.t - t0) / (time.monotonic() - wall0)
-    assert 1.0 < ratio < 2.6, ratio  # loose: 2 x real time on a shared machine
+    assert ratio > 1.5, ratio
+
+
+def test_sim_time_rate_factor_paces_sim_time(ros_context, executor):
+    node = start(ros_context, executor, [('sim_time', True), ('rate_factor', 2.0),
+                                         SIM_PACE_RATE])
+    assert spin_until(executor, lambda: node._twin.t > 0.05, STARTUP_TIMEOUT)
+    t0, wall0 = node._twin.t, time.monotonic()
+    spin_until(executor, lambda: False, 2.0)
+    ratio = (node._twin.t - t0) / (time.monotonic() - wall0)
+    assert 1.5 < ratio < 2.6, ratio  # 2 x real time, within a 50 ms step and a late tick
 
 
 # --------------------------------------------------------------------------- contact loss
