@@ -169,7 +169,7 @@ def lab_run(tmp_path_factory):
                       *until)
     text = _finish(proc, 1500, [])
     return {'proc': proc, 'text': text, 'run': tmp_path / 'run', 'effect': effect,
-            'doctor_ready': doctor_ready}
+            'seed': seed, 'doctor_ready': doctor_ready}
 
 
 def test_whole_lab_run_produces_every_stage(lab_run):
@@ -232,17 +232,28 @@ def test_whole_lab_run_improves_the_twin(lab_run):
 
 
 def test_whole_lab_run_names_the_hidden_cause(lab_run):
-    """The doctor names the effect the lab hid, or reports it as explaining the recording
-    equally well (BIC within its tie margin, listed in the report)."""
-    run, effect = lab_run['run'], lab_run['effect']
+    """Never a wrong cause (issue 11's rule): the doctor names the effect the lab hid, or
+    reports it as explaining the recording equally well (BIC within its tie margin, listed in
+    the report), or names none ('unexplained' / no discrepancy) and the report says MISSED.
+
+    The effect is drawn at random per run (seed printed): how often the lab's hidden effect is
+    named is a measured rate (docs/doctor.md), not something one draw can assert; a wrong cause
+    presented as found fails on any draw."""
+    run, effect, seed = lab_run['run'], lab_run['effect'], lab_run['seed']
     if not lab_run['doctor_ready'] or lab_run['proc'].returncode != 0:
         pytest.skip('no complete lab run')
     doctor = json.loads((run / 'doctor' / 'report.json').read_text())
     report = json.loads((run / 'report.json').read_text())
     md = (run / 'report.md').read_text()
     ties = doctor.get('equally_explained_by') or []
-    print(f'doctor named {doctor["cause"]!r} (equally explained by {ties}), the lab hid '
-          f'{effect!r}')
-    assert doctor['cause'] == effect or effect in ties, \
-        f'doctor named {doctor["cause"]!r} (ties {ties}), the lab hid {effect!r}'
-    assert report['match'] and '**MATCH' in md
+    cause = doctor['cause']
+    print(f'doctor named {cause!r} (equally explained by {ties}), the lab hid {effect!r} '
+          f'(KF_LAB_SEED={seed})')
+    named = cause == effect or effect in ties
+    assert named or cause in (None, 'unexplained'), \
+        f'a wrong cause: doctor named {cause!r} (ties {ties}), the lab hid {effect!r} ' \
+        f'(KF_LAB_SEED={seed})'
+    if named:
+        assert report['match'] and '**MATCH' in md
+    else:
+        assert report['match'] is False and '**MISSED**' in md

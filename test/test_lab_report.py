@@ -13,7 +13,8 @@ from kf_board_ros.doctor.effects import EFFECTS
 from kf_board_ros.lab.compare import Prediction, RunData
 from kf_board_ros.lab.pipeline import LabResult
 from kf_board_ros.lab.report import (advice, format_interval, parameter_table, ranking_table,
-                                     refit_verdict, Take, take_of, unit_of, write_report)
+                                     outcome_of, refit_verdict, Take, take_of, unit_of,
+                                     write_report)
 from kf_board_ros.lab.truth import LabHardware, Truth
 from kf_board_ros.model.params import BoardParams
 
@@ -265,3 +266,19 @@ def test_report_of_a_real_rig_gives_no_verdict(tmp_path):
     assert 'Cause named by the doctor: **static_friction**' in md
     assert 'Hidden cause' not in md and 'MATCH' not in md and 'hidden truth' not in md
     assert json.loads((run / 'report.json').read_text())['match'] is None
+
+
+@pytest.mark.parametrize('cause, ties, verdict', [
+    ('viscous_friction', [], 'MATCH'),
+    ('floor_slope', ['viscous_friction'], 'MATCH (equally explained)'),
+    ('unexplained', [], 'MISSED'),
+    (None, [], 'MISSED'),
+    ('floor_slope', [], 'MISMATCH'),
+])
+def test_verdict_tells_a_missed_effect_from_a_wrong_cause(cause, ties, verdict):
+    """'MISSED' (no cause named) is not 'MISMATCH' (a cause the lab did not hide)."""
+    result = SimpleNamespace(hidden_effects=['viscous_friction'], truth=object(), scores={})
+    out = outcome_of(result, {'cause': cause, 'equally_explained_by': ties})
+    assert out.verdict == verdict
+    real = SimpleNamespace(hidden_effects=[], truth=None, scores={})
+    assert outcome_of(real, {'cause': cause}).verdict is None

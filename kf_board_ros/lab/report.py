@@ -352,7 +352,9 @@ class Outcome:
 
     hidden: the lab's hidden effects (empty on a real rig); cause: the doctor's; ties: the
     effects the doctor reports as explaining the data equally well; verdict: 'MATCH',
-    'MATCH (equally explained)', 'MISMATCH' or None (a real rig: no truth to judge by);
+    'MATCH (equally explained)', 'MISSED' (no cause named: 'unexplained' or no discrepancy
+    detected, never a wrong cause), 'MISMATCH' (a cause named that the lab did not hide) or
+    None (a real rig: no truth to judge by);
     gain: 1 - RMSE(extended) / RMSE(before); gain_extension: 1 - RMSE(extended) /
     RMSE(identified) (held-out board x of the validation run).
     """
@@ -374,7 +376,8 @@ def outcome_of(result: Any, doctor: dict[str, Any]) -> Outcome:
     # tie margin: e.g. floor_slope and direction_dependent_friction at one operating point)
     # a real rig (real_lab) has no hidden truth: the doctor's cause is reported, no verdict
     verdict = None if result.truth is None else 'MATCH' if cause in hidden else \
-        'MATCH (equally explained)' if set(ties) & set(hidden) else 'MISMATCH'
+        'MATCH (equally explained)' if set(ties) & set(hidden) else \
+        'MISSED' if cause in (None, 'unexplained') else 'MISMATCH'
     s = result.scores
     nan = float('nan')
     return Outcome(hidden, cause, ties, verdict,
