@@ -96,6 +96,12 @@ def _publish_experiment(node, exp, executor, deadline):
             'slider': node.create_publisher(PoseStamped, 'slider/pose', best_effort),
             'joint': node.create_publisher(JointState, 'joint_states', 100),
             'cmd': node.create_publisher(Float64, 'motor/torque_command', 10)}
+    # a best-effort sample sent before its subscription matched is gone: at load 13-21 the
+    # identification node got 295 of 478 board poses when publishing began after a fixed 0.5 s
+    # slept before these publishers even existed. Start once every topic has matched.
+    while any(pub.get_subscription_count() < 1 for pub in pubs.values()):
+        executor.spin_once(timeout_sec=0.05)
+        assert time.monotonic() < deadline, 'the identification node never subscribed'
 
     def pose(t, p):
         msg = PoseStamped()
@@ -160,12 +166,15 @@ def test_node_identifies_on_trigger_and_writes_params(ros_context, tmp_path):
         assert not bad[0].successful
         run = synthesize(TRUTH, 4.0, np.random.default_rng(12), t0=1000.0)
         deadline = time.monotonic() + 60.0
-        time.sleep(0.5)  # discovery of the publishers
         _publish_experiment(peer, run.experiment, executor, deadline)
-        end = time.monotonic() + 2.0
-        while time.monotonic() < end:
+        # drain until every board pose is in or the count has stood still for 5 s (a fixed
+        # 2 s counted samples still queued on a loaded host)
+        counts, still = node._buffer.counts(), time.monotonic()
+        while (counts['board/pose'] < len(run.experiment.board)
+               and time.monotonic() < still + 5.0):
             executor.spin_once(timeout_sec=0.05)
-        counts = node._buffer.counts()
+            if node._buffer.counts() != counts:
+                counts, still = node._buffer.counts(), time.monotonic()
         assert counts['board/pose'] > 0.9 * len(run.experiment.board)
         fut = client.call_async(Trigger.Request())
         executor.spin_until_future_complete(fut, timeout_sec=120.0)
