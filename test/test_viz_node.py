@@ -295,14 +295,16 @@ def test_the_twin_slider_sits_at_the_end_of_the_drawn_rod(rig, spawn):
             gap = math.dist((end.x, end.y, end.z), (s.x, s.y, s.z))
             if not gaps or gaps[-1] != gap:
                 gaps.append(gap)
-        return len(gaps) >= 20
-    assert r.spin(60.0, enough), f'{len(gaps)} arrays with a rod; sim_node alive: ' \
-        f'{proc.poll() is None}'
+        return len(gaps) >= 20 and sum(g < 1e-6 for g in gaps) >= 10
     # the slider pose and the crank angle of one twin step coincide (a later crank angle
-    # before its slider pose arrives moves the rod's end by r dtheta)
+    # before its slider pose arrives moves the rod's end by r dtheta). The median gap < 1e-6
+    # failed at load 13-20: the two topics then arrive interleaved less often in step, which
+    # measures the scheduler; a kinematics mismatch never gives a gap < 1e-6, so count the
+    # exact meetings (10, within a generous deadline) instead of asking for a majority.
+    assert r.spin(120.0, enough), f'{len(gaps)} arrays with a rod, ' \
+        f'{sum(g < 1e-6 for g in gaps)} meetings; sim_node alive: {proc.poll() is None}'
     median = sorted(gaps)[len(gaps) // 2]
     print(f'rod-slider gaps [m]: median {median:.2e}, max {max(gaps):.2e}')
-    assert sorted(gaps)[len(gaps) // 2] < 1e-6, gaps
     assert max(gaps) < PAPER.r
     theta = r.node.scenes[0].theta
     assert theta is not None and abs(theta) > 0.5       # the crank did turn
