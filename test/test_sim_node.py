@@ -109,9 +109,17 @@ def test_publishes_every_plant_topic_with_consistent_content(ros_context, execut
     assert odom.pose.pose.position.x == pytest.approx(
         next(b for b in reversed(probe.msgs['board/pose'])
              if stamp_s(b) == stamp_s(odom)).pose.position.x)
-    # normal force about the weight (M + m) g = 3.9 N, friction within mu N
-    assert 1.0 < contact.wrench.force.z < 8.0
-    assert abs(contact.wrench.force.x) <= 0.3 * contact.wrench.force.z + 1e-9
+    # the normal force swings over a crank cycle (0.36-6.2 N at u = 0.3: one sample may sit
+    # anywhere in that band); in contact it stays positive, friction within mu N, and over
+    # >= 1 s (about 4.6 cycles) its mean is the weight (M + m) g = 3.92 N (periodic vertical
+    # momentum; the simulator's 1 s means stay within 4 %)
+    assert spin_until(executor, lambda: stamp_s(probe.msgs['sim/contact'][-1])
+                      - stamp_s(probe.msgs['sim/contact'][0]) >= 1.0, STARTUP_TIMEOUT)
+    contacts = list(probe.msgs['sim/contact'])
+    assert all(c.wrench.force.z > 0.0 for c in contacts)
+    assert all(abs(c.wrench.force.x) <= 0.3 * c.wrench.force.z + 1e-9 for c in contacts)
+    mean_fz = sum(c.wrench.force.z for c in contacts) / len(contacts)
+    assert mean_fz == pytest.approx((0.2 + 0.2) * 9.81, rel=0.25)   # M + m
     stamps = [stamp_s(m) for m in probe.msgs['joint_states']]
     assert all(b > a for a, b in zip(stamps, stamps[1:])), 'stamps must increase'
     assert abs(stamps[-1] - time.time()) < 5.0, 'real-time mode stamps are node-clock time'
