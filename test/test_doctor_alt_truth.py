@@ -186,12 +186,19 @@ def _check_rule(rep: dict, trial) -> None:
         assert set(cg) == {'x1', 'slider_x', 'slider_z', 'theta'}
 
 
-# one blind run in the default suite (the fast-decay motor of issue 11.2, a law the effect
-# family does not have); every truth under the slow marker
-@pytest.mark.parametrize('name,seed', [('motor_proportional', 22)])
-def test_blind_never_a_wrong_cause(tmp_path, name, seed):
-    rep, trial = run_blind(tmp_path, name, seed)
+# one blind run in the default suite: the fast-decay motor of issue 11.2 (its base fit misfits
+# at RSS/n ~1600, beyond the doctor's hopeless ratio); every truth under the slow marker
+def test_blind_fast_decay_motor_is_named_with_its_form(tmp_path):
+    """tau = k c (1 - omega / omega0): named motor_torque_speed, form command_proportional,
+    the drop 1/omega0 recovered, the whole misfit explained."""
+    rep, trial = run_blind(tmp_path, 'motor_proportional', 22)
     _check_rule(rep, trial)
+    assert rep['cause'] == 'motor_torque_speed', rep['reasons']
+    assert rep['extended']['form'] == 'command_proportional'
+    assert rep['remaining_discrepancy'] is False
+    drop = rep['extended']['params']['motor_speed_drop']
+    assert drop == pytest.approx(1.0 / trial.board.omega0, rel=0.1)
+    assert rep['gain'] > 0.5
 
 
 @pytest.mark.slow

@@ -2,13 +2,15 @@
 from __future__ import annotations
 
 import math
+import types
 
 import numpy as np
 import pytest
 
 from kf_board_ros.doctor import diagnostics as D
 from kf_board_ros.doctor.cli import main
-from kf_board_ros.doctor.effects import EFFECT_IDS, EFFECTS, get_effect
+from kf_board_ros.doctor.doctor import DoctorConfig, hopeless_gate
+from kf_board_ros.doctor.effects import CANDIDATES, EFFECT_IDS, EFFECTS, get_effect
 from kf_board_ros.doctor.errors import EffectError
 from kf_board_ros.model.params import BoardParams
 from kf_board_ros.model.simulator import simulate
@@ -42,6 +44,34 @@ def test_null_value_is_the_base_model_and_an_instance_changes_it(effect_id):
         changed = simulate(q, 1.0, rtol=1e-9)
         assert np.max(np.abs(changed.x1 - base.x1)) > 1e-5 or np.max(
             np.abs(changed.theta - base.theta)) > 1e-3
+
+
+def test_every_candidate_is_reported_under_an_interface_id():
+    """The doctor tries both motor laws and names either motor_torque_speed, with its form;
+    every other candidate is its own interface id."""
+    assert {e.reported_id for e in CANDIDATES.values()} == set(INTERFACE_IDS)
+    motor = {e.form: i for i, e in CANDIDATES.items() if e.reported_id == 'motor_torque_speed'}
+    assert motor == {'command_independent': 'motor_torque_speed',
+                     'command_proportional': 'motor_torque_speed_proportional'}
+    assert CANDIDATES['motor_torque_speed_proportional'].param == 'motor_speed_drop'
+
+
+def test_hopeless_gate_names_only_an_extension_that_explains_everything():
+    """A base fit with RSS/n above hopeless_ratio: a cause that passed the held-out rule is
+    kept only when its extension leaves no misfit beyond noise; below the ratio the gate
+    changes nothing."""
+    cfg = DoctorConfig()
+    best = types.SimpleNamespace(effect='viscous_friction')   # a Refit that passed
+    n = 1000
+    hopeless = 2.0 * cfg.hopeless_ratio * n
+    assert hopeless_gate(best, False, hopeless, n, cfg) == (best, None)
+    kept, why = hopeless_gate(best, True, hopeless, n, cfg)
+    assert kept is None and 'cannot follow' in why and 'viscous_friction' in why
+    kept, why = hopeless_gate(None, True, hopeless, n, cfg)
+    assert kept is None and 'no extension' in why
+    ordinary = 0.5 * cfg.hopeless_ratio * n
+    assert hopeless_gate(best, True, ordinary, n, cfg) == (best, None)
+    assert hopeless_gate(None, True, ordinary, n, cfg) == (None, None)
 
 
 def test_bad_effects_are_refused():

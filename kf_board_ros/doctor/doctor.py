@@ -38,7 +38,7 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 
 from kf_board_ros.doctor.diagnostics import Diagnostics, describe_unexplained, diagnose_residuals
-from kf_board_ros.doctor.effects import EFFECTS, Effect
+from kf_board_ros.doctor.effects import CANDIDATES, Effect
 from kf_board_ros.doctor.errors import DiagnosisError
 from kf_board_ros.doctor.shooting import (CHANNELS, Linearization, linearize, predict_windows,
                                           residual_vector, WindowSet)
@@ -74,7 +74,7 @@ def separating_experiment(effects: Sequence[str], have: Mapping[str, bool]) -> s
         return _REVERSED_TEXT
     if len(effects) > 1:
         return _WIDER_TEXT if have.get('staircase') else _STAIRCASE_TEXT
-    e = EFFECTS[effects[0]]
+    e = CANDIDATES[effects[0]]
     missing = [n for n in e.needs if not have.get(n)]
     if missing:
         return ' plus '.join(_NEEDS_TEXT.get(n, n) for n in missing)
@@ -113,8 +113,11 @@ class DoctorConfig:
     restart_ratio: a base fit whose RSS exceeds this many times the number of residuals is
     redone with the identification fit's warm-up pass (robust start).
     hopeless_ratio: a base fit whose RSS still exceeds this many times the number of residuals
-    (residuals ~30 sd on average) cannot follow the recording at all: no effect is screened.
-    A strong hidden effect alone gives RSS/n of tens, so this is far above restart_ratio.
+    (residuals ~30 sd on average) cannot follow the recording at all: the effects are still
+    screened and refitted, but a cause is named only when it passes the held-out rule AND its
+    extended model leaves no misfit beyond noise (:func:`hopeless_gate`); else 'unexplained'.
+    (The command-proportional motor law misfits a staircase take at RSS/n ~1600 in the base
+    model.) A strong hidden effect usually gives RSS/n of tens, far below this.
     """
 
     holdout: float = 0.3
@@ -267,17 +270,20 @@ class Diagnosis:
     @property
     def confounded(self) -> list[Screen]:
         """Effects this recording cannot reveal (absorbed by base parameters)."""
-        return [s for s in self.screens if s.confounded and s.effect != self.cause]
+        return [s for s in self.screens if s.confounded and _reported(s.effect) != self.cause]
 
     def report(self) -> dict:
         """The report.json content (interfaces.md) plus confounded, recommendations, details."""
         ext = None
         if self.extended is not None:
-            ext = {'effect': self.extended.effect,
+            ext = {'effect': _reported(self.extended.effect),
+                   'form': CANDIDATES[self.extended.effect].form,
+                   'candidate': self.extended.effect,
                    'params': _report_params(self.extended.params, self.extended.result,
                                             self.extended.effect),
                    'heldout_rmse_m': self.extended.heldout_rmse_m}
-        ranking = [{'effect': rf.effect,
+        ranking = [{'effect': _reported(rf.effect), 'form': CANDIDATES[rf.effect].form,
+                    'candidate': rf.effect,
                     'params': _report_params(rf.params, rf.result, rf.effect),
                     'delta_bic': rf.delta_bic, 'heldout_rmse_m': rf.heldout_rmse_m,
                     'likelihood_ratio': rf.lr,
@@ -302,7 +308,7 @@ class Diagnosis:
             'remaining_description': self.remaining_description,
             'remaining_tests': self.remaining_tests,
             'second_stage': self.second_stage,
-            'second_cause': (self.second_stage['effects'][1] if self.second_stage
+            'second_cause': (_reported(self.second_stage['effects'][1]) if self.second_stage
                              and self.second_stage.get('accepted') else None),
             'heldout_tests': ({rf.effect: rf.channels for rf in self.refits}
                               if self.refits else {}),
@@ -310,9 +316,9 @@ class Diagnosis:
             'confounded': [{'effect': s.effect, 'absorbed_by': s.absorbed_by,
                             'detectability': s.detectability,
                             'explained_fraction': s.explained_fraction,
-                            'description': EFFECTS[s.effect].absorbed_by,
+                            'description': CANDIDATES[s.effect].absorbed_by,
                             'experiment': separating.get(s.effect,
-                                                         EFFECTS[s.effect].experiment)}
+                                                         CANDIDATES[s.effect].experiment)}
                            for s in self.confounded],
             'equally_explained_by': self.ties,
             'recommendations': self.recommendations,
@@ -324,6 +330,34 @@ class Diagnosis:
             'inputs': self.inputs,
             'timings_s': self.timings,
         })
+
+
+def _reported(candidate: str) -> str:
+    """The interfaces.md effect id a candidate is named by (a law's family: the motor's
+    command-proportional law is motor_torque_speed)."""
+    e = CANDIDATES.get(candidate)
+    return candidate if e is None else e.reported_id
+
+
+def hopeless_gate(best: Refit | None, remaining: bool, rss: float, n_residuals: int,
+                  cfg: DoctorConfig) -> tuple[Refit | None, str | None]:
+    """The cause after the hopeless-base-fit gate, and the reason when it withdraws one.
+
+    A base fit with RSS > hopeless_ratio x n_residuals cannot follow the recording at all;
+    an extension of it is trusted only when it passes the held-out rule (``best`` is one that
+    did) AND leaves no misfit beyond noise (``remaining`` False): the effect then explains
+    the whole recording. Otherwise no cause ('unexplained', remaining discrepancy said)."""
+    if not rss > cfg.hopeless_ratio * n_residuals or (best is not None and not remaining):
+        return best, None
+    if best is None:
+        return None, (f'the base model cannot follow this recording at all (RSS {rss:.3g} '
+                      f'for {n_residuals} residuals, also after a robust restart) and no '
+                      'extension passes the held-out rule: check the recording and the '
+                      'parameters file')
+    return None, (f'the base model cannot follow this recording at all (RSS {rss:.3g} for '
+                  f'{n_residuals} residuals, also after a robust restart) and the best '
+                  f'extension ({_reported(best.effect)}) still misfits beyond noise: not '
+                  'named; check the recording and the parameters file')
 
 
 def _jsonable(obj):
@@ -347,7 +381,7 @@ def _report_params(p: BoardParams, result, effect: str | None) -> dict[str, floa
     out = {'M': p.M, 'm': p.m, 'u': float(getattr(result, 'u', p.torque_gain * p.torque)),
            'mu': p.mu, 'torque': p.torque, 'torque_gain': p.torque_gain}
     if effect is not None:
-        e = EFFECTS[effect]
+        e = CANDIDATES[effect]
         out[e.param] = e.value(p)
     return out
 
@@ -729,7 +763,8 @@ def _second_stage(best: Refit, refits: Sequence[Refit], base_free: Mapping, cand
     and predicts the held-out data better beyond noise on a channel than the cause alone,
     worse on none."""
     others = [rf for rf in sorted(refits, key=lambda x: x.delta_bic)
-              if rf.effect != best.effect and rf.delta_bic < -cfg.bic_min][:cfg.second_k]
+              if _reported(rf.effect) != _reported(best.effect)
+              and rf.delta_bic < -cfg.bic_min][:cfg.second_k]
     if not others:
         return None
     e1 = cands[best.effect]
@@ -880,7 +915,7 @@ def screen_stage(st: BaseStage, cands: Mapping[str, Effect], cfg: DoctorConfig,
             'total_mass': total_mass is not None}
     recommendations = [{'effect': s.effect, 'experiment': separating_experiment([s.effect], have),
                         'why': f'{s.effect} is absorbed by '
-                               f'{EFFECTS[s.effect].absorbed_by} in this recording'}
+                               f'{CANDIDATES[s.effect].absorbed_by} in this recording'}
                        for s in screens if s.confounded]
     return ScreenStage(wset, lin, diag, screens, free_run, detected, reasons, recommendations,
                        have)
@@ -1027,8 +1062,14 @@ def select_stage(st: BaseStage, refits: list[Refit], refitter: Refitter,
                        'prediction better beyond noise on a channel (worse on none)')
     else:
         tie = max(cfg.tie_bic, cfg.tie_fraction * abs(best.delta_bic))
-        ties = [rf.effect for rf in good if rf is not best
-                and abs(rf.delta_bic - best.delta_bic) < tie]
+        near = [rf for rf in good if rf is not best and abs(rf.delta_bic - best.delta_bic) < tie]
+        # another law of the same effect is the same cause: its form is what stays open
+        forms = [rf for rf in near if _reported(rf.effect) == _reported(best.effect)]
+        if forms:
+            reasons.append(f'the {", ".join(str(cands[rf.effect].form) for rf in forms)} law of '
+                           f'{_reported(best.effect)} fits almost as well as the '
+                           f'{cands[best.effect].form} one: its form is uncertain here')
+        ties = [_reported(rf.effect) for rf in near if rf not in forms]
         if ties:
             reasons.append(f'{", ".join(ties)} explain(s) the data almost as well as '
                            f'{best.effect} (BIC within {tie:.0f}): confounded in this '
@@ -1057,7 +1098,9 @@ def diagnose(experiment, params0: BoardParams, *, calibration=None,
         params0: known constants and starting values.
         calibration: ident CalibrationResult of pulley takes (or None).
         total_mass: weighed M + m [kg] (or None).
-        config: DoctorConfig; effects: the candidate ids (default: all of effects.EFFECTS).
+        config: DoctorConfig; effects: the candidate ids (default: all of
+            effects.CANDIDATES: the catalogue and the motor's command-proportional law,
+            reported as motor_torque_speed with its form).
         log: callable(str) for progress lines (or None).
         align_commands: move command steps to the joint samples whose effort shows them
             (kf_board_ros.ident.data.prepare; right for motor_driver_node's ev3 back end).
@@ -1074,7 +1117,7 @@ def diagnose(experiment, params0: BoardParams, *, calibration=None,
             prepare(experiment, align_commands=align_commands)
     except IdentError as err:
         raise DiagnosisError(f'cannot use the recording: {err}') from err
-    cands = {k: EFFECTS[k] for k in (effects or EFFECTS)}
+    cands = {k: CANDIDATES[k] for k in (effects or CANDIDATES)}
     st = base_stage(data, params0, calibration, total_mass, cfg, say)
     timings['base_fit'] = time.perf_counter() - t0
     t1 = time.perf_counter()
@@ -1097,15 +1140,8 @@ def diagnose(experiment, params0: BoardParams, *, calibration=None,
         return Diagnosis(discrepancy_detected=False, cause=None, reasons=reasons, extended=None,
                          refits=[], description=None, remaining=False, **common)
     if st.hopeless:
-        # no extension of a model that cannot follow the recording at all can be trusted
-        reasons.append(f'the base model cannot follow this recording at all (RSS '
-                       f'{st.rss:.3g} for {st.base.n_residuals} residuals, also after a '
-                       'robust restart): check the recording and the parameters file; no '
-                       'effect is screened')
-        timings['total'] = time.perf_counter() - t0
-        return Diagnosis(discrepancy_detected=True, cause='unexplained', reasons=reasons,
-                         extended=None, refits=[], description=describe_unexplained(diag),
-                         remaining=True, **common)
+        say(f'base fit: RSS {st.rss:.3g} for {st.base.n_residuals} residuals: a cause is named '
+            'only when its extension leaves no misfit beyond noise')
     chi2, nc, ex, yhat = _heldout_windowed(st.base_params, data, st.t_split, st.sigma, cfg)
     base_h = Heldout(sc.free_run, chi2, nc, ex, yhat)
     common['base_heldout'] = base_h
@@ -1118,9 +1154,15 @@ def diagnose(experiment, params0: BoardParams, *, calibration=None,
                        say, timings)
     common.update(remaining=sel.remaining, remaining_description=sel.remaining_description,
                   remaining_tests=sel.remaining_tests, second_stage=sel.second)
+    best, why = hopeless_gate(sel.best, sel.remaining, st.rss, st.base.n_residuals, cfg)
+    ties = sel.ties
+    if why is not None:
+        reasons.append(why)
+        common['second_stage'] = None
+        ties = []
     timings['total'] = time.perf_counter() - t0
-    best = sel.best
-    return Diagnosis(discrepancy_detected=True, cause=best.effect if best else 'unexplained',
+    return Diagnosis(discrepancy_detected=True,
+                     cause=_reported(best.effect) if best else 'unexplained',
                      reasons=reasons, extended=best, refits=refits,
                      description=None if best is not None else describe_unexplained(diag),
-                     ties=sel.ties, **common)
+                     ties=ties, **common)

@@ -43,13 +43,22 @@ class Effect:
     experiment: str
     needs: tuple[str, ...] = ()
     transform: registry.Identity | registry.RelativeExcess = registry.Identity()
+    #: the interfaces.md id the doctor reports this candidate under (its own id when None)
+    reported_as: str | None = None
+    #: which law of the reported effect (None: the effect has one law)
+    form: str | None = None
 
     @classmethod
     def from_spec(cls, spec: registry.EffectSpec) -> Effect:
         """The doctor's view of a registry entry."""
         return cls(spec.id, spec.param, spec.unit, spec.magnitude_bounds, spec.plausible,
                    spec.one_sided, spec.meaning, spec.absorbed_by, spec.experiment, spec.needs,
-                   spec.transform)
+                   spec.transform, spec.reported_as, spec.form)
+
+    @property
+    def reported_id(self) -> str:
+        """The effect id of interfaces.md the doctor names this candidate by."""
+        return self.reported_as or self.id
 
     @property
     def relative(self) -> bool:
@@ -106,13 +115,18 @@ class Effect:
                 'bounds': list(self.bounds), 'plausible': list(self.plausible),
                 'one_sided': self.one_sided, 'meaning': self.meaning,
                 'absorbed_by': self.absorbed_by, 'experiment': self.experiment,
-                'needs': list(self.needs)}
+                'needs': list(self.needs), 'form': self.form}
 
 
 EFFECTS: Mapping[str, Effect] = {i: Effect.from_spec(registry.EFFECT[i])
                                for i in registry.EFFECT_IDS}
 
 EFFECT_IDS: tuple[str, ...] = tuple(EFFECTS)
+
+#: what the doctor tries: the catalogue plus the other laws of catalogued effects (the motor's
+#: command-proportional law, reported as motor_torque_speed with its ``form``)
+CANDIDATES: Mapping[str, Effect] = {i: Effect.from_spec(registry.EFFECT[i])
+                                    for i in registry.CANDIDATE_IDS}
 
 
 def get_effect(effect_id: str) -> Effect:

@@ -82,7 +82,9 @@ def markdown(diag: Diagnosis, rep: dict, images: list[str]) -> str:
                   f'Residual: {rep.get("unexplained_description")}', '']
     else:
         g = rep['gain']
-        lines += [f'**Cause: `{rep["cause"]}`** -- {_meaning(rep["cause"])}', '',
+        form = rep['extended'].get('form')
+        lines += [f'**Cause: `{rep["cause"]}`**' + (f' ({form} law)' if form else '')
+                  + f' -- {_meaning(rep["extended"].get("candidate", rep["cause"]))}', '',
                   f'Held-out RMSE of the board position: base '
                   f'{rep["baseline"]["heldout_rmse_m"] * 1e3:.3f} mm, extended '
                   f'{rep["extended"]["heldout_rmse_m"] * 1e3:.3f} mm (gain {g:.2f}).', '']
@@ -114,7 +116,7 @@ def markdown(diag: Diagnosis, rep: dict, images: list[str]) -> str:
     lines += ['## Candidates (score test from the base fit, refits)', '',
               '| effect | score LM | explained fraction | identifiable | delta BIC | '
               'held-out RMSE [mm] |', '| --- | --- | --- | --- | --- | --- |']
-    refit = {r['effect']: r for r in rep['ranking']}
+    refit = {r.get('candidate', r['effect']): r for r in rep['ranking']}
     for s in rep['screening']:
         r = refit.get(s['effect'])
         lines.append(f'| {s["effect"]} | {s["lm"]:.1f} | {s["explained_fraction"]:.3f} | '
@@ -137,8 +139,8 @@ def markdown(diag: Diagnosis, rep: dict, images: list[str]) -> str:
 
 
 def _meaning(effect_id: str) -> str:
-    from kf_board_ros.doctor.effects import EFFECTS  # noqa: PLC0415
-    return EFFECTS[effect_id].meaning
+    from kf_board_ros.doctor.effects import CANDIDATES  # noqa: PLC0415
+    return CANDIDATES[effect_id].meaning
 
 
 def write(diag: Diagnosis, out: str | Path, *, plots: bool = True) -> dict:

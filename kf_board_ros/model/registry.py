@@ -24,7 +24,9 @@ An :class:`EffectSpec` is one effect id of interfaces.md: the BoardParams field 
 magnitudes the virtual lab hides (``lab_draw``, with ``lab_signed``: a random sign), and the
 doctor's prose. ``catalogued``: the effect is in interfaces.md's vocabulary (the doctor names it,
 the lab hides it); a model-form effect outside it (e.g. one that refines another) reaches
-BoardParams, the nodes, the fit, the report and the truth files, but no diagnosis yet.
+BoardParams, the nodes, the fit, the report and the truth files, but no diagnosis yet -- unless
+it is another law of a catalogued effect (``reported_as``, ``form``): then the doctor tries it
+and names it under the catalogued id (the motor's command-proportional law).
 Static friction's magnitude is the relative excess (mu_s - mu) / mu:
 ``transform=RelativeExcess('mu')``, declared here and nowhere special-cased.
 """
@@ -292,6 +294,10 @@ class EffectSpec:
     needs: tuple[str, ...] = ()
     bounds: tuple[float, float] | None = None
     catalogued: bool = True
+    #: a law of a catalogued effect (not catalogued itself): the doctor tries it as a candidate
+    #: and reports it under ``reported_as`` with ``form`` (interfaces.md: one id, several laws)
+    reported_as: str | None = None
+    form: str | None = None
 
     @property
     def parameter(self) -> Parameter:
@@ -375,9 +381,9 @@ EFFECT_SPECS: tuple[EffectSpec, ...] = (
         _STAIRCASE + ', together with ' + _PULLEY + ': with the masses fixed, the crank '
         'speed ripple fixes the total crank damping d_c + k_w, and with d_c known k_w; only '
         'a motor current measurement separates it from a change of d_c',
-        needs=('staircase', 'calibration', 'total_mass')),
-    # the other law of a DC motor under PWM (interfaces.md: motor_torque_speed covers both);
-    # under its own id until the doctor reports a law's family (doctor.py, interfaces.md)
+        needs=('staircase', 'calibration', 'total_mass'), form='command_independent'),
+    # the other law of a DC motor under PWM (interfaces.md: motor_torque_speed covers both):
+    # a doctor candidate reported as motor_torque_speed, form 'command_proportional'
     EffectSpec(
         'motor_torque_speed_proportional', 'motor_speed_drop', (0.012, 0.03), (0.015, 0.025),
         True,
@@ -388,7 +394,8 @@ EFFECT_SPECS: tuple[EffectSpec, ...] = (
         'damping at one command level)',
         _STAIRCASE + ': the torque drop grows with the level (here) or stays the same '
         '(motor_torque_speed), together with ' + _PULLEY,
-        needs=('staircase', 'calibration', 'total_mass'), catalogued=False),
+        needs=('staircase', 'calibration', 'total_mass'), catalogued=False,
+        reported_as='motor_torque_speed', form='command_proportional'),
     # a refinement of static_friction (no effect without mu_s > mu): not in the doctor's
     # vocabulary until its refit frees v_s with mu_s
     EffectSpec(
@@ -403,6 +410,9 @@ EFFECT_SPECS: tuple[EffectSpec, ...] = (
 EFFECT: Mapping[str, EffectSpec] = {e.id: e for e in EFFECT_SPECS}
 #: the effect ids of interfaces.md: what the doctor names and the lab hides
 EFFECT_IDS: tuple[str, ...] = tuple(e.id for e in EFFECT_SPECS if e.catalogued)
+#: what the doctor tries: the catalogued effects and the other laws of catalogued ones
+CANDIDATE_IDS: tuple[str, ...] = tuple(
+    e.id for e in EFFECT_SPECS if e.catalogued or e.reported_as in EFFECT_IDS)
 
 
 def effect_of_parameter(name: str) -> EffectSpec | None:
