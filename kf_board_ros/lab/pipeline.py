@@ -536,7 +536,10 @@ def extension_rejected(report: dict[str, Any]) -> str | None:
     if not report.get('discrepancy_detected') or cause in (None, 'unexplained') or \
             ext.get('effect') != cause:
         return f'the report names no cause for its extension ({cause!r})'
-    entry = next((r for r in report.get('ranking') or [] if r.get('effect') == cause), None)
+    # the named law's own entry (both motor laws are ranked as motor_torque_speed)
+    cand = ext.get('candidate', cause)
+    entry = next((r for r in report.get('ranking') or []
+                  if r.get('candidate', r.get('effect')) == cand), None)
     if entry is None or entry.get('heldout_credible') is not True:
         return f'{cause} did not pass the held-out rule'
     if not (isinstance(entry.get('delta_bic'), (int, float)) and entry['delta_bic'] < -10.0):
