@@ -314,3 +314,61 @@ def test_a_garbage_flood_does_not_flood_motive_with_requests():
                         for p in session.outgoing(t + j * 1e-5))
     assert session.stats.malformed == 10_000
     assert requests == 1 and session.stats.server_info_requests == 1  # 0.1 s < retry interval
+
+
+
+def _start(session):
+    session.outgoing(0.0)
+    session.handle(natnet.pack_server_info(INFO), 0.001, SERVER)
+    session.outgoing(0.002)
+    session.handle(modeldef(), 0.003, SERVER)
+
+
+@pytest.mark.parametrize('late', [0.3, 0.8])
+def test_a_late_first_frame_at_start_up_is_not_taken_for_a_forgery(late):
+    """mocap_node (or the server) starting on a busy machine: the first frame the client
+    reads was stamped (transmit tick) and then held `late` s before it went out; the sender
+    then catches up in a burst stamped when sent, and the frames after it are on time.  The
+    clock offset seeded from the first frame is `late` too high, so every later frame looks
+    early; they are the real stream: none is rejected, no resync, and the stamps converge to
+    the true capture times on the local clock."""
+    session = NatNetSession(server=SERVER)
+    _start(session)
+    t_late = arrival(0) + late
+    catch_up = int(late * RATE) - 1
+    published = []
+    for k in range(360):
+        frame, packet = real_frame(k)
+        local = arrival(k)
+        if k == 0:
+            local = t_late
+        elif k <= catch_up:  # built in the catch-up burst: transmit tick = when it went out
+            tx = round((t_late - OFFSET - 0.0005 + 1e-5 * k) * FREQ)
+            packet = natnet.pack_frame(frame._replace(data_received_ticks=tx - 10,
+                                                      transmit_ticks=tx), V41)
+            local = t_late + 1e-5 * k
+        published += session.handle(packet, local, SERVER_DATA)
+    assert session.stats.rejected_total == 0, session.stats.rejected
+    assert session.stats.stream_resets == 0
+    assert session.stats.server_info_requests == 0
+    assert len(published) == 2 * 360
+    for s in published[-20:]:   # capture time on the local clock, within the network delay
+        true = HOST_T0 + (s.frame - 10_000) / RATE + OFFSET
+        assert s.stamp == pytest.approx(true, abs=0.001)
+
+
+def test_the_start_up_settling_does_not_let_a_far_ahead_forgery_in():
+    """Right after start-up, in the settling phase: a forged frame +900 with matching host
+    ticks (7.5 s early against the mapping) is still rejected and changes nothing."""
+    session = NatNetSession(server=SERVER)
+    _start(session)
+    published = []
+    for k in range(3):
+        published += session.handle(real_frame(k)[1], arrival(k), SERVER_DATA)
+    _, ahead = real_frame(3, number=10_000 + 902, tick_shift=900 * FREQ // 120)
+    assert session.handle(ahead, arrival(2) + 0.001, SERVER_DATA) == []
+    for k in range(3, 60):
+        published += session.handle(real_frame(k)[1], arrival(k), SERVER_DATA)
+    assert session.stats.rejected == {**session.stats.rejected, 'tick_jump': 1}
+    assert session.stats.rejected_total == 1
+    assert [s.frame for s in published[::2]] == list(range(10_000, 10_060))

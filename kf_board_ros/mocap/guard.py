@@ -13,7 +13,12 @@ last accepted one before anything is adopted:
   time (so the number lies), else ``tick_jump``;
 * host time and local time advance together: a frame may not arrive earlier, relative to its
   transmit time, than the clock mapping allows by more than ``max_clock_step`` (it would
-  move the offset), nor later than ``max_frame_delay`` (``tick_jump``);
+  move the offset), nor later than ``max_frame_delay`` (``tick_jump``).  Start-up: the
+  mapping is seeded from the first frame, which may have been sent late after its transmit
+  tick was taken (a starved sender) or read from a backlog, so the frames after it look
+  early; for the first ``settle_frames`` accepted frames after a (re)set the early bound is
+  ``max_settle_step`` and the clock's own two-frame agreement decides whether its offset
+  drops (a single early frame cannot move it);
 * no tracked body moves faster than ``max_speed`` since its last accepted pose
   (``implausible_motion``).
 
@@ -56,7 +61,10 @@ class GuardLimits(NamedTuple):
     confirm_frames, confirm_time [s]: consecutive self-consistent rejected frames, and the
     arrival time they must span, that prove a new stream;
     max_first_step: largest frame-number step accepted before the period is known (it is
-    known after that many frames).
+    known after that many frames);
+    settle_frames, max_settle_step [s]: for this many accepted frames after a (re)set, a
+    frame may arrive up to max_settle_step early relative to the mapping (it is still
+    being seeded).
     """
 
     max_speed: float = 5.0
@@ -67,6 +75,8 @@ class GuardLimits(NamedTuple):
     confirm_frames: int = 10
     confirm_time: float = 0.25
     max_first_step: int = 10
+    settle_frames: int = 30
+    max_settle_step: float = 1.0
 
     def validate(self) -> GuardLimits:
         """Return self, or raise ValueError on a limit that cannot work."""
@@ -74,7 +84,9 @@ class GuardLimits(NamedTuple):
                 and 0.0 < self.period_tolerance < 0.5 and 0.0 < self.max_clock_step <= 1.0
                 and 0.0 < self.max_frame_delay <= 3600.0 and 2 <= self.confirm_frames <= 1000
                 and 0.0 <= self.confirm_time <= 60.0
-                and 1 <= self.max_first_step <= FRAME_RESET_GAP):
+                and 1 <= self.max_first_step <= FRAME_RESET_GAP
+                and 0 <= self.settle_frames <= 10_000
+                and self.max_clock_step <= self.max_settle_step <= 10.0):
             raise ValueError(f'bad stream guard limits {self}')
         return self
 
@@ -105,6 +117,7 @@ class StreamGuard:
         self._candidate: FrameFacts | None = None
         self._run = 0
         self._run_start = 0.0
+        self._accepted = 0
 
     def reset(self) -> None:
         """Forget the stream (new server info)."""
@@ -114,6 +127,7 @@ class StreamGuard:
         self._poses = {}
         self._candidate = None
         self._run = 0
+        self._accepted = 0
 
     def _timing(self, ref: FrameFacts, new: FrameFacts, period: float | None) -> str | None:
         """Reason why new cannot follow ref in time (with this frame period, None: unknown),
@@ -159,7 +173,10 @@ class StreamGuard:
         reason = self._timing(ref, new, self.period)
         if reason is None and clock_offset is not None:
             excess = new.arrival - new.transmit - clock_offset
-            if not -self.limits.max_clock_step <= excess <= self.limits.max_frame_delay:
+            lim = self.limits
+            early = (lim.max_settle_step if self._accepted < lim.settle_frames
+                     else lim.max_clock_step)
+            if not -early <= excess <= lim.max_frame_delay:
                 reason = TICK_JUMP
         if reason is None:
             reason = self._motion(new)
@@ -198,5 +215,6 @@ class StreamGuard:
         self._ref = new
         self._candidate = None
         self._run = 0
+        self._accepted += 1
         for rb_id, p in new.positions.items():
             self._poses[rb_id] = (new.capture, p)
