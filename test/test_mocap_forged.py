@@ -372,3 +372,24 @@ def test_the_start_up_settling_does_not_let_a_far_ahead_forgery_in():
     assert session.stats.rejected == {**session.stats.rejected, 'tick_jump': 1}
     assert session.stats.rejected_total == 1
     assert [s.frame for s in published[::2]] == list(range(10_000, 10_060))
+
+
+@pytest.mark.parametrize('skip_after', [2, 5])
+def test_frames_skipped_before_the_period_is_known_are_not_a_new_stream(skip_after):
+    """The sender fell behind right after start-up (a busy machine) and skipped 30 camera
+    frames (numbers and captures stay on the grid), before the guard has learnt the period:
+    the stream goes on, nothing rejected, no resync; a forged frame +900 on a capture one
+    period later is still a frame_jump then."""
+    session = NatNetSession(server=SERVER)
+    _start(session)
+    ks = list(range(skip_after)) + list(range(skip_after + 30, 200))
+    published = []
+    for j, k in enumerate(ks):
+        if j == skip_after + 1:
+            _, jump = real_frame(k, number=10_000 + k + 900)
+            assert session.handle(jump, arrival(k) + 0.001, SERVER_DATA) == []
+        published += session.handle(real_frame(k)[1], arrival(k), SERVER_DATA)
+    assert session.stats.rejected_total == 1
+    assert session.stats.rejected['frame_jump'] == 1
+    assert session.stats.stream_resets == 0
+    assert [s.frame - 10_000 for s in published[::2]] == ks

@@ -142,9 +142,21 @@ class StreamGuard:
             expected = step * period
             if abs(elapsed - expected) <= self.limits.period_tolerance * period + 1e-4 * expected:
                 return None
-        elif step <= self.limits.max_first_step and self._clock_agrees(ref, new, elapsed):
+        elif self._clock_agrees(ref, new, elapsed) and (
+                step <= self.limits.max_first_step or self._fits_first_rate(ref, step, elapsed)):
             return None
         return FRAME_JUMP if self._clock_agrees(ref, new, elapsed) else TICK_JUMP
+
+    def _fits_first_rate(self, ref: FrameFacts, step: int, elapsed: float) -> bool:
+        """Before the period is known: True if a long step (frames skipped by a sender that
+        fell behind) advances the capture time at the rate of the frames accepted so far
+        (within 40 %: one step of +-0.15 period capture jitter; a frame number +900 on a
+        capture one period later is far off)."""
+        anchor = self._anchor
+        if anchor is None or ref.frame <= anchor.frame:
+            return False
+        rate = (ref.capture - anchor.capture) / (ref.frame - anchor.frame)
+        return rate > 0.0 and abs(elapsed / step - rate) <= 0.4 * rate
 
     @staticmethod
     def _clock_agrees(ref: FrameFacts, new: FrameFacts, elapsed: float) -> bool:
