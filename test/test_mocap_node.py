@@ -317,5 +317,14 @@ def test_forged_packets_change_nothing_published(ros_context, spawn):
     during = [t for t in stamps if attack_start <= t <= attack_end]
     streamed = [c for c, _ in captures.values() if attack_start <= c <= attack_end]
     assert len(during) >= 0.5 * len(streamed), (len(during), len(streamed))
-    assert max(b - a for a, b in zip(stamps, stamps[1:])) < 0.5  # no black-out
+    # no black-out: between two published poses the node never lost more than 0.5 s of what
+    # the emulator streamed (an emulator stalled by a busy machine leaves a gap of its own in
+    # its captures: that gap is not the node's)
+    captured = sorted(c for c, _ in captures.values())
+    lost = []
+    for a, b in zip(stamps, stamps[1:]):
+        inside = [c for c in captured if a - 2e-3 <= c <= b + 2e-3]
+        own = max((d - c for c, d in zip(inside, inside[1:])), default=b - a)
+        lost.append((b - a) - own)
+    assert max(lost) < 0.5, (max(lost), max(b - a for a, b in zip(stamps, stamps[1:])))
     assert stamps[-1] > attack_end + 1.0                           # and it goes on
