@@ -539,10 +539,18 @@ def test_link_stamps_are_the_bricks_reading_times_over_a_slow_link(endpoints):
     brick = LoggingBrick(bench_plant(MOTOR), MOTOR, time.monotonic)
     endpoint = endpoints(TcpEndpoint(brick, faults=Faults(latency=0.001, jitter=0.008, seed=2)))
     link = tcp_link(endpoint, reply_timeout=0.5)
-    samples = [link.exchange(20) for _ in range(60)]
+    samples, bounds = [], []
+    for _ in range(60):
+        samples.append(link.exchange(20))
+        bounds.append(link.brick_clock.bound)
     errors = [abs(s.time - t) for s, t in zip(samples, reads[-60:])]
-    # the replies wait 1-9 ms after the reading: mid-RTT stamps would be 0.5-4.5 ms late
-    assert max(errors[10:]) < 1e-3, max(errors[10:])
+    # the replies wait 1-9 ms after the reading: mid-RTT stamps would be 0.5-4.5 ms late. The
+    # stamp is within the clock's stated bound (half the narrowest send/receive interval seen:
+    # about the one-way latency quiet, wider when a busy machine delays every request; CI once
+    # saw 1.25 ms there), and that bound is what the minimum-delay idea buys over mid-RTT
+    over = [e - b for e, b in zip(errors[10:], bounds[10:])]
+    assert max(over) <= 1e-4, (max(over), max(errors[10:]), min(bounds[10:]))
+    assert min(bounds[10:]) < 5e-3, bounds[10:]
 
 
 @pytest.mark.parametrize('dither', [True, False])
