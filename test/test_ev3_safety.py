@@ -238,8 +238,12 @@ def test_stopping_or_killing_the_sim_driver_brings_the_twin_torque_to_zero(twin_
         assert wait_for(lambda: rig.torque == pytest.approx(0.1), 60.0), _kill(driver)
         held = time.monotonic()
         time.sleep(1.5)                      # three timeouts: the driver keeps it alive
-        assert rig.torque == pytest.approx(0.1)
-        assert rig.sim._twin.stale_inputs == 0
+        # a busy 2-core machine can stall a process past the 0.5 s timeout (CI saw it once per
+        # run): the twin then rightly zeroes the torque until the driver's next message, so the
+        # claim is that the live driver brings it back at once and such stalls stay rare; a
+        # dead or silent driver leaves it at zero
+        assert wait_for(lambda: rig.torque == pytest.approx(0.1), 5.0)
+        assert rig.sim._twin.stale_inputs <= 2, rig.sim._twin.stale_inputs
         os.killpg(driver.pid, how)
         signalled = time.monotonic()
         assert signalled - held >= 1.5
