@@ -427,3 +427,40 @@ def unit_of(name: str) -> str | None:
     """SI unit of a registered parameter (None when unknown)."""
     p = PARAMETER.get(name)
     return None if p is None else p.unit
+
+
+# ----------------------------------------------------------------------------- docs
+def _number(x: float) -> str:
+    return f'{x:g}'
+
+
+def _default_text(p: Parameter) -> str:
+    if p.default is None:
+        return f'unset (= {p.excess_over})' if p.excess_over else 'unset'
+    if p.kind == BOOL:
+        return 'true' if p.default else 'false'
+    if p.kind == STR:
+        return p.default
+    return _number(p.default)
+
+
+def _range_text(p: Parameter) -> str:
+    if p.choices:
+        return ', '.join(p.choices)
+    if p.valid is None:
+        return ''
+    low, high = p.valid
+    return f"{'(' if p.low_open else '['}{_number(low)}, {_number(high)}]"
+
+
+def markdown_table(params: tuple[Parameter, ...] = PARAMETERS) -> str:
+    """The parameter table of docs/sim_node.md (name, default, range or choices, description),
+    as Markdown: the docs quote it verbatim, a test checks they still do."""
+    rows = ['| name | default | range / choices | meaning |', '| --- | --- | --- | --- |']
+    rows += [f'| `{p.name}` | {_default_text(p)} | {_range_text(p)} | {p.description} |'
+             for p in params]
+    return '\n'.join(rows) + '\n'
+
+
+if __name__ == '__main__':  # python -m kf_board_ros.model.registry: the docs' table
+    print(markdown_table(), end='')
