@@ -1,4 +1,4 @@
-"""numba's njit when available, else a no-op decorator (the same code then runs as Python).
+"""numba's njit (and literally) when available, else no-ops (the same code then runs as Python).
 
 Set ``KF_BOARD_NO_JIT=1`` to force pure Python (for debugging, coverage, or a machine without
 numba); numba's own ``NUMBA_DISABLE_JIT=1`` works as well.
@@ -20,13 +20,18 @@ from typing import Any
 try:  # pragma: no cover - exercised by the environment, not by a test
     if os.environ.get('KF_BOARD_NO_JIT') == '1':
         raise ImportError('disabled by KF_BOARD_NO_JIT')
-    from numba import njit as _njit
+    from numba import literally, njit as _njit
     from numba.core import config as _numba_config
     HAVE_NUMBA = True
 except ImportError:  # pragma: no cover
     _njit = None
     _numba_config = None
     HAVE_NUMBA = False
+
+    def literally(obj: Any) -> Any:
+        """numba.literally (compile a specialisation per value of a constant argument); the
+        value itself in pure Python."""
+        return obj
 
 
 def sources_digest(folder: str | Path | None = None) -> str:

@@ -36,7 +36,7 @@ import math
 
 import numpy as np
 
-from kf_board_ros.model._jit import njit
+from kf_board_ros.model._jit import literally, njit
 from kf_board_ros.model.kinematics import ellipse_point
 from kf_board_ros.model.params import BoardParams
 
@@ -114,6 +114,21 @@ def pack(params: BoardParams) -> np.ndarray:
     return pv
 
 
+def is_basic(pv: np.ndarray) -> bool:
+    """True when the packed parameters ``pv`` are the paper's model with every optional effect
+    at its null value: the slider-crank at exact kinematics driven by a torque, no rod mass, no
+    guide, viscous or direction-dependent friction, level floor, no motor damping proportional
+    to the command, Coulomb slip (no Stribeck), the gravity sign corrected.
+
+    Decided once per run: the kernels' ``basic`` specialisation (``basic=True``) then leaves out
+    those terms, which are exactly zero, and so gives the same numbers as the general code.
+    """
+    return bool(pv[P_MECH] == 0.0 and pv[P_SMALL] == 0.0 and pv[P_DRIVE] == 0.0
+                and pv[P_ERRATUM] == 0.0 and pv[P_RODFRAC] == 0.0 and pv[P_MUGUIDE] == 0.0
+                and pv[P_KCMD] == 0.0 and pv[P_VSTRIBECK] == 0.0 and pv[P_VISC] == 0.0
+                and pv[P_MUBACK] == 0.0 and pv[P_SLOPE] == 0.0)
+
+
 def applied_torque(params: BoardParams, command: float, omega: float) -> float:
     """Torque the motor applies to the crank [N m] at a command [N m] and crank rate omega
     [rad/s]: torque_gain * command * (1 - motor_speed_drop * omega) - motor_torque_speed *
@@ -165,8 +180,14 @@ def _trig_sc(st, ct, pv):
     """_trig() from sin theta and cos theta given."""
     if pv[P_SMALL] > 0.5:
         return st, ct, 1.0
+    return st, ct, _trig_exact(st, pv)
+
+
+@njit(nogil=True)
+def _trig_exact(st, pv):
+    """sqrt(1 - lambda^2 sin^2 theta) of the exact kinematics."""
     lam = pv[P_LAM]
-    return st, ct, math.sqrt(1.0 - lam * lam * st * st)
+    return math.sqrt(1.0 - lam * lam * st * st)
 
 
 # Taylor coefficients of sin d / d and cos d in d^2, to d^11 and d^12: for |d| <= NEAR_MAX the
@@ -212,24 +233,40 @@ def geometry(theta, pv):
         return (A, m * ddxi, m * (dxi * ddxi + deta * ddeta), m * deta, m * ddeta,
                 m * (dxi * dxi + deta * deta), 0.0)
     st, ct, s = _trig(theta, pv)
-    return _geometry_trig(st, ct, s, pv)
+    return _geometry_trig(st, ct, s, pv, False)
 
 
 @njit(nogil=True)
-def _geometry_trig(st, ct, s, pv):
-    """geometry() of the slider-crank from the values of _trig."""
+def _geometry_trig(st, ct, s, pv, basic):
+    """geometry() of the slider-crank from the values of _trig (``basic``: see is_basic)."""
+    literally(basic)
+    return _geometry_rod(st, ct, s, pv, basic)[0]
+
+
+@njit(nogil=True)
+def _geometry_rod(st, ct, s, pv, basic):
+    """(geometry(), the slider's _rod_terms): the mechanism terms and the slider's position
+    terms from one evaluation, for sample_sc (``basic``: see is_basic)."""
+    literally(basic)
     m = pv[P_MS]
-    small = pv[P_SMALL] > 0.5
+    if basic:
+        small = False
+    else:
+        small = pv[P_SMALL] > 0.5
     lam = pv[P_LAM]
     frac = pv[P_RODFRAC]
     ms = m * (1.0 - frac)
-    xi, dxi, ddxi, eta, deta, ddeta = _rod_terms(st, ct, s, pv[P_K], small, pv)
+    rod = _rod_terms(st, ct, s, pv[P_K], small, pv)
+    xi, dxi, ddxi, eta, deta, ddeta = rod
     A = ms * dxi
     B = ms * ddxi
     C = ms * (dxi * ddxi + deta * ddeta)
     G1 = ms * deta
     G2 = ms * ddeta
     Jm = ms * (dxi * dxi + deta * deta)
+    guide = 0.0
+    if basic:
+        return (A, B, C, G1, G2, Jm, guide), rod
     if frac > 0.0:
         mr = m * frac
         xi, dxi, ddxi, eta, deta, ddeta = _rod_terms(st, ct, s, pv[P_RODK], small, pv)
@@ -239,14 +276,13 @@ def _geometry_trig(st, ct, s, pv):
         G1 += mr * deta
         G2 += mr * ddeta
         Jm += mr * (dxi * dxi + deta * deta)
-    guide = 0.0
     if pv[P_MUGUIDE] > 0.0:
         # |dp/dtheta| along the guide: the slider (k = 1) before the rotation by varphi
         if small:
             guide = abs(pv[P_R] * st)
         else:
             guide = abs(pv[P_R] * (st + lam * st * ct / s))
-    return A, B, C, G1, G2, Jm, guide
+    return (A, B, C, G1, G2, Jm, guide), rod
 
 
 @njit(nogil=True)
@@ -284,14 +320,19 @@ def accelerations(mode, y, u_cmd, pv):
          F_req [N] friction a stick would need, p_in [W], p_diss [W]).
     """
     if pv[P_MECH] > 0.5:
-        return _accelerations_geom(mode, y, u_cmd, pv, geometry(y[1], pv))
+        return _accelerations_geom(mode, y, u_cmd, pv, geometry(y[1], pv), False)
     st, ct, s = _trig(y[1], pv)
-    return _accelerations_geom(mode, y, u_cmd, pv, _geometry_trig(st, ct, s, pv))
+    return _accelerations_geom(mode, y, u_cmd, pv, _geometry_trig(st, ct, s, pv, False), False)
 
 
 @njit(nogil=True)
-def _accelerations_geom(mode, y, u_cmd, pv, geom):
-    """accelerations() from the mechanism terms ``geom`` = geometry(y[1], pv)."""
+def _accelerations_geom(mode, y, u_cmd, pv, geom, basic):
+    """accelerations() from the mechanism terms ``geom`` = geometry(y[1], pv).
+
+    ``basic`` (a compile-time constant; True only when is_basic(pv)): the terms of the
+    optional effects, exactly zero then, are left out (the same numbers, fewer operations).
+    """
+    literally(basic)
     v = y[2]
     w = y[3]
     A, B, C, G1, G2, Jm, guide = geom
@@ -300,24 +341,32 @@ def _accelerations_geom(mode, y, u_cmd, pv, geom):
     gx = pv[P_GX]
     gz = pv[P_GZ]
     ieff = pv[P_I] + Jm
-    speed_drive = pv[P_DRIVE] > 0.5
-    # crank generalized forces
     u_in = pv[P_GAIN] * u_cmd
-    sat = w * (1.0 / GUIDE_EPS)
-    if sat > 1.0:
-        sat = 1.0
-    elif sat < -1.0:
-        sat = -1.0
-    tau_guide = pv[P_TGUIDE] * guide * sat
-    grav_theta = -gz * G1
-    if pv[P_ERRATUM] > 0.5:
-        grav_theta = gz * G1
     damp = pv[P_DAMP]
-    if pv[P_KCMD] > 0.0:    # the motor's damping proportional to the command (fast decay)
-        damp += u_in * pv[P_KCMD]
-    q_theta = u_in - damp * w - tau_guide + grav_theta - gx * A \
-        - C * w * w
-    q_x = -B * w * w - pv[P_VISC] * v - mt * gx
+    # crank generalized forces
+    if basic:
+        # tau_guide, gx A, c v, M_t gx are 0 and grav_theta = -gz G1: the sums below are
+        # those of the general case term by term, without the zeros
+        speed_drive = False
+        tau_guide = 0.0
+        q_theta = u_in - damp * w - gz * G1 - C * w * w
+        q_x = -B * w * w
+    else:
+        speed_drive = pv[P_DRIVE] > 0.5
+        sat = w * (1.0 / GUIDE_EPS)
+        if sat > 1.0:
+            sat = 1.0
+        elif sat < -1.0:
+            sat = -1.0
+        tau_guide = pv[P_TGUIDE] * guide * sat
+        grav_theta = -gz * G1
+        if pv[P_ERRATUM] > 0.5:
+            grav_theta = gz * G1
+        if pv[P_KCMD] > 0.0:    # the motor's damping proportional to the command (fast decay)
+            damp += u_in * pv[P_KCMD]
+        q_theta = u_in - damp * w - tau_guide + grav_theta - gx * A \
+            - C * w * w
+        q_x = -B * w * w - pv[P_VISC] * v - mt * gx
     if mode == STICK:
         vdot = 0.0
         wdot = 0.0 if speed_drive else q_theta / ieff
@@ -338,8 +387,11 @@ def _accelerations_geom(mode, y, u_cmd, pv, geom):
         f_req = A * wdot - q_x
     else:
         s = 1.0 if mode == SLIP_POS else -1.0
-        muk, mus = friction_coefficients(s, pv)
-        muk = slip_coefficient(v, muk, mus, pv)
+        if basic:
+            muk = pv[P_MU]      # no direction dependence, no Stribeck
+        else:
+            muk, mus = friction_coefficients(s, pv)
+            muk = slip_coefficient(v, muk, mus, pv)
         b1 = q_x - s * muk * (mt * gz + G2 * w * w)
         if speed_drive:
             wdot = 0.0
@@ -356,6 +408,9 @@ def _accelerations_geom(mode, y, u_cmd, pv, geom):
     if speed_drive:
         p_in = 0.0
         p_diss = pv[P_VISC] * v * v - f * v
+    elif basic:
+        p_in = u_in * w
+        p_diss = damp * w * w - f * v
     else:
         p_in = u_in * w
         p_diss = damp * w * w + tau_guide * w + pv[P_VISC] * v * v - f * v
@@ -371,17 +426,23 @@ def rhs(mode, y, u_cmd, pv, out):
     """
     if pv[P_MECH] > 0.5:
         return _rhs_acc(y, accelerations(mode, y, u_cmd, pv), out)
-    return rhs_sc(mode, y, u_cmd, pv, out, math.sin(y[1]), math.cos(y[1]))
+    return rhs_sc(mode, y, u_cmd, pv, out, math.sin(y[1]), math.cos(y[1]), False)
 
 
 @njit(nogil=True)
-def rhs_sc(mode, y, u_cmd, pv, out, st, ct):
-    """rhs() with st = sin(y[1]) and ct = cos(y[1]) given (e.g. from sincos_near)."""
-    if pv[P_MECH] > 0.5:
-        return _rhs_acc(y, accelerations(mode, y, u_cmd, pv), out)
-    st, ct, s = _trig_sc(st, ct, pv)
-    return _rhs_acc(y, _accelerations_geom(mode, y, u_cmd, pv, _geometry_trig(st, ct, s, pv)),
-                    out)
+def rhs_sc(mode, y, u_cmd, pv, out, st, ct, basic):
+    """rhs() with st = sin(y[1]) and ct = cos(y[1]) given (e.g. from sincos_near); ``basic``
+    True (a compile-time constant) only when is_basic(pv) (the same numbers, fewer
+    operations)."""
+    literally(basic)
+    if basic:
+        s = _trig_exact(st, pv)
+    else:
+        if pv[P_MECH] > 0.5:
+            return _rhs_acc(y, accelerations(mode, y, u_cmd, pv), out)
+        st, ct, s = _trig_sc(st, ct, pv)
+    geom = _geometry_trig(st, ct, s, pv, basic)
+    return _rhs_acc(y, _accelerations_geom(mode, y, u_cmd, pv, geom, basic), out)
 
 
 @njit(nogil=True)
@@ -421,23 +482,48 @@ def mechanical_energy(y, pv):
 @njit(nogil=True)
 def _energy_trig(y, st, ct, s, pv):
     """mechanical_energy() of the slider-crank from the values of _trig."""
+    rod = _rod_terms(st, ct, s, pv[P_K], pv[P_SMALL] > 0.5, pv)
+    return _energy_rod(y, rod, st, ct, s, pv, False)
+
+
+@njit(nogil=True)
+def _point_energy(mj, y, terms, gx, gz):
+    """(kinetic, potential) energy [J] of a point mass mj moving with the board and the crank
+    at the position terms ``terms`` (_rod_terms)."""
+    v = y[2]
+    w = y[3]
+    xi, dxi, ddxi, eta, deta, ddeta = terms
+    return (0.5 * mj * ((v + dxi * w) ** 2 + (deta * w) ** 2),
+            mj * (gx * (y[0] + xi) + gz * eta))
+
+
+@njit(nogil=True)
+def _energy_rod(y, rod, st, ct, s, pv, basic):
+    """mechanical_energy() of the slider-crank from the slider's _rod_terms ``rod`` (the rod
+    point's, if any, from the values of _trig). ``basic``: see is_basic (gx = 0 and no rod
+    mass: the same sums without their zero terms)."""
+    literally(basic)
     v = y[2]
     w = y[3]
     m = pv[P_MS]
     gx = pv[P_GX]
     gz = pv[P_GZ]
-    small = pv[P_SMALL] > 0.5
-    kin = 0.5 * (pv[P_M] + pv[P_MWHEEL]) * v * v + 0.5 * pv[P_I] * w * w
-    pot = gx * pv[P_M] * y[0]
     frac = pv[P_RODFRAC]
-    for j in range(2):
-        mj = m * (1.0 - frac) if j == 0 else m * frac
-        if mj == 0.0:
-            continue
-        k = pv[P_K] if j == 0 else pv[P_RODK]
-        xi, dxi, ddxi, eta, deta, ddeta = _rod_terms(st, ct, s, k, small, pv)
-        kin += 0.5 * mj * ((v + dxi * w) ** 2 + (deta * w) ** 2)
-        pot += mj * (gx * (y[0] + xi) + gz * eta)
+    kin = 0.5 * (pv[P_M] + pv[P_MWHEEL]) * v * v + 0.5 * pv[P_I] * w * w
+    ms = m * (1.0 - frac)
+    k_s, p_s = _point_energy(ms, y, rod, gx, gz)
+    if basic:
+        return kin + k_s + p_s
+    pot = gx * pv[P_M] * y[0]
+    if ms != 0.0:
+        kin += k_s
+        pot += p_s
+    mr = m * frac
+    if mr != 0.0:
+        k_r, p_r = _point_energy(mr, y, _rod_terms(st, ct, s, pv[P_RODK], pv[P_SMALL] > 0.5,
+                                                   pv), gx, gz)
+        kin += k_r
+        pot += p_r
     return kin + pot
 
 
@@ -450,7 +536,7 @@ def sample(mode, y, u_cmd, pv):
     """
     if pv[P_MECH] > 0.5:
         return _sample_ellipse(mode, y, u_cmd, pv)
-    return sample_sc(mode, y, u_cmd, pv, math.sin(y[1]), math.cos(y[1]))
+    return sample_sc(mode, y, u_cmd, pv, math.sin(y[1]), math.cos(y[1]), False)
 
 
 @njit(nogil=True)
@@ -462,15 +548,22 @@ def _sample_ellipse(mode, y, u_cmd, pv):
 
 
 @njit(nogil=True)
-def sample_sc(mode, y, u_cmd, pv, st, ct):
-    """sample() with st = sin(y[1]) and ct = cos(y[1]) given (e.g. from sincos_near)."""
-    if pv[P_MECH] > 0.5:
-        return _sample_ellipse(mode, y, u_cmd, pv)
-    # one _trig call for all of them (the outputs at 1 kHz cost as much as the steps)
-    st, ct, s = _trig_sc(st, ct, pv)
-    acc = _accelerations_geom(mode, y, u_cmd, pv, _geometry_trig(st, ct, s, pv))
-    x2, z2 = _positions_trig(y, st, ct, s, pv)
-    return acc[2], acc[3], x2, z2, _energy_trig(y, st, ct, s, pv)
+def sample_sc(mode, y, u_cmd, pv, st, ct, basic):
+    """sample() with st = sin(y[1]) and ct = cos(y[1]) given (e.g. from sincos_near); ``basic``
+    as for rhs_sc."""
+    literally(basic)
+    # one _trig call and one of the slider's _rod_terms for all of them (the outputs at 1 kHz
+    # cost as much as the steps)
+    if basic:
+        s = _trig_exact(st, pv)
+    else:
+        if pv[P_MECH] > 0.5:
+            return _sample_ellipse(mode, y, u_cmd, pv)
+        st, ct, s = _trig_sc(st, ct, pv)
+    geom, rod = _geometry_rod(st, ct, s, pv, basic)
+    acc = _accelerations_geom(mode, y, u_cmd, pv, geom, basic)
+    # mass_positions(): the slider's xi, eta
+    return acc[2], acc[3], y[0] + rod[0], rod[3], _energy_rod(y, rod, st, ct, s, pv, basic)
 
 
 @njit(nogil=True)

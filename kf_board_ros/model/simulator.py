@@ -14,7 +14,9 @@ the step is redone exactly to the switching instant, and the new mode is chosen 
 No smoothing (tanh) and no chattering: the board is exactly at rest while it sticks. Loss of
 contact is always recorded as an event; what happens then is the ``contact_loss`` policy.
 
-The compiled kernel ``_integrate`` is the only implementation of the time stepping; the public
+The compiled kernel ``_integrate_impl`` is the only implementation of the time stepping (its
+specialisation ``_integrate_basic`` leaves out the zero terms of the optional effects when all
+of them are at their null values, ``_integrate`` is the general one); the public
 entry points are :func:`simulate` (a whole run with outputs on a time grid) and
 :class:`BoardStepper` (advance step by step, for emulators and the ROS node).
 """
@@ -27,11 +29,11 @@ from typing import NamedTuple
 
 import numpy as np
 
-from kf_board_ros.model._jit import njit
+from kf_board_ros.model._jit import literally, njit
 from kf_board_ros.model.dynamics import (
     accelerations, applied_torque, CONTACT_LITERAL, CONTACT_STOP, FLIGHT, friction_coefficients,
-    mass_positions, MODE_NAMES, P_CONTACT, P_DRIVE, P_SPEED, P_TORQUE, pack, rhs, rhs_sc,
-    sample_sc, sincos_near, SLIP_NEG, SLIP_POS, STICK)
+    is_basic, mass_positions, MODE_NAMES, P_CONTACT, P_DRIVE, P_SPEED, P_TORQUE, pack, rhs,
+    rhs_sc, sample_sc, sincos_near, SLIP_NEG, SLIP_POS, STICK)
 from kf_board_ros.model.errors import ContactLostError, SimulationError
 from kf_board_ros.model.params import BoardParams
 
@@ -236,14 +238,15 @@ def _choose_mode(y, u, pv):
 
 
 @njit(nogil=True)
-def _dp_step(mode, t, y, k1, h, u, pv, ynew, k7, err_vec, work, s0, c0):
+def _dp_step(mode, t, y, k1, h, u, pv, ynew, k7, err_vec, work, s0, c0, basic):
     """One Dormand-Prince 5(4) step of size h from (t, y) with k1 = f(t, y); fills ynew, k7.
 
     ``work`` is scratch space of shape (6, NY); s0, c0 = sin, cos of y[1]: the stages take
     theirs from them (dynamics.sincos_near). Returns (N, F_req) at ynew (from the FSAL stage
     k7), for the guards at the step's end, and sin, cos of ynew[1] (library calls: no drift
-    from step to step).
+    from step to step). ``basic``: the specialisation of the right-hand side (rhs_sc).
     """
+    literally(basic)
     th0 = y[1]
     k2 = work[0]
     k3 = work[1]
@@ -254,33 +257,33 @@ def _dp_step(mode, t, y, k1, h, u, pv, ynew, k7, err_vec, work, s0, c0):
     for i in range(NY):
         yt[i] = y[i] + h * (1.0 / 5.0) * k1[i]
     st, ct = sincos_near(yt[1], th0, s0, c0)
-    rhs_sc(mode, yt, u, pv, k2, st, ct)
+    rhs_sc(mode, yt, u, pv, k2, st, ct, basic)
     for i in range(NY):
         yt[i] = y[i] + h * (3.0 / 40.0 * k1[i] + 9.0 / 40.0 * k2[i])
     st, ct = sincos_near(yt[1], th0, s0, c0)
-    rhs_sc(mode, yt, u, pv, k3, st, ct)
+    rhs_sc(mode, yt, u, pv, k3, st, ct, basic)
     for i in range(NY):
         yt[i] = y[i] + h * (44.0 / 45.0 * k1[i] - 56.0 / 15.0 * k2[i] + 32.0 / 9.0 * k3[i])
     st, ct = sincos_near(yt[1], th0, s0, c0)
-    rhs_sc(mode, yt, u, pv, k4, st, ct)
+    rhs_sc(mode, yt, u, pv, k4, st, ct, basic)
     for i in range(NY):
         yt[i] = y[i] + h * (19372.0 / 6561.0 * k1[i] - 25360.0 / 2187.0 * k2[i]
                             + 64448.0 / 6561.0 * k3[i] - 212.0 / 729.0 * k4[i])
     st, ct = sincos_near(yt[1], th0, s0, c0)
-    rhs_sc(mode, yt, u, pv, k5, st, ct)
+    rhs_sc(mode, yt, u, pv, k5, st, ct, basic)
     for i in range(NY):
         yt[i] = y[i] + h * (9017.0 / 3168.0 * k1[i] - 355.0 / 33.0 * k2[i]
                             + 46732.0 / 5247.0 * k3[i] + 49.0 / 176.0 * k4[i]
                             - 5103.0 / 18656.0 * k5[i])
     st, ct = sincos_near(yt[1], th0, s0, c0)
-    rhs_sc(mode, yt, u, pv, k6, st, ct)
+    rhs_sc(mode, yt, u, pv, k6, st, ct, basic)
     for i in range(NY):
         ynew[i] = y[i] + h * (35.0 / 384.0 * k1[i] + 500.0 / 1113.0 * k3[i]
                               + 125.0 / 192.0 * k4[i] - 2187.0 / 6784.0 * k5[i]
                               + 11.0 / 84.0 * k6[i])
     s7 = math.sin(ynew[1])
     c7 = math.cos(ynew[1])
-    n7, fr7 = rhs_sc(mode, ynew, u, pv, k7, s7, c7)
+    n7, fr7 = rhs_sc(mode, ynew, u, pv, k7, s7, c7, basic)
     for i in range(NY):
         err_vec[i] = h * (71.0 / 57600.0 * k1[i] - 71.0 / 16695.0 * k3[i]
                           + 71.0 / 1920.0 * k4[i] - 17253.0 / 339200.0 * k5[i]
@@ -342,6 +345,10 @@ def _dense_rc(t0, h, y0, rc, t, out):
 def _guard_at(which, mode, t0, y0, f0, t1, y1, f1, t, u, pv, ytmp, work):
     """Guard ``which`` (0: g_a, 1: g_b) on the step's dense output at time t."""
     _dense(t0, y0, f0, t1, y1, f1, work, t, ytmp)
+    if which == 0 and mode == SLIP_POS:     # a slip's g_a is its velocity: no forces needed
+        return ytmp[2]
+    if which == 0 and mode == SLIP_NEG:
+        return -ytmp[2]
     ga, gb = _guards(mode, ytmp, u, pv)
     return ga if which == 0 else gb
 
@@ -483,8 +490,8 @@ def _mode_after_event(kind, mode, y, u, pv):
 def _enter(mode, y, u, pv, k1):
     """Start integrating ``mode`` at y: k1 = f(y), and the guards (g_a, g_b) there (a guard
     arms once it is positive)."""
-    rhs(mode, y, u, pv, k1)
-    return _guards(mode, y, u, pv)
+    n, f_req = rhs(mode, y, u, pv, k1)
+    return _guards_nf(mode, y, n, f_req, pv)
 
 
 @njit(nogil=True, inline='always')
@@ -535,11 +542,12 @@ def _first_event(mode, cross_a, ta, cross_b, tb, t_new):
 
 
 @njit(nogil=True, inline='always')
-def _step_to(mode, t, y, k1, hs, u, pv, ynew, k7, err, work, sy, cy):
+def _step_to(mode, t, y, k1, hs, u, pv, ynew, k7, err, work, sy, cy, basic):
     """Redo the step from (t, y) with size hs >= 0 (to an event): fills ynew and k7 (as
     _dp_step); returns sin, cos of ynew[1]."""
     if hs > 0.0:
-        n7, fr7, s7, c7 = _dp_step(mode, t, y, k1, hs, u, pv, ynew, k7, err, work, sy, cy)
+        n7, fr7, s7, c7 = _dp_step(mode, t, y, k1, hs, u, pv, ynew, k7, err, work, sy, cy,
+                                   basic)
         return s7, c7
     for i in range(NY):
         ynew[i] = y[i]
@@ -591,6 +599,28 @@ def _next_stop(t, t_end, tu):
 @njit(nogil=True)
 def _integrate(y0, mode0, t0, t_end, h_init, input_jumped, pv, torque, rtol, max_steps, out,
                ev):
+    """_integrate_impl() of the general model (any pv)."""
+    return _integrate_impl(y0, mode0, t0, t_end, h_init, input_jumped, pv, torque, rtol,
+                           max_steps, out, ev, False)
+
+
+@njit(nogil=True)
+def _integrate_basic(y0, mode0, t0, t_end, h_init, input_jumped, pv, torque, rtol, max_steps,
+                     out, ev):
+    """_integrate_impl() specialised to the basic model (dynamics.is_basic(pv) must hold): the
+    same numbers as _integrate, without the terms of the optional effects."""
+    return _integrate_impl(y0, mode0, t0, t_end, h_init, input_jumped, pv, torque, rtol,
+                           max_steps, out, ev, True)
+
+
+def _kernel(pv: np.ndarray) -> Callable[..., KernelResult]:
+    """The kernel for the packed parameters pv: _integrate_basic when dynamics.is_basic(pv)."""
+    return _integrate_basic if is_basic(pv) else _integrate
+
+
+@njit(nogil=True)
+def _integrate_impl(y0, mode0, t0, t_end, h_init, input_jumped, pv, torque, rtol, max_steps,
+                    out, ev, basic):
     """Integrate the hybrid model from t0 to t_end.
 
     y0: state at t0; mode0: the mode at t0 (-1: chosen from the state); h_init: the first
@@ -601,9 +631,12 @@ def _integrate(y0, mode0, t0, t_end, h_init, input_jumped, pv, torque, rtol, max
     events to ``ev`` (EventBuffer; the call returns ST_EVENTS_FULL when it is full).
     torque, out and ev come as plain tuples of their fields (tuple(table)): numba dispatches
     a call with plain tuples in ~2 us less than one with named tuples (BoardStepper calls
-    this once per advance).
+    this once per advance). ``basic``: a compile-time constant (literally), True only when
+    dynamics.is_basic(pv): the right-hand side of the steps and outputs leaves out the terms
+    of the optional effects (zero then; the events keep the general code).
     Returns a KernelResult.
     """
+    literally(basic)
     torque = TorqueTable(*torque)
     ev = EventBuffer(*ev)
     atol = np.empty(NY)
@@ -668,7 +701,8 @@ def _integrate(y0, mode0, t0, t_end, h_init, input_jumped, pv, torque, rtol, max
             u = _input(t, torque, pv)
             rhs(mode, y, u, pv, k1)
             continue
-        n7, fr7, s7, c7 = _dp_step(mode, t, y, k1, h_use, u, pv, ynew, k7, err, work, sy, cy)
+        n7, fr7, s7, c7 = _dp_step(mode, t, y, k1, h_use, u, pv, ynew, k7, err, work, sy, cy,
+                                   basic)
         n_steps += 1
         e = _error_norm(err, y, ynew, atol, rtol)
         if e > 1.0 or not math.isfinite(e):
@@ -695,7 +729,8 @@ def _integrate(y0, mode0, t0, t_end, h_init, input_jumped, pv, torque, rtol, max
         kind, t_ev = _first_event(mode, cross_a, ta, cross_b, tb, t_new)
         if kind >= 0:
             # redo the step exactly to the event
-            s7, c7 = _step_to(mode, t, y, k1, t_ev - t, u, pv, ynew, k7, err, work, sy, cy)
+            s7, c7 = _step_to(mode, t, y, k1, t_ev - t, u, pv, ynew, k7, err, work, sy, cy,
+                              basic)
             t_new = t_ev
             hit_stop = False
         # outputs within (t, t_new] (here, not in a helper: one taking these 14 arrays made a
@@ -716,7 +751,7 @@ def _integrate(y0, mode0, t0, t_end, h_init, input_jumped, pv, torque, rtol, max
             if mode == STICK:
                 ytmp[2] = 0.0
             st, ct = sincos_near(ytmp[1], y[1], sy, cy)
-            nn, ff, x2, z2, en = sample_sc(mode, ytmp, u, pv, st, ct)
+            nn, ff, x2, z2, en = sample_sc(mode, ytmp, u, pv, st, ct, basic)
             for i in range(NY):
                 out_y[n_out, i] = ytmp[i]
             out_mode[n_out] = mode
@@ -905,6 +940,7 @@ def simulate(params: BoardParams, t_end: float, *, dt_out: float = 1e-3,
     y = _initial_state(params) if y0 is None else np.asarray(y0, dtype=float).copy()
     out = _outputs(t_out)
     cap = _EVENTS_BASE + int(_EVENTS_PER_S * t_end)
+    kernel = _kernel(pv)
     evs: list[EventBuffer] = []
     t = 0.0
     mode = -1
@@ -915,8 +951,8 @@ def simulate(params: BoardParams, t_end: float, *, dt_out: float = 1e-3,
     # the first output (t = 0) is the initial state
     while True:
         ev = _event_buffer(cap)
-        res = _integrate(y, mode, t, float(t_end), h, False, pv, tuple(table), rtol,
-                         max_steps, tuple(a[done:] for a in out), tuple(ev))
+        res = kernel(y, mode, t, float(t_end), h, False, pv, tuple(table), rtol, max_steps,
+                     tuple(a[done:] for a in out), tuple(ev))
         t, y, mode, h = res.t, res.y, res.mode, res.h
         done += res.n_out
         steps += res.n_steps
@@ -968,6 +1004,7 @@ class BoardStepper:
                  y0: np.ndarray | None = None) -> None:
         self._params = params
         self._pv = pack(params)
+        self._kernel = _kernel(self._pv)
         self._rtol = rtol
         self._y = _initial_state(params) if y0 is None else np.asarray(y0, float).copy()
         self._t = 0.0
@@ -1007,8 +1044,8 @@ class BoardStepper:
         t_end = self._t + dt
         while True:
             torque, out, ev = self._buffers
-            res = _integrate(self._y, self._mode, self._t, t_end, self._h, jumped, self._pv,
-                             torque, self._rtol, _STEPPER_MAX_STEPS, out, ev)
+            res = self._kernel(self._y, self._mode, self._t, t_end, self._h, jumped,
+                               self._pv, torque, self._rtol, _STEPPER_MAX_STEPS, out, ev)
             jumped = False        # a resume after a full event buffer: the same input
             self._t, self._y, self._mode, self._h = (float(res.t), res.y, int(res.mode),
                                                      float(res.h))
