@@ -107,9 +107,9 @@ class TorqueTable(NamedTuple):
 
 
 class Outputs(NamedTuple):
-    """The kernel's output buffers on the grid t [s] (shape (n,)): state y (n, NY), mode,
-    normal force [N], friction on the board [N], slider centre x2, z2 [m], mechanical energy
-    [J]."""
+    """The kernel's output buffers on the grid t [s] (shape (n,)): state y (NY, n: one row per
+    component), mode, normal force [N], friction on the board [N], slider centre x2, z2 [m],
+    mechanical energy [J]."""
 
     t: np.ndarray
     y: np.ndarray
@@ -153,10 +153,24 @@ def _event_buffer(cap: int) -> EventBuffer:
                        np.zeros((cap, NY)))
 
 
-def _outputs(t_out: np.ndarray) -> Outputs:
-    n = t_out.shape[0]
-    return Outputs(t_out, np.zeros((n, NY)), np.zeros(n, dtype=np.int64),
-                   *(np.zeros(n) for _ in range(5)))
+# rows of the output block (_output_block): the state, then these; the last, the output times
+# when simulate() makes the grid
+_ROW_MODE, _ROW_NORMAL, _ROW_FRICTION, _ROW_X2, _ROW_Z2, _ROW_ENERGY, _ROW_TORQUE, _ROW_T = (
+    range(NY, NY + 8))
+
+
+def _output_block(n: int) -> np.ndarray:
+    """One uninitialised (NY + 8, n) block for all outputs of n samples (the kernel writes
+    them; the Trajectory's arrays are its rows). One allocation instead of 15: freed and
+    allocated again run after run, it stays in the heap, where 15 arrays were mapped afresh
+    each time (~400 page faults per 10 s at 1 kHz, 1-2 ms of a 5 ms run on a VM)."""
+    return np.empty((_ROW_T + 1, n))
+
+
+def _outputs(t_out: np.ndarray, block: np.ndarray) -> Outputs:
+    """The kernel's Outputs on the grid t_out in the rows of an _output_block."""
+    return Outputs(t_out, block[:NY], block[_ROW_MODE].view(np.int64), block[_ROW_NORMAL],
+                   block[_ROW_FRICTION], block[_ROW_X2], block[_ROW_Z2], block[_ROW_ENERGY])
 
 
 # --------------------------------------------------------------------------- kernel pieces
@@ -598,19 +612,19 @@ def _next_stop(t, t_end, tu):
 
 @njit(nogil=True)
 def _integrate(y0, mode0, t0, t_end, h_init, input_jumped, pv, torque, rtol, max_steps, out,
-               ev):
+               i_out, ev):
     """_integrate_impl() of the general model (any pv)."""
     return _integrate_impl(y0, mode0, t0, t_end, h_init, input_jumped, pv, torque, rtol,
-                           max_steps, out, ev, False)
+                           max_steps, out, i_out, ev, False)
 
 
 @njit(nogil=True)
 def _integrate_basic(y0, mode0, t0, t_end, h_init, input_jumped, pv, torque, rtol, max_steps,
-                     out, ev):
+                     out, i_out, ev):
     """_integrate_impl() specialised to the basic model (dynamics.is_basic(pv) must hold): the
     same numbers as _integrate, without the terms of the optional effects."""
     return _integrate_impl(y0, mode0, t0, t_end, h_init, input_jumped, pv, torque, rtol,
-                           max_steps, out, ev, True)
+                           max_steps, out, i_out, ev, True)
 
 
 def _kernel(pv: np.ndarray) -> Callable[..., KernelResult]:
@@ -620,14 +634,15 @@ def _kernel(pv: np.ndarray) -> Callable[..., KernelResult]:
 
 @njit(nogil=True)
 def _integrate_impl(y0, mode0, t0, t_end, h_init, input_jumped, pv, torque, rtol, max_steps,
-                    out, ev, basic):
+                    out, i_out, ev, basic):
     """Integrate the hybrid model from t0 to t_end.
 
     y0: state at t0; mode0: the mode at t0 (-1: chosen from the state); h_init: the first
     step size to try (<= 0: H_START); ``input_jumped``: the input changed at t0 (a stepper's
     new torque), so mode0 is re-checked as at a table breakpoint. pv: dynamics.pack();
     torque: the TorqueTable; max_steps: limit of the steps of this call.
-    Outputs on the grid out.t (increasing, within (t0, t_end]) go to ``out`` (Outputs), the
+    Outputs on the grid out.t (increasing; those from index i_out on within [t0, t_end]) go to
+    ``out`` (Outputs) from index i_out on (KernelResult.n_out: how many were written), the
     events to ``ev`` (EventBuffer; the call returns ST_EVENTS_FULL when it is full).
     torque, out and ev come as plain tuples of their fields (tuple(table)): numba dispatches
     a call with plain tuples in ~2 us less than one with named tuples (BoardStepper calls
@@ -684,10 +699,11 @@ def _integrate_impl(y0, mode0, t0, t_end, h_init, input_jumped, pv, torque, rtol
     n_rej = 0
     log_e_old = math.log(_ERR_OLD_START)
     zeno = 0
-    n_out = 0
+    n_out = i_out       # the next output sample to write
     while t < t_end:
         if n_steps >= max_steps:
-            return KernelResult(ST_STEP_UNDERFLOW, t, y, mode, n_out, n_ev, h, n_steps, n_rej)
+            return KernelResult(ST_STEP_UNDERFLOW, t, y, mode, n_out - i_out, n_ev, h, n_steps,
+                                n_rej)
         # the step must not cross the end nor an input breakpoint
         t_stop = _next_stop(t, t_end, tu)
         hit_stop = False
@@ -709,7 +725,7 @@ def _integrate_impl(y0, mode0, t0, t_end, h_init, input_jumped, pv, torque, rtol
             n_rej += 1
             h = _h_rejected(h_use, e)
             if h < _H_MIN:
-                return KernelResult(ST_STEP_UNDERFLOW, t, y, mode, n_out, n_ev, h, n_steps,
+                return KernelResult(ST_STEP_UNDERFLOW, t, y, mode, n_out - i_out, n_ev, h, n_steps,
                                     n_rej)
             continue
         t_new = t + h_use
@@ -753,7 +769,7 @@ def _integrate_impl(y0, mode0, t0, t_end, h_init, input_jumped, pv, torque, rtol
             st, ct = sincos_near(ytmp[1], y[1], sy, cy)
             nn, ff, x2, z2, en = sample_sc(mode, ytmp, u, pv, st, ct, basic)
             for i in range(NY):
-                out_y[n_out, i] = ytmp[i]
+                out_y[i, n_out] = ytmp[i]
             out_mode[n_out] = mode
             out_n[n_out] = nn
             out_f[n_out] = ff
@@ -776,18 +792,20 @@ def _integrate_impl(y0, mode0, t0, t_end, h_init, input_jumped, pv, torque, rtol
             mode = _mode_after_event(kind, old, y, u, pv)
             if mode == _STOP:
                 n_ev = _record(ev, n_ev, t, kind, old, old, y)
-                return KernelResult(ST_CONTACT_STOP, t, y, old, n_out, n_ev, h, n_steps, n_rej)
+                return KernelResult(ST_CONTACT_STOP, t, y, old, n_out - i_out, n_ev, h, n_steps,
+                                    n_rej)
             if mode == STICK:
                 y[2] = 0.0
             n_ev = _record(ev, n_ev, t, kind, old, mode, y)
             zeno += 1
             if zeno > ZENO_MAX_SWITCHES:
-                return KernelResult(ST_ZENO, t, y, mode, n_out, n_ev, h, n_steps, n_rej)
+                return KernelResult(ST_ZENO, t, y, mode, n_out - i_out, n_ev, h, n_steps, n_rej)
             ga, gb = _enter(mode, y, u, pv, k1)
             arm_a = ga > 0.0
             arm_b = gb > 0.0
             if n_ev >= ev.t.shape[0]:
-                return KernelResult(ST_EVENTS_FULL, t, y, mode, n_out, n_ev, h, n_steps, n_rej)
+                return KernelResult(ST_EVENTS_FULL, t, y, mode, n_out - i_out, n_ev, h, n_steps,
+                                    n_rej)
         else:
             ga = ga_new
             gb = gb_new
@@ -802,7 +820,7 @@ def _integrate_impl(y0, mode0, t0, t_end, h_init, input_jumped, pv, torque, rtol
                     # a jump of the input may leave the mode invalid: re-choose
                     new, n_ev = _apply_jump(mode, y, u, pv, t, ev, n_ev)
                     if new == _STOP:
-                        return KernelResult(ST_CONTACT_STOP, t, y, mode, n_out, n_ev, h,
+                        return KernelResult(ST_CONTACT_STOP, t, y, mode, n_out - i_out, n_ev, h,
                                             n_steps, n_rej)
                     mode = new
                     ga, gb = _enter(mode, y, u, pv, k1)
@@ -812,7 +830,7 @@ def _integrate_impl(y0, mode0, t0, t_end, h_init, input_jumped, pv, torque, rtol
             h = max(h, h_next) if hit_stop else h_next
         if speed_drive:
             y[3] = pv[P_SPEED]
-    return KernelResult(ST_DONE, t, y, mode, n_out, n_ev, h, n_steps, n_rej)
+    return KernelResult(ST_DONE, t, y, mode, n_out - i_out, n_ev, h, n_steps, n_rej)
 
 
 # --------------------------------------------------------------------------- results
@@ -932,13 +950,16 @@ def simulate(params: BoardParams, t_end: float, *, dt_out: float = 1e-3,
     table = _torque_table(torque, 0.0, t_end, interp)
     if t_out is None:
         n = int(math.floor(t_end / dt_out + GRID_EPS)) + 1
-        t_out = np.arange(n) * dt_out
-    t_out = np.ascontiguousarray(t_out, dtype=float)
+        block = _output_block(n)
+        t_out = np.multiply(np.arange(n), dt_out, out=block[_ROW_T])
+    else:
+        t_out = np.ascontiguousarray(t_out, dtype=float)
+        block = _output_block(t_out.shape[0])
     if t_out.size and (t_out[0] < 0 or t_out[-1] > t_end + _GRID_END_EPS
                        or np.any(np.diff(t_out) < 0)):
         raise SimulationError('t_out must be increasing within [0, t_end]')
     y = _initial_state(params) if y0 is None else np.asarray(y0, dtype=float).copy()
-    out = _outputs(t_out)
+    out = _outputs(t_out, block)
     cap = _EVENTS_BASE + int(_EVENTS_PER_S * t_end)
     kernel = _kernel(pv)
     evs: list[EventBuffer] = []
@@ -952,7 +973,7 @@ def simulate(params: BoardParams, t_end: float, *, dt_out: float = 1e-3,
     while True:
         ev = _event_buffer(cap)
         res = kernel(y, mode, t, float(t_end), h, False, pv, tuple(table), rtol, max_steps,
-                     tuple(a[done:] for a in out), tuple(ev))
+                     tuple(out), done, tuple(ev))
         t, y, mode, h = res.t, res.y, res.mode, res.h
         done += res.n_out
         steps += res.n_steps
@@ -970,25 +991,21 @@ def simulate(params: BoardParams, t_end: float, *, dt_out: float = 1e-3,
             raise SimulationError(f'step size underflow or step limit at t = {t:.9f} s')
         break
     events = Events(*(np.concatenate([e[i] for e in evs]) for i in range(5)))
-    ys = out.y[:done]
-    return Trajectory(t=t_out[:done], x1=ys[:, 0].copy(), v=ys[:, 2].copy(),
-                      theta=ys[:, 1].copy(), omega=ys[:, 3].copy(), x2=out.x2[:done],
-                      z2=out.z2[:done], normal=out.normal[:done], friction=out.friction[:done],
-                      mode=out.mode[:done], torque=_torques(t_out[:done], table, pv),
-                      work_in=ys[:, 4].copy(), work_diss=ys[:, 5].copy(),
-                      energy=out.energy[:done], events=events, params=params, n_steps=steps,
-                      n_rejected=rejected)
+    ys = out.y[:, :done]
+    torques = block[_ROW_TORQUE, :done]
+    _torques(t_out[:done], table, pv, torques)
+    return Trajectory(t=t_out[:done], x1=ys[0], v=ys[2], theta=ys[1], omega=ys[3],
+                      x2=out.x2[:done], z2=out.z2[:done], normal=out.normal[:done],
+                      friction=out.friction[:done], mode=out.mode[:done], torque=torques,
+                      work_in=ys[4], work_diss=ys[5], energy=out.energy[:done], events=events,
+                      params=params, n_steps=steps, n_rejected=rejected)
 
 
 @njit(nogil=True)
-def _torques(t, table, pv):
-    """Commanded torque on the output grid (from the TorqueTable)."""
-    if table.t.shape[0] == 0:
-        return np.full(t.shape[0], pv[P_TORQUE])
-    torque = np.empty(t.shape[0])
+def _torques(t, table, pv, torque):
+    """Commanded torque on the output grid t (from the TorqueTable) into ``torque``."""
     for i in range(t.shape[0]):
         torque[i] = _input(t[i], table, pv)
-    return torque
 
 
 class BoardStepper:
@@ -1010,7 +1027,7 @@ class BoardStepper:
         self._t = 0.0
         self._mode = -1
         self._h = H_START
-        self._no_outputs = _outputs(np.zeros(0))
+        self._no_outputs = _outputs(np.zeros(0), _output_block(0))
         self._ev = _event_buffer(_STEPPER_EVENTS)
         self._table = TorqueTable(np.zeros(1), np.zeros(1), 0)     # the held torque from _t
         # the kernel's buffers as it takes them (plain tuples of the same arrays)
@@ -1045,7 +1062,7 @@ class BoardStepper:
         while True:
             torque, out, ev = self._buffers
             res = self._kernel(self._y, self._mode, self._t, t_end, self._h, jumped,
-                               self._pv, torque, self._rtol, _STEPPER_MAX_STEPS, out, ev)
+                               self._pv, torque, self._rtol, _STEPPER_MAX_STEPS, out, 0, ev)
             jumped = False        # a resume after a full event buffer: the same input
             self._t, self._y, self._mode, self._h = (float(res.t), res.y, int(res.mode),
                                                      float(res.h))
