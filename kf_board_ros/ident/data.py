@@ -37,7 +37,9 @@ class FitData:
     tb, x1: board stamps and board marker x (n_b,); ts, sx, sz: slider stamps and slider
     marker x, z (n_s,); te, theta: encoder stamps and crank angle (n_e,);
     tu, uu: torque command table (change points, ZOH) [s], [N m] (empty if no command log);
-    t_ref: absolute stamp of relative 0 [s]; source: where the data came from.
+    t_ref: absolute stamp of relative 0 [s]; source: where the data came from;
+    takes: several takes of one board on one time axis (kf_board_ros.ident.measurement.Take
+    each, see ``join_takes`` there), empty for one recording.
     """
 
     tb: np.ndarray
@@ -51,6 +53,7 @@ class FitData:
     uu: np.ndarray
     t_ref: float = 0.0
     source: str = ''
+    takes: tuple = ()
 
     @property
     def t_start(self) -> float:
