@@ -51,8 +51,9 @@ from kf_board_ros.model.params import BoardParams, field_names
 from kf_board_ros.model.simulator import simulate
 
 __all__ = ['ChannelTrace', 'command_steps', 'default_free', 'DEFAULT_BOUNDS', 'Direction',
-           'end_state', 'fit', 'FitOptions', 'FitResult', 'LINEAR_SCALE', 'MEASUREMENT_PARAMS',
-           'predict', 'SCALE_GROUP', 'scale_anchors', 'score', 'STEP_SETTLE', 'window_edges']
+           'end_state', 'fit', 'FitOptions', 'FitResult', 'heldout_traces', 'join_traces',
+           'LINEAR_SCALE', 'MEASUREMENT_PARAMS', 'predict', 'SCALE_GROUP', 'scale_anchors',
+           'score', 'STEP_SETTLE', 'window_edges']
 
 DEFAULT_OFFSETS = MEASUREMENT_PARAMS
 #: parameters that scale together with the masses (the equations are homogeneous in them)
@@ -231,10 +232,16 @@ class _Space:
         return lo, hi
 
 
+def _base_name(name: str) -> str:
+    """A take's own measurement offset (``<offset>@<k>``) -> the offset's name."""
+    base, sep, _ = name.partition('@')
+    return base if sep and base in MEASUREMENT_PARAMS else name
+
+
 def _start_value(name: str, params0: BoardParams, start: Mapping[str, float]) -> float:
     if name in start:
         return float(start[name])
-    if name in MEASUREMENT_PARAMS:
+    if _base_name(name) in MEASUREMENT_PARAMS:
         return 0.0
     if name == 'mu_s':
         return params0.mu_static
@@ -249,13 +256,13 @@ def _space(free: Mapping[str, tuple[float, float] | None], params0: BoardParams,
     known = set(field_names()) | set(MEASUREMENT_PARAMS)
     names, logs, scales, los, his, z0 = [], [], [], [], [], []
     for name, bounds in free.items():
-        if name not in known:
+        if _base_name(name) not in known:
             raise FitError(f'{name}: not a BoardParams field nor a measurement parameter '
                            f'{MEASUREMENT_PARAMS}')
         if bounds is None:
-            if name not in DEFAULT_BOUNDS:
+            if _base_name(name) not in DEFAULT_BOUNDS:
                 raise FitError(f'{name}: no default bounds, give (lo, hi)')
-            bounds = DEFAULT_BOUNDS[name]
+            bounds = DEFAULT_BOUNDS[_base_name(name)]
         try:
             lo, hi = (float(b) for b in bounds)
         except (TypeError, ValueError) as err:
@@ -272,7 +279,7 @@ def _space(free: Mapping[str, tuple[float, float] | None], params0: BoardParams,
             scale = 1.0
             z = math.log(value)
         else:
-            scale = LINEAR_SCALE.get(name, max(abs(value), (hi - lo) / 20.0))
+            scale = LINEAR_SCALE.get(_base_name(name), max(abs(value), (hi - lo) / 20.0))
             z = value / scale
         names.append(name)
         logs.append(use_log)
@@ -308,7 +315,7 @@ class _Problem:
         self.priors = tuple(priors)
         self.rtol = rtol
         self.executor = executor
-        self.model_names = [n for n in space.names if n not in MEASUREMENT_PARAMS
+        self.model_names = [n for n in space.names if _base_name(n) not in MEASUREMENT_PARAMS
                             and n != 'sensor_latency']
         self.constant = data.constant_torque
         self.failures = 0
@@ -367,6 +374,7 @@ class _Problem:
         meas = {n: float(values.get(n, 0.0)) for n in MEASUREMENT_PARAMS}
         meas['sensor_latency'] = float(values.get('sensor_latency',
                                                   self.params0.sensor_latency))
+        meas.update({n: float(v) for n, v in values.items() if '@' in n})
         if 'mu_s' in changes or self.params0.mu_s is not None:
             mu = changes.get('mu', self.params0.mu)
             mus = changes.get('mu_s', self.params0.mu_static)
@@ -629,6 +637,9 @@ def _setup(data: FitData, params0: BoardParams,
     free = dict(default_free(data, params0) if free is None else free)
     for name in opts.offsets:
         free.setdefault(name, None)
+    for name in mm.take_offset_names(data):   # every later take has its own offsets
+        if _base_name(name) in opts.offsets:
+            free.setdefault(name, None)
     if not free:
         raise FitError('nothing to fit: the free parameter set is empty')
     space = _space(free, params0, opts.start or {})
@@ -782,30 +793,73 @@ def fit(data: FitData | object, params0: BoardParams,
             executor.shutdown(wait=True)
 
 
-def end_state(result: FitResult, data: FitData) -> tuple[float, np.ndarray]:
-    """Time [s] and model state (x1, theta, v, omega, 0, 0) at the end of the fitted span."""
-    ws, a, b, we = result.shooting[-1]
-    y6 = mm.model_state(result.window_states[-1], result.measurement)
-    tr = simulate(result.params, b - ws, t_out=np.array([b - ws]),
-                     torque=mm.torque_table(data, ws), interp='zoh', rtol=result.rtol, y0=y6)
+def end_state(result: FitResult, data: FitData, take: int | None = None
+              ) -> tuple[float, np.ndarray]:
+    """Time [s] and model state (x1, theta, v, omega, 0, 0) at the end of the fitted span (of
+    take ``take``'s fitted span in a joint recording; None: the last window's)."""
+    k = len(result.shooting) - 1
+    if take is not None:
+        mine = [i for i, sp in enumerate(result.shooting) if mm.take_index(data, sp[1]) == take]
+        if not mine:
+            raise FitError(f'take {take}: no fitted window')
+        k = mine[-1]
+    ws, a, b, we = result.shooting[k]
+    kt = mm.take_index(data, a)
+    meas = mm.take_measurement(result.measurement, kt)
+    y6 = mm.model_state(result.window_states[k], meas)
+    tr = simulate(mm.take_params(data, result.params, a), b - ws, t_out=np.array([b - ws]),
+                  torque=mm.torque_table(data, ws), interp='zoh', rtol=result.rtol, y0=y6)
     return b, np.array([tr.x1[-1], tr.theta[-1], tr.v[-1], tr.omega[-1], 0.0, 0.0])
 
 
-def predict(result: FitResult, data: FitData, t0: float, y0: np.ndarray
-            ) -> dict[str, ChannelTrace]:
+def predict(result: FitResult, data: FitData, t0: float, y0: np.ndarray,
+            t_hi: float = math.inf) -> dict[str, ChannelTrace]:
     """Free-run simulation from state y0 (6,) at time t0 [s] over the samples of ``data``
-    after t0 (the identified parameters and measurement offsets): one ChannelTrace per channel.
+    after t0 (and before t_hi [s]; the identified parameters and measurement offsets): one
+    ChannelTrace per channel.
     """
-    return mm.free_run(data, result.params, result.measurement, t0, y0, result.rtol)
+    return mm.free_run(data, result.params, result.measurement, t0, y0, result.rtol, t_hi)
+
+
+def heldout_traces(result: FitResult, data: FitData) -> list[dict[str, ChannelTrace]]:
+    """The free runs from the end of the fitted span over ``data``'s later samples: one per
+    take of a joint recording (each from the end of its own fitted span, over its own later
+    samples), one for a single recording."""
+    if len(data.takes) < 2:
+        t0, y0 = end_state(result, data)
+        return [predict(result, data, t0, y0)]
+    out = []
+    for k, (lo, hi) in enumerate(mm.take_spans(data)):
+        t0, y0 = end_state(result, data, mm.take_index(data, lo))
+        out.append(predict(result, data, t0, y0, hi + 1e-9))
+    return out
+
+
+def join_traces(traces: Sequence[dict[str, ChannelTrace]]) -> dict[str, ChannelTrace]:
+    """Per-take traces (:func:`heldout_traces`) as one trace per channel."""
+    if len(traces) == 1:
+        return traces[0]
+    return {c: ChannelTrace(np.concatenate([tr[c].t for tr in traces]),
+                            np.concatenate([tr[c].y for tr in traces]),
+                            np.concatenate([tr[c].yhat for tr in traces]),
+                            None if traces[0][c].ref is None else
+                            np.concatenate([tr[c].ref for tr in traces]))
+            for c in CHANNELS}
 
 
 def score(result: FitResult, data: FitData) -> dict[str, dict[str, float]]:
     """Held-out score: free run from the end of the fitted span over ``data``'s later samples.
 
     Returns {'fit_percent': {channel: NRMSE fit %}, 'rmse': {channel: RMSE}} and keeps the
-    traces out (use :func:`predict` for them).
+    traces out (use :func:`predict` for them). A joint recording (several takes): each take
+    is predicted from the end of its own fitted span, the scores pool every take's samples,
+    and ``'takes'`` holds the per-take scores in take order.
     """
-    t0, y0 = end_state(result, data)
-    traces = predict(result, data, t0, y0)
-    return {'fit_percent': {c: tr.nrmse_fit() for c, tr in traces.items()},
-            'rmse': {c: tr.rmse() for c, tr in traces.items()}}
+    per_take = heldout_traces(result, data)
+    traces = join_traces(per_take)
+    out = {'fit_percent': {c: tr.nrmse_fit() for c, tr in traces.items()},
+           'rmse': {c: tr.rmse() for c, tr in traces.items()}}
+    if len(per_take) > 1:
+        out['takes'] = [{'fit_percent': {c: tr.nrmse_fit() for c, tr in t.items()},
+                         'rmse': {c: tr.rmse() for c, tr in t.items()}} for t in per_take]
+    return out

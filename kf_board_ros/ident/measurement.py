@@ -19,6 +19,14 @@ Shooting windows (:func:`shooting_windows`): the data are cut at :func:`window_e
 owns the samples in [a, b) and is simulated over [ws, we] = [a - pad, b + pad] from its own
 state (x1 marker [m], theta encoder [rad], v [m/s], omega [rad/s]) at ws (:data:`STATE_NAMES`).
 
+Several takes of one board (:func:`join_takes`) share one time axis, takes TAKE_GAP apart:
+each keeps its own window states and its own offsets (``<offset>@<k>`` for take k >= 1), no
+window spans two takes, and a take recorded with the board turned around (heading -1, from the
+board's yaw in the mocap frame relative to the first take's) has its x channels mirrored into
+the board frame. The floor turns with the mocap frame, not with the board: in take k the model
+runs with ``floor_slope`` times its heading (:func:`take_params`); a direction-dependent
+friction, a property of the board, is the same in every take.
+
 Residual layout (:class:`Layout`), the same for the fit and everything that reads its result:
 per window, in window order, the whitened residuals (prediction - data) / sigma of its x1,
 slider_x, slider_z and theta samples (each in sample order); then the prior residuals
@@ -37,7 +45,7 @@ import numpy as np
 
 from kf_board_ros.ident.calibration import CalibrationResult
 from kf_board_ros.ident.data import CHANNELS, FitData
-from kf_board_ros.ident.errors import FitError
+from kf_board_ros.ident.errors import DataError, FitError
 from kf_board_ros.model import registry
 from kf_board_ros.model.errors import ModelError
 from kf_board_ros.model.params import BoardParams
@@ -95,11 +103,202 @@ class ChannelTrace:
 # --------------------------------------------------------------------------- measurement
 def measurement(meas: Mapping[str, float] | None, params: BoardParams) -> dict[str, float]:
     """The measurement parameters complete: offsets missing from ``meas`` are 0, a missing
-    ``sensor_latency`` is ``params.sensor_latency``."""
+    ``sensor_latency`` is ``params.sensor_latency``; the offsets of later takes
+    (``<offset>@<k>``) are kept."""
     meas = meas or {}
     out = {n: float(meas.get(n, 0.0)) for n in MEASUREMENT_PARAMS}
     out['sensor_latency'] = float(meas.get('sensor_latency', params.sensor_latency))
+    out.update({n: float(v) for n, v in meas.items() if '@' in n})
     return out
+
+
+# --------------------------------------------------------------------------- several takes
+#: time [s] between two takes joined on one axis (more than any window, pad or local fit)
+TAKE_GAP = 10.0
+#: a take whose board yaw differs from the first take's by more than this (and less than
+#: 180 deg minus it) is neither the same heading nor turned around [deg]
+HEADING_TOLERANCE_DEG = 45.0
+
+
+@dataclasses.dataclass(frozen=True)
+class Take:
+    """One take of a joint recording (:func:`join_takes`).
+
+    t_lo, t_hi: its first and last sample on the joint time axis [s]; shift: added to its own
+    relative times [s]; heading: +1 (the board walks along the mocap x axis as in the first
+    take) or -1 (turned around: x channels mirrored into the board frame); yaw: the board's
+    yaw in the mocap frame [rad] (nan: unknown); heading_from: 'yaw' (the mocap pose),
+    'given' (set by the caller) or 'assumed' (+1, no usable orientation); source.
+    """
+
+    t_lo: float
+    t_hi: float
+    shift: float
+    heading: int
+    yaw: float
+    heading_from: str
+    source: str
+
+    def as_dict(self) -> dict:
+        """Plain dict (yaw in degrees)."""
+        return {'source': self.source, 'heading': self.heading,
+                'yaw_deg': math.degrees(self.yaw) if math.isfinite(self.yaw) else None,
+                'heading_from': self.heading_from, 'span_s': [self.t_lo, self.t_hi],
+                'duration_s': self.t_hi - self.t_lo}
+
+
+def board_yaw(orientation: np.ndarray) -> float:
+    """The board's yaw about z in the mocap frame [rad] from its pose quaternions (n, 4)
+    (x, y, z, w): the circular mean over the valid ones (norm > 0.5); nan when none is."""
+    q = np.asarray(orientation, dtype=float).reshape(-1, 4)
+    norm = np.linalg.norm(q, axis=1)
+    ok = np.isfinite(norm) & (norm > 0.5)
+    if not ok.any():
+        return math.nan
+    x, y, z, w = (q[ok] / norm[ok, None]).T
+    yaw = np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+    return float(math.atan2(np.mean(np.sin(yaw)), np.mean(np.cos(yaw))))
+
+
+def headings(yaws: Sequence[float], given: Sequence[int | None] | None = None
+             ) -> list[tuple[int, str]]:
+    """(heading, where from) per take: given (+1 / -1) where ``given`` says, else +1 for the
+    same yaw as the first take with a yaw, -1 for one turned around (within
+    HEADING_TOLERANCE_DEG); +1 'assumed' without a usable yaw. A take turned sideways:
+    DataError (the board would walk across the x axis the model measures)."""
+    given = list(given) if given is not None else [None] * len(yaws)
+    ref = next((y for y in yaws if math.isfinite(y)), math.nan)
+    out = []
+    for k, (yaw, g) in enumerate(zip(yaws, given)):
+        if g is not None:
+            if g not in (1, -1):
+                raise DataError(f'take {k}: heading must be +1 or -1, got {g!r}')
+            out.append((int(g), 'given'))
+            continue
+        if not (math.isfinite(yaw) and math.isfinite(ref)):
+            out.append((1, 'assumed'))
+            continue
+        d = math.degrees(math.atan2(math.sin(yaw - ref), math.cos(yaw - ref)))
+        if abs(d) <= HEADING_TOLERANCE_DEG:
+            out.append((1, 'yaw'))
+        elif abs(d) >= 180.0 - HEADING_TOLERANCE_DEG:
+            out.append((-1, 'yaw'))
+        else:
+            raise DataError(f'take {k}: the board yaw differs from the first take\'s by '
+                            f'{d:.0f} deg: neither the same heading nor turned around (give '
+                            'the heading explicitly)')
+    return out
+
+
+def join_takes(parts: Sequence[FitData], yaws: Sequence[float] | None = None,
+               given: Sequence[int | None] | None = None) -> FitData:
+    """Several takes of one board as one FitData: take k's times shifted to begin TAKE_GAP
+    after take k-1 ends, its board and slider x mirrored (x -> -x) where its heading is -1
+    (:func:`headings` from ``yaws``, the board yaw per take [rad], or ``given``), the command
+    tables concatenated (all takes with one, or none), ``takes`` set (:class:`Take`)."""
+    if not parts:
+        raise DataError('join_takes: no take given')
+    yaws = list(yaws) if yaws is not None else [math.nan] * len(parts)
+    if len(yaws) != len(parts) or (given is not None and len(given) != len(parts)):
+        raise DataError(f'join_takes: {len(parts)} takes but {len(yaws)} yaws / headings')
+    with_cmd = [p.uu.size > 0 for p in parts]
+    if any(with_cmd) and not all(with_cmd):
+        raise DataError('join_takes: some takes have a torque command log and others do not: '
+                        + ', '.join(p.source for p, c in zip(parts, with_cmd) if not c))
+    head = headings(yaws, given)
+    cols = {k: [] for k in ('tb', 'x1', 'ts', 'sx', 'sz', 'te', 'theta', 'tu', 'uu')}
+    takes = []
+    t_next = parts[0].t_start
+    for k, (p, (h, frm)) in enumerate(zip(parts, head)):
+        shift = t_next - p.t_start
+        for name, values in (('tb', p.tb + shift), ('x1', h * p.x1), ('ts', p.ts + shift),
+                             ('sx', h * p.sx), ('sz', p.sz), ('te', p.te + shift),
+                             ('theta', p.theta), ('tu', p.tu + shift), ('uu', p.uu)):
+            cols[name].append(np.asarray(values, dtype=float))
+        takes.append(Take(float(p.t_start + shift), float(p.t_end + shift), float(shift), h,
+                          float(yaws[k]), frm, p.source or f'take {k}'))
+        t_next = p.t_end + shift + TAKE_GAP
+    arr = {k: np.concatenate(v) for k, v in cols.items()}
+    if arr['uu'].size:   # change points only
+        keep = np.concatenate([[True], np.diff(arr['uu']) != 0])
+        arr['tu'], arr['uu'] = arr['tu'][keep], arr['uu'][keep]
+    return FitData(**arr, t_ref=parts[0].t_ref, source=' + '.join(t.source for t in takes),
+                   takes=tuple(takes))
+
+
+def take_index(data: FitData, t: float) -> int:
+    """The take of ``data`` a time [s] belongs to (0 for a single recording)."""
+    if len(data.takes) < 2:
+        return 0
+    mids = [0.5 * (a.t_hi + b.t_lo) for a, b in zip(data.takes[:-1], data.takes[1:])]
+    return int(np.searchsorted(mids, t, side='right'))
+
+
+def take_indices(data: FitData, t: np.ndarray) -> np.ndarray:
+    """:func:`take_index` of every time in ``t`` [s] (int array)."""
+    t = np.asarray(t, dtype=float)
+    if len(data.takes) < 2:
+        return np.zeros(t.shape, dtype=int)
+    mids = [0.5 * (a.t_hi + b.t_lo) for a, b in zip(data.takes[:-1], data.takes[1:])]
+    return np.searchsorted(mids, t, side='right')
+
+
+def take_heading(data: FitData, t: float) -> int:
+    """The heading (+1 / -1) of the take a time [s] belongs to."""
+    return data.takes[take_index(data, t)].heading if data.takes else 1
+
+
+def take_params(data: FitData, params: BoardParams, t: float) -> BoardParams:
+    """The model parameters in the board frame of the take a time [s] belongs to: the floor
+    slope turns with the floor (its sign flips with the heading), everything else is the
+    board's own."""
+    if params.floor_slope != 0.0 and take_heading(data, t) < 0:
+        return params.replace(floor_slope=-params.floor_slope)
+    return params
+
+
+def take_measurement(meas: Mapping[str, float], k: int) -> Mapping[str, float]:
+    """The measurement parameters of take k: its own offsets (``<offset>@<k>``, take 0's
+    where absent), the shared sensor latency."""
+    if k == 0:
+        return meas
+    out = dict(meas)
+    for n in MEASUREMENT_PARAMS:
+        out[n] = float(meas.get(f'{n}@{k}', meas[n]))
+    return out
+
+
+def take_offset_names(data: FitData) -> list[str]:
+    """The per-take measurement offsets of ``data``'s later takes (``<offset>@<k>``)."""
+    return [f'{n}@{k}' for k in range(1, len(data.takes)) for n in MEASUREMENT_PARAMS]
+
+
+def take_spans(data: FitData) -> list[tuple[float, float]]:
+    """(first, last) sample time [s] of each take in ``data`` (one span for one recording;
+    a take without samples here is left out)."""
+    stamps = np.concatenate([data.tb, data.ts, data.te])
+    if len(data.takes) < 2:
+        return [(float(stamps.min()), float(stamps.max()))]
+    which = take_indices(data, stamps)
+    return [(float(stamps[which == i].min()), float(stamps[which == i].max()))
+            for i in range(len(data.takes)) if np.any(which == i)]
+
+
+def select(data: FitData, spans: Sequence[tuple[float, float]]) -> FitData:
+    """The samples with t_lo <= t < t_hi for any (t_lo, t_hi) of ``spans`` (the command
+    table and the takes kept whole); too few samples: DataError."""
+    def mask(t):
+        m = np.zeros(t.size, dtype=bool)
+        for lo, hi in spans:
+            m |= (t >= lo) & (t < hi)
+        return m
+    b, s, e = mask(data.tb), mask(data.ts), mask(data.te)
+    if b.sum() < 10 or e.sum() < 10:
+        raise DataError(f'{data.source}: spans {list(spans)} hold too few samples (need >= 10 '
+                        'board and encoder samples)')
+    return dataclasses.replace(data, tb=data.tb[b], x1=data.x1[b], ts=data.ts[s],
+                               sx=data.sx[s], sz=data.sz[s], te=data.te[e],
+                               theta=data.theta[e])
 
 
 def torque_table(data: FitData, t0: float) -> tuple[np.ndarray, np.ndarray] | None:
@@ -174,16 +373,24 @@ def command_steps(tu: np.ndarray, uu: np.ndarray) -> list[float]:
 
 
 def window_edges(t_lo: float, t_hi: float, window: float, tu: np.ndarray, uu: np.ndarray,
-                 settle: float = STEP_SETTLE) -> np.ndarray:
+                 settle: float = STEP_SETTLE, breaks: Sequence[float] = ()) -> np.ndarray:
     """Shooting window edges [s] over [t_lo, t_hi]: a window begins ``settle`` after each
     command step (:func:`command_steps`), and every span between steps is cut into equal
-    windows no longer than 1.1 ``window``.
+    windows no longer than 1.1 ``window``. ``breaks`` [s]: edges every window respects (the
+    first and last samples of each take of a joint recording): the spans between them are
+    cut so, each on its own.
 
     The torque transient of a step (the driver's back-EMF compensation catching up with the
     speed jump, a motor's electrical lag) is not in the model; across a window it leaves a
     crank phase offset for the rest of the window, while a window that starts after it
     takes the offset in its fitted initial state.
     """
+    inner = sorted(b for b in breaks if t_lo < b < t_hi)
+    if inner:
+        bounds = [t_lo] + inner + [t_hi]
+        parts = [window_edges(a, b, window, tu, uu, settle) for a, b in zip(bounds[:-1],
+                                                                           bounds[1:])]
+        return np.concatenate([parts[0]] + [p[1:] for p in parts[1:]])
     cuts = [t_lo]
     for step in command_steps(tu, uu):
         t = step + settle
@@ -213,11 +420,13 @@ class Samples:
                    np.flatnonzero((data.te >= a) & (data.te < b)))
 
     @classmethod
-    def after(cls, data: FitData, t0: float, tau: float) -> Samples:
+    def after(cls, data: FitData, t0: float, tau: float, t_hi: float = math.inf) -> Samples:
         """The samples a free run from t0 [s] predicts: mocap samples whose stamp minus the
-        latency tau [s] is after t0, encoder samples after t0."""
-        return cls(np.flatnonzero(data.tb - tau > t0), np.flatnonzero(data.ts - tau > t0),
-                   np.flatnonzero(data.te > t0))
+        latency tau [s] is after t0, encoder samples after t0 (stamps before t_hi [s] only).
+        """
+        return cls(np.flatnonzero((data.tb - tau > t0) & (data.tb < t_hi)),
+                   np.flatnonzero((data.ts - tau > t0) & (data.ts < t_hi)),
+                   np.flatnonzero((data.te > t0) & (data.te < t_hi)))
 
     @property
     def n_rows(self) -> int:
@@ -262,7 +471,9 @@ def shooting_windows(data: FitData, window: float, pad: float
     samples are left out; none usable: FitError."""
     t_lo = min(data.tb[0], data.ts[0] if data.ts.size else data.tb[0], data.te[0])
     t_hi = max(data.tb[-1], data.te[-1]) + 1e-9
-    edges = window_edges(t_lo, t_hi, window, data.tu, data.uu)
+    breaks = [t for lo, hi in take_spans(data) for t in (lo, hi + 1e-9)] \
+        if len(data.takes) > 1 else ()
+    edges = window_edges(t_lo, t_hi, window, data.tu, data.uu, STEP_SETTLE, breaks)
     steps = command_steps(data.tu, data.uu)
     windows, states = [], []
     for a, b in zip(edges[:-1], edges[1:]):
@@ -325,7 +536,12 @@ def predict_span(data: FitData, params: BoardParams, meas: Mapping[str, float],
                  with_states: bool = False) -> SpanPrediction:
     """Simulate from model state y0 (6,) at t0 [s] for ``duration`` [s] and predict the
     ``samples`` (sample times clipped into the span). ``meas``: complete measurement
-    parameters (:func:`measurement`). Raises ModelError when the simulation fails."""
+    parameters (:func:`measurement`); in a joint recording the take t0 belongs to gives the
+    offsets and the floor slope's sign (:func:`take_measurement`, :func:`take_params`).
+    Raises ModelError when the simulation fails."""
+    if data.takes:
+        meas = take_measurement(meas, take_index(data, t0))
+        params = take_params(data, params, t0)
     tau = meas['sensor_latency']
     ib, is_, ie = samples.board, samples.slider, samples.encoder
     stamps = {'x1': data.tb[ib], 'slider_x': data.ts[is_], 'theta': data.te[ie]}
@@ -490,11 +706,11 @@ def residual(pred: Prediction, sigma: Mapping[str, float], params: BoardParams,
 
 
 def free_run(data: FitData, params: BoardParams, meas: Mapping[str, float], t0: float,
-             y0: np.ndarray, rtol: float) -> dict[str, ChannelTrace]:
+             y0: np.ndarray, rtol: float, t_hi: float = math.inf) -> dict[str, ChannelTrace]:
     """Free-run simulation from model state y0 (6,) at t0 [s] over the samples of ``data``
-    after t0: one ChannelTrace per channel. No samples after t0: FitError."""
+    after t0 (and before t_hi [s]): one ChannelTrace per channel. No samples: FitError."""
     full = measurement(meas, params)
-    samples = Samples.after(data, t0, full['sensor_latency'])
+    samples = Samples.after(data, t0, full['sensor_latency'], t_hi)
     tau = full['sensor_latency']
     t_rel = np.concatenate([data.tb[samples.board] - tau - t0,
                             data.ts[samples.slider] - tau - t0, data.te[samples.encoder] - t0])
