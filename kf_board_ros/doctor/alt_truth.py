@@ -41,7 +41,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -626,6 +626,59 @@ def make_alt_trial(spec: AltSpec | str, rng: np.random.Generator, *, duration: f
         takes = [(pulley(board, w, rng, sensors), w) for w in HANGING_MASSES]
         total = float(round(board.total_mass, 3))
     return AltTrial(spec, board, sensors, exp, takes, total, drawn)
+
+
+#: truths whose pair the heading-reversed take separates: with both headings only the truth's
+#: own effect is right (a tie between them is what one heading leaves)
+HEADING_TRUTHS: dict[str, AltSpec] = {s.name: s for s in (
+    AltSpec('floor_slope', {'beta0': (0.012, 0.025)}, {}, ('floor_slope',), signed=('beta0',),
+            note='a constant floor slope: it turns with the floor'),
+    AltSpec('direction_dependent', {'mu_back': (0.02, 0.04)}, {},
+            ('direction_dependent_friction',), signed=('mu_back',),
+            note='mu backward = mu + delta: it turns with the board'),
+)}
+
+
+def turned_around(experiment: Experiment) -> Experiment:
+    """The experiment as the mocap sees a board turned around (rotated by pi about z): board
+    and slider x, y mirrored, their orientations turned by pi about z (yaw + pi)."""
+    def turn(series: PoseSeries) -> PoseSeries:
+        pos = series.position * np.array([-1.0, -1.0, 1.0])
+        x, y, z, w = np.asarray(series.orientation, dtype=float).T
+        quat = np.column_stack([-y, x, w, -z])     # (0, 0, 1, 0) * q
+        return dataclasses.replace(series, position=pos, orientation=quat)
+    return dataclasses.replace(experiment, board=turn(experiment.board),
+                               slider=turn(experiment.slider))
+
+
+def make_alt_takes(spec: AltSpec | str, rng: np.random.Generator, *, duration: float = 10.0,
+                   turned: Sequence[bool] = (False, True),
+                   staircase: bool | None = None) -> list[AltTrial]:
+    """Takes of one drawn board (:func:`draw_truth`), the k-th turned around where
+    ``turned[k]``: on the same floor, so the floor slope the turned board meets is the
+    opposite one (beta(x) = beta0 + beta1 x along the mocap x; the turned board walks
+    along -x from its start, in its own frame beta0 -> -beta0), a friction asymmetry is the
+    board's own. Each take has its own sensor draws and start stamp; pulley takes and the
+    weighed mass (if the spec has them) come with the first."""
+    spec = HEADING_TRUTHS.get(spec, ALT_TRUTHS.get(spec)) if isinstance(spec, str) else spec
+    board, sensors, drawn = draw_truth(spec, rng)
+    stair = spec.staircase if staircase is None else staircase
+    if stair:
+        levels = np.asarray(STAIRCASE_COMMANDS)
+        command = (duration / levels.size * np.arange(levels.size), levels)
+    else:
+        command = (np.array([0.0]), np.array([CONSTANT_COMMAND]))
+    out = []
+    for k, turn in enumerate(turned):
+        b = dataclasses.replace(board, beta0=-board.beta0) if turn else board
+        exp, _ = sample(b, sensors, duration, command, rng, t0=100.0 + 10.0 * rng.random())
+        takes, total = [], None
+        if spec.pulley and k == 0:
+            takes = [(pulley(board, w, rng, sensors), w) for w in HANGING_MASSES]
+            total = float(round(board.total_mass, 3))
+        out.append(AltTrial(spec, b, sensors, turned_around(exp) if turn else exp, takes,
+                            total, dict(drawn, turned=bool(turn))))
+    return out
 
 
 def write_trial(trial: AltTrial, folder: str | Path, name: str = 'take') -> list[str]:

@@ -1,9 +1,13 @@
-"""``doctor BAG [--calibration TAKE:HANGING_MASS_KG]... [--total-mass KG] [--params FILE]
-[--out DIR]``: find what the simulation gets wrong in a recording, name the cause, extend.
+"""``doctor BAG [BAG...] [--calibration TAKE:HANGING_MASS_KG]... [--total-mass KG]
+[--params FILE] [--out DIR]``: find what the simulation gets wrong in a recording, name the
+cause, extend.
 
-Writes DIR/report.json (interfaces.md), DIR/extended.yaml (a parameters file the simulator
-runs), DIR/report.md with DIR/residuals.png and DIR/heldout.png. Exit status 0 on a completed
-diagnosis (whatever it found), 2 on unusable inputs.
+Several BAGs are takes of one board fitted jointly (one set of board parameters, window states
+and offsets per take); a take recorded with the board turned around is recognised from the
+board's yaw in the mocap frame (``--heading`` overrides it). Writes DIR/report.json
+(interfaces.md), DIR/extended.yaml (a parameters file the simulator runs), DIR/report.md with
+DIR/residuals.png and DIR/heldout.png. Exit status 0 on a completed diagnosis (whatever it
+found), 2 on unusable inputs.
 """
 from __future__ import annotations
 
@@ -51,7 +55,12 @@ def default_params() -> BoardParams:
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser."""
     ap = argparse.ArgumentParser(prog='doctor', description=__doc__.split('\n\n')[0])
-    ap.add_argument('bag', help='the recording (rosbag2 directory or .mcap/.db3 file)')
+    ap.add_argument('bags', nargs='+', metavar='BAG',
+                    help='the recording (rosbag2 directory or .mcap/.db3 file); several: '
+                         'takes of one board, fitted jointly')
+    ap.add_argument('--heading', type=headings_arg, default=None, metavar='H[,H...]',
+                    help='per BAG +1 (as the first take), -1 (board turned around) or auto '
+                         '(from the board yaw in the mocap frame; the default)')
     ap.add_argument('--calibration', action='append', type=calibration_arg, default=[],
                     metavar='TAKE:HANGING_MASS_KG',
                     help='a pulley calibration take (bag) and its hanging mass [kg]; repeat')
@@ -68,17 +77,57 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
+def headings_arg(text: str) -> list[int | None]:
+    """``--heading``: comma-separated +1 / -1 / auto per BAG."""
+    out: list[int | None] = []
+    for part in text.split(','):
+        p = part.strip().lower()
+        if p in ('auto', ''):
+            out.append(None)
+        elif p in ('+1', '1', '+'):
+            out.append(1)
+        elif p in ('-1', '-'):
+            out.append(-1)
+        else:
+            raise argparse.ArgumentTypeError(f'heading must be +1, -1 or auto, got {part!r}')
+    return out
+
+
+def _read_takes(args: argparse.Namespace) -> tuple[list, dict]:
+    """The BAGs read and checked (the same data checks as identify: bag errors, then spikes
+    and jumps per channel, an error naming channel, time and sample unless --drop-outliers);
+    the data checks of one BAG as they are, of several joined (issues and dropped samples
+    named by bag, ``takes``: each BAG's checks)."""
+    experiments, all_checks = [], []
+    for bag in args.bags:
+        experiment = read_experiment(bag, args.namespace)
+        try:
+            experiment, checks = check(experiment, drop_outliers=args.drop_outliers)
+        except IdentError as err:
+            raise DoctorError(f'{bag}: unusable recording: {err}') from err
+        experiments.append(experiment)
+        all_checks.append(checks)
+    if len(all_checks) == 1:
+        return experiments, all_checks[0]
+    issues = [dict(i, detail=f'{bag}: {i["detail"]}')
+              for bag, c in zip(args.bags, all_checks) for i in c['issues']]
+    samples = {f'{bag}: {topic}': rows for bag, c in zip(args.bags, all_checks)
+               if c['screening']['dropped'] for topic, rows in
+               c['screening']['dropped']['samples'].items()}
+    merged = {'ok': all(c['ok'] for c in all_checks), 'issues': issues,
+              'screening': {'dropped': {'samples': samples, 'span': None} if samples else None},
+              'takes': [dict(c, bag=bag) for bag, c in zip(args.bags, all_checks)]}
+    return experiments, merged
+
+
 def run(args: argparse.Namespace) -> dict:
     """Run a diagnosis for parsed arguments; returns the report dict."""
     log = (lambda _m: None) if args.quiet else (lambda m: print(f'doctor: {m}', flush=True))
     params0 = load_params(args.params) if args.params else default_params()
-    experiment = read_experiment(args.bag, args.namespace)
-    # the same data checks as identify: bag errors, then spikes and jumps per channel (an
-    # error naming channel, time and sample unless --drop-outliers)
-    try:
-        experiment, checks = check(experiment, drop_outliers=args.drop_outliers)
-    except IdentError as err:
-        raise DoctorError(f'{args.bag}: unusable recording: {err}') from err
+    if args.heading is not None and len(args.heading) != len(args.bags):
+        raise DoctorError(f'--heading gives {len(args.heading)} heading(s) for '
+                          f'{len(args.bags)} BAG(s)')
+    experiments, checks = _read_takes(args)
     calibration = None
     if args.calibration:
         takes = []
@@ -95,8 +144,13 @@ def run(args: argparse.Namespace) -> dict:
     notes = mass_checks(params0, {'M': None, 'm': None}, calibration, args.total_mass)
     for note in notes:
         print(f'doctor: WARNING: {note}', file=sys.stderr, flush=True)
-    diag = diagnose(experiment, params0, calibration=calibration, total_mass=args.total_mass,
-                    config=DoctorConfig(), log=log, align_commands=args.command_at_effort)
+    several = len(experiments) > 1 or args.heading is not None
+    diag = diagnose(experiments if several else experiments[0], params0,
+                    calibration=calibration, total_mass=args.total_mass, config=DoctorConfig(),
+                    log=log, align_commands=args.command_at_effort, headings=args.heading)
+    if len(diag.data.takes) > 1:
+        log('takes: ' + '; '.join(f'{t.source} heading {t.heading:+d} ({t.heading_from})'
+                                  for t in diag.data.takes))
     rep = write(diag, args.out, plots=not args.no_plots)
     rep = add_data_checks(rep, checks, notes, args)
     cause = rep['cause'] if rep['discrepancy_detected'] else 'none (model explains the data)'

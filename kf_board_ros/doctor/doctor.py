@@ -45,6 +45,7 @@ from kf_board_ros.doctor.shooting import (CHANNELS, Linearization, linearize, pr
 from kf_board_ros.ident.data import FitData, noise_estimate, prepare
 from kf_board_ros.ident.errors import IdentError
 from kf_board_ros.ident.fit import FitResult, default_free, fit, score
+from kf_board_ros.ident import measurement as mm
 from kf_board_ros.ident.measurement import Prediction, Prior, priors as prior_terms
 from kf_board_ros.ident.report import encoder_resolution
 from kf_board_ros.model.errors import ModelError
@@ -69,8 +70,9 @@ _NEEDS_TEXT = {'staircase': 'a torque staircase (several command levels, e.g. 4 
 def separating_experiment(effects: Sequence[str], have: Mapping[str, bool]) -> str:
     """The experiment that separates ``effects`` (one confounded effect, or the effects of a
     tie) given what this recording already has (``have``: 'staircase', 'calibration',
-    'total_mass' -> bool): never a staircase for a take that already is one."""
-    if _HEADING_PAIR <= set(effects):
+    'total_mass', 'turned_around' -> bool): never a staircase for a take that already is one,
+    never the board turned around for takes that already have both headings."""
+    if _HEADING_PAIR <= set(effects) and not have.get('turned_around'):
         return _REVERSED_TEXT
     if len(effects) > 1:
         return _WIDER_TEXT if have.get('staircase') else _STAIRCASE_TEXT
@@ -215,6 +217,8 @@ class Heldout:
     #: whitened windowed predictions per channel (yhat / sigma, the tail's samples in order):
     #: two models' predictions on the same samples give the paired noise of a chi-square change
     windowed_yhat: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)
+    #: a joint recording: the free run's RMSE per channel of each take (take order)
+    free_takes: list[dict[str, float]] = dataclasses.field(default_factory=list)
 
     @property
     def windowed_total(self) -> float:
@@ -272,6 +276,29 @@ class Diagnosis:
         """Effects this recording cannot reveal (absorbed by base parameters)."""
         return [s for s in self.screens if s.confounded and _reported(s.effect) != self.cause]
 
+    def takes_report(self) -> list[dict]:
+        """Per take of a joint recording: its source, heading (and where from), yaw, span,
+        split, the in-sample RMSE per channel of the base and extended fits on its training
+        span, and the held-out free-run RMSE per channel of both on its tail."""
+        splits = self.inputs.get('take_splits') or []
+        ext = self.extended
+        out = []
+        for k, take in enumerate(self.data.takes):
+            d = take.as_dict()
+            d['t_split_s'] = splits[k][1] if k < len(splits) else None
+            d['fit_rmse'] = {'baseline': _take_fit_rmse(self.base, self.data, k),
+                             'extended': (_take_fit_rmse(ext.result, self.data, k)
+                                          if ext is not None else None)}
+
+            def ho(h):
+                return h.free_takes[k] if h is not None and k < len(h.free_takes) else None
+            base_ho = ho(self.base_heldout) or (self.inputs.get('base_heldout_takes')
+                                                or [None] * (k + 1))[k]
+            d['heldout_rmse'] = {'baseline': base_ho,
+                                 'extended': ho(ext.heldout) if ext is not None else None}
+            out.append(d)
+        return out
+
     def report(self) -> dict:
         """The report.json content (interfaces.md) plus confounded, recommendations, details."""
         ext = None
@@ -327,6 +354,7 @@ class Diagnosis:
             'screening': [s.as_dict() for s in sorted(self.screens, key=lambda s: -s.lm)],
             'diagnostics': self.diagnostics.as_dict(),
             'heldout': {'t_split_s': self.t_split, 'fraction': self.inputs.get('holdout')},
+            **({'takes': self.takes_report()} if len(self.data.takes) > 1 else {}),
             'inputs': self.inputs,
             'timings_s': self.timings,
         })
@@ -377,6 +405,17 @@ def _jsonable(obj):
     return obj
 
 
+def _take_fit_rmse(result, data: FitData, k: int) -> dict[str, float | None]:
+    """In-sample RMSE per channel of a fit over take k's samples (None: none there)."""
+    out = {}
+    for c in CHANNELS:
+        tr = result.train[c]
+        sel = mm.take_indices(data, tr.t) == k
+        out[c] = float(np.sqrt(np.mean((tr.yhat[sel] - tr.y[sel]) ** 2))) if sel.any() \
+            else None
+    return out
+
+
 def _report_params(p: BoardParams, result, effect: str | None) -> dict[str, float]:
     out = {'M': p.M, 'm': p.m, 'u': float(getattr(result, 'u', p.torque_gain * p.torque)),
            'mu': p.mu, 'torque': p.torque, 'torque_gain': p.torque_gain}
@@ -412,7 +451,7 @@ def _heldout(result, data: FitData) -> float:
         raise DiagnosisError(f'held-out prediction failed: {err}') from err
 
 
-def _heldout_windowed(params: BoardParams, data: FitData, t_split: float,
+def _heldout_windowed(params: BoardParams, tail: FitData,
                       sigma: Mapping[str, float], cfg: DoctorConfig
                       ) -> tuple[dict[str, float], dict[str, int], float,
                                  dict[str, np.ndarray]]:
@@ -421,9 +460,10 @@ def _heldout_windowed(params: BoardParams, data: FitData, t_split: float,
     model's dynamics follow data no fit saw, without the free run's drift (a crank phase or
     board speed error that grows over seconds). Returns (chi-square per channel, samples per
     channel, excess of the whole tail over the noise in sd, whitened predictions per
-    channel); empty dicts and inf when it cannot be computed."""
+    channel); empty dicts and inf when it cannot be computed (no ``tail``)."""
+    if tail is None:
+        return {}, {}, math.inf, {}
     try:
-        tail = data.segment(t_split, data.t_end + 1.0)
         res = fit(tail, params, free={}, sigma=dict(sigma), window=cfg.window,
                   warmup_window=None, rtol=cfg.rtol, max_nfev=cfg.refit_nfev, workers=cfg.workers)
     except (IdentError, ModelError, np.linalg.LinAlgError, ValueError):
@@ -438,15 +478,24 @@ def _heldout_windowed(params: BoardParams, data: FitData, t_split: float,
     return chi2, n, (float(res.rss) - dof) / math.sqrt(2.0 * dof), yhat
 
 
-def heldout_tests(result, params: BoardParams, data: FitData, t_split: float,
-                  sigma: Mapping[str, float], cfg: DoctorConfig) -> Heldout:
-    """The free run and the windowed test of a fitted model on the held-out tail."""
+def _free_runs(result, data: FitData) -> tuple[dict[str, float], list[dict[str, float]]]:
+    """Held-out free-run RMSE per channel (all takes pooled) and per take (joint recording;
+    else empty)."""
     try:
-        free = {c: float(v) for c, v in score(result, data)['rmse'].items()}
+        sc = score(result, data)
     except (IdentError, ModelError) as err:
         raise DiagnosisError(f'held-out prediction failed: {err}') from err
-    chi2, n, excess, yhat = _heldout_windowed(params, data, t_split, sigma, cfg)
-    return Heldout(free, chi2, n, excess, yhat)
+    free = {c: float(v) for c, v in sc['rmse'].items()}
+    return free, [{c: float(v) for c, v in t['rmse'].items()} for t in sc.get('takes', [])]
+
+
+def heldout_tests(result, params: BoardParams, data: FitData, tail: FitData,
+                  sigma: Mapping[str, float], cfg: DoctorConfig) -> Heldout:
+    """The free run (over ``data`` from the end of the fitted span, of each take in a joint
+    recording) and the windowed test (on ``tail``) of a fitted model on the held-out data."""
+    free, takes = _free_runs(result, data)
+    chi2, n, excess, yhat = _heldout_windowed(params, tail, sigma, cfg)
+    return Heldout(free, chi2, n, excess, yhat, takes)
 
 
 def chi2_change_sd(base: Heldout, ext: Heldout, channel: str) -> float:
@@ -715,6 +764,21 @@ def _stuck_starts(base, params0: BoardParams, base_free: Mapping) -> list[dict[s
     return out
 
 
+def _params_file_start(e: Effect, base, params0: BoardParams, base_free: Mapping,
+                       value: float) -> dict[str, float]:
+    """A refit start with the base parameters from the parameters file (offsets from the
+    base fit) and the effect at the middle of its plausible range, on the side of ``value``
+    (the line search's)."""
+    st = dict(base.values)
+    for name in base_free:
+        st[name] = float(getattr(params0, name))
+    lo, hi = e.plausible
+    null = e.null_value(base.params)
+    sign = -1.0 if (not e.one_sided and value < null) else 1.0
+    st[e.param] = null + sign * 0.5 * (lo + hi)
+    return st
+
+
 def _start_for(e: Effect, base, value: float, mu: float) -> dict[str, float]:
     start = dict(base.values)
     lo, hi = e.fit_bounds(base.params)
@@ -819,6 +883,10 @@ class BaseStage:
     base_params: BoardParams
     priors: Sequence[Prior]
     hopeless: bool
+    #: the held-out tail (every take's, in a joint recording) and per take (first sample,
+    #: split, last sample) [s]
+    tail: FitData | None = None
+    splits: tuple[tuple[float, float, float], ...] = ()
 
     @property
     def rss(self) -> float:
@@ -836,6 +904,7 @@ class ScreenStage:
     diag: Diagnostics
     screens: list[Screen]
     free_run: dict[str, float]
+    free_takes: list[dict[str, float]]
     detected: bool
     reasons: list[str]
     recommendations: list[dict]
@@ -860,19 +929,35 @@ def base_stage(data: FitData, params0: BoardParams, calibration, total_mass: flo
                cfg: DoctorConfig, say) -> BaseStage:
     """Split the recording, estimate the noise, fit the base model on the training span (with
     the identification fit's robust warm-up restart when it ends far from any sensible fit)."""
-    t_lo, t_hi = data.t_start, data.t_end
     if not 0.05 <= cfg.holdout <= 0.6:
         raise DiagnosisError(f'holdout must be in [0.05, 0.6], got {cfg.holdout}')
-    t_split = t_lo + (1.0 - cfg.holdout) * (t_hi - t_lo)
-    if t_hi - t_split < 1.0 or t_split - t_lo < 3.0:
-        raise DiagnosisError(f'{data.source}: recording of {t_hi - t_lo:.1f} s is too short '
-                             '(need >= 3 s of training and >= 1 s held out)')
-    train = data.segment(t_lo, t_split)
+    # every take split alike: its first 1 - holdout trains, its tail is held out
+    spans = mm.take_spans(data) if len(data.takes) > 1 else [(data.t_start, data.t_end)]
+    splits = []
+    for k, (lo, hi) in enumerate(spans):
+        cut = lo + (1.0 - cfg.holdout) * (hi - lo)
+        if hi - cut < 1.0 or cut - lo < 3.0:
+            what = data.source if len(spans) == 1 else data.takes[k].source
+            raise DiagnosisError(f'{what}: recording of {hi - lo:.1f} s is too short '
+                                 '(need >= 3 s of training and >= 1 s held out)')
+        splits.append((lo, cut, hi))
+    t_lo, t_split, t_hi = splits[0]
+    if len(splits) == 1:
+        train = data.segment(t_lo, t_split)
+        tail_spans = [(t_split, data.t_end + 1.0)]
+    else:
+        train = mm.select(data, [(lo, cut) for lo, cut, _ in splits])
+        tail_spans = [(cut, hi + 1e-9) for _, cut, hi in splits]
+    try:
+        tail = mm.select(data, tail_spans)
+    except IdentError:
+        tail = None     # the windowed held-out test cannot run (_heldout_windowed)
     sigma = _sigma(data)
     fit_kw = dict(calibration=calibration, fixed_total_mass=total_mass, sigma=sigma,
                   rtol=cfg.rtol, warmup_window=None, window=cfg.window, workers=cfg.workers)
     base_free = default_free(train, params0)
-    say(f'base fit: free {", ".join(base_free)} on [{t_lo:.2f}, {t_split:.2f}) s')
+    say(f'base fit: free {", ".join(base_free)} on '
+        + ', '.join(f'[{lo:.2f}, {cut:.2f})' for lo, cut, _ in splits) + ' s')
     try:
         base = fit(train, params0, free=base_free, max_nfev=cfg.max_nfev, **fit_kw)
         if 2.0 * base.cost > cfg.restart_ratio * base.n_residuals:
@@ -888,7 +973,8 @@ def base_stage(data: FitData, params0: BoardParams, calibration, total_mass: flo
         raise DiagnosisError(f'base fit failed: {err}') from err
     return BaseStage(params0, data, train, t_split, sigma, fit_kw, base_free, base,
                      _with_latency(base), prior_terms(calibration, total_mass),
-                     2.0 * base.cost > cfg.hopeless_ratio * base.n_residuals)
+                     2.0 * base.cost > cfg.hopeless_ratio * base.n_residuals, tail=tail,
+                     splits=tuple(splits))
 
 
 def screen_stage(st: BaseStage, cands: Mapping[str, Effect], cfg: DoctorConfig,
@@ -905,20 +991,18 @@ def screen_stage(st: BaseStage, cands: Mapping[str, Effect], cfg: DoctorConfig,
     diag = diagnose_residuals(lin, st.train)
     screens = screen(lin, base.params, list(st.base_free), cands, cfg.detect_min,
                      cfg.explained_min, cfg.lm_strong)
-    try:
-        free_run = {c: float(v) for c, v in score(base, st.data)['rmse'].items()}
-    except (IdentError, ModelError) as err:
-        raise DiagnosisError(f'held-out prediction failed: {err}') from err
+    free_run, free_takes = _free_runs(base, st.data)
     detected, reasons = diag.detected(z_max=cfg.z_max, lb_alpha=cfg.lb_alpha,
                                       prior_max=cfg.prior_max)
+    headings = {t.heading for t in st.data.takes}
     have = {'staircase': not st.data.constant_torque, 'calibration': calibration is not None,
-            'total_mass': total_mass is not None}
+            'total_mass': total_mass is not None, 'turned_around': headings == {1, -1}}
     recommendations = [{'effect': s.effect, 'experiment': separating_experiment([s.effect], have),
                         'why': f'{s.effect} is absorbed by '
                                f'{CANDIDATES[s.effect].absorbed_by} in this recording'}
                        for s in screens if s.confounded]
-    return ScreenStage(wset, lin, diag, screens, free_run, detected, reasons, recommendations,
-                       have)
+    return ScreenStage(wset, lin, diag, screens, free_run, free_takes, detected, reasons,
+                       recommendations, have)
 
 
 class Refitter:
@@ -952,7 +1036,7 @@ class Refitter:
             return None
         p_ext = _with_latency(res)
         try:
-            h = heldout_tests(res, p_ext, st.data, st.t_split, st.sigma, cfg)
+            h = heldout_tests(res, p_ext, st.data, st.tail, st.sigma, cfg)
         except DiagnosisError as err:
             say(f'  refit of {"+".join(effect_ids)}: {err}')
             return None
@@ -979,6 +1063,12 @@ def refit_stage(st: BaseStage, sc: ScreenStage, refitter: Refitter,
     # always refitted (static friction): its score and detectability come from a secant at
     # the base fit's window states, where a threshold effect can look absent
     ranked += [s for s in sc.screens if s.effect in cfg.always_refit and s not in ranked]
+    # takes with both headings are there to separate the heading pair: both refitted, also
+    # from the parameters file's masses, torque and mu (a floor slope of opposite sign in the
+    # two takes leaves the base fit in a poor basin, mu near 0, where its score is weak)
+    both = sc.have.get('turned_around', False)
+    if both:
+        ranked += [s for s in sc.screens if s.effect in _HEADING_PAIR and s not in ranked]
     stick_dominated = sc.diag.stick['measured_fraction'] > 0.3   # still a third of the time
     refits = []
     for s in ranked:
@@ -989,6 +1079,8 @@ def refit_stage(st: BaseStage, sc: ScreenStage, refitter: Refitter,
         v0, rss0, mu0 = _line_search(e, st.base, s, st.train, sc.wset, st.priors, cfg.rtol)
         say(f'refit {s.effect} (LM {s.lm:.0f}; start {e.param} = {v0:.4g}, RSS {rss0:.0f})')
         starts = [_start_for(e, st.base, v, mu) for v, mu in _starts(e, st.base.params, v0, mu0)]
+        if both and s.effect in _HEADING_PAIR:
+            starts.append(_params_file_start(e, st.base, st.params0, st.base_free, v0))
         if e.param == 'mu_s' and stick_dominated:
             starts += _stuck_starts(st.base, st.params0, st.base_free)
             say(f'  stick phases dominate (measured {sc.diag.stick["measured_fraction"]:.2f}, '
@@ -1086,15 +1178,41 @@ def select_stage(st: BaseStage, refits: list[Refit], refitter: Refitter,
                      second)
 
 
+def prepare_takes(experiments: Sequence, *, align_commands: bool = False,
+                  headings: Sequence[int | None] | None = None) -> FitData:
+    """One FitData of one recording (an Experiment or FitData), or of several takes of one
+    board jointly (kf_board_ros.ident.measurement.join_takes: each take's heading from its
+    board yaw relative to the first take's, unless ``headings`` gives it: +1, -1 or None
+    per take)."""
+    parts, yaws = [], []
+    try:
+        for exp in experiments:
+            if isinstance(exp, FitData):
+                parts.append(exp)
+                yaws.append(math.nan)
+            else:
+                parts.append(prepare(exp, align_commands=align_commands))
+                yaws.append(mm.board_yaw(exp.board.orientation))
+        if len(parts) == 1 and not (headings and headings[0] is not None):
+            return parts[0]
+        return mm.join_takes(parts, yaws, headings)
+    except IdentError as err:
+        raise DiagnosisError(f'cannot use the recording: {err}') from err
+
+
 def diagnose(experiment, params0: BoardParams, *, calibration=None,
              total_mass: float | None = None, config: DoctorConfig | None = None,
              effects: Sequence[str] | None = None, log=None,
-             align_commands: bool = False) -> Diagnosis:
-    """Run the doctor on one recording: :func:`base_stage`, :func:`screen_stage`,
-    :func:`refit_stage`, :func:`select_stage`.
+             align_commands: bool = False,
+             headings: Sequence[int | None] | None = None) -> Diagnosis:
+    """Run the doctor on one recording, or on several takes of one board jointly:
+    :func:`base_stage`, :func:`screen_stage`, :func:`refit_stage`, :func:`select_stage`.
 
     Args:
-        experiment: a kf_board_ros.bag Experiment (or an ident FitData).
+        experiment: a kf_board_ros.bag Experiment (or an ident FitData), or a sequence of
+            them: takes of one board fitted jointly (one set of board parameters; window
+            states and offsets per take; the held-out tail of every take; see
+            :func:`prepare_takes`).
         params0: known constants and starting values.
         calibration: ident CalibrationResult of pulley takes (or None).
         total_mass: weighed M + m [kg] (or None).
@@ -1104,6 +1222,7 @@ def diagnose(experiment, params0: BoardParams, *, calibration=None,
         log: callable(str) for progress lines (or None).
         align_commands: move command steps to the joint samples whose effort shows them
             (kf_board_ros.ident.data.prepare; right for motor_driver_node's ev3 back end).
+        headings: per take +1 / -1 / None (from the board yaw), overriding the mocap's.
     """
     cfg = config or DoctorConfig()
     say = log or (lambda _msg: None)
@@ -1112,11 +1231,9 @@ def diagnose(experiment, params0: BoardParams, *, calibration=None,
         params0 = params0.replace(mu_s=None)
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
-    try:
-        data = experiment if isinstance(experiment, FitData) else \
-            prepare(experiment, align_commands=align_commands)
-    except IdentError as err:
-        raise DiagnosisError(f'cannot use the recording: {err}') from err
+    several = isinstance(experiment, (list, tuple))
+    data = prepare_takes(experiment if several else [experiment],
+                         align_commands=align_commands, headings=headings)
     cands = {k: CANDIDATES[k] for k in (effects or CANDIDATES)}
     st = base_stage(data, params0, calibration, total_mass, cfg, say)
     timings['base_fit'] = time.perf_counter() - t0
@@ -1131,6 +1248,9 @@ def diagnose(experiment, params0: BoardParams, *, calibration=None,
               'constant_torque': bool(data.constant_torque),
               'calibration': calibration is not None, 'total_mass': total_mass,
               'holdout': cfg.holdout, 'base_free': list(st.base_free), 'sigma': st.sigma}
+    if len(data.takes) > 1:
+        inputs['take_splits'] = [list(sp) for sp in st.splits]
+        inputs['base_heldout_takes'] = sc.free_takes
     common = dict(base=st.base, base_params=st.base_params, base_heldout_rmse_m=base_ho,
                   screens=sc.screens, diagnostics=diag, recommendations=recommendations,
                   data=data, train=st.train, t_split=st.t_split, timings=timings,
@@ -1142,8 +1262,8 @@ def diagnose(experiment, params0: BoardParams, *, calibration=None,
     if st.hopeless:
         say(f'base fit: RSS {st.rss:.3g} for {st.base.n_residuals} residuals: a cause is named '
             'only when its extension leaves no misfit beyond noise')
-    chi2, nc, ex, yhat = _heldout_windowed(st.base_params, data, st.t_split, st.sigma, cfg)
-    base_h = Heldout(sc.free_run, chi2, nc, ex, yhat)
+    chi2, nc, ex, yhat = _heldout_windowed(st.base_params, st.tail, st.sigma, cfg)
+    base_h = Heldout(sc.free_run, chi2, nc, ex, yhat, sc.free_takes)
     common['base_heldout'] = base_h
     inputs['heldout_windowed_base_chi2'] = base_h.windowed_total
     refitter = Refitter(st, base_h, sc.lin.n, cands, cfg, say)

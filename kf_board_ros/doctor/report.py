@@ -11,14 +11,13 @@ from kf_board_ros.doctor.diagnostics import metrics_table
 from kf_board_ros.doctor.doctor import Diagnosis
 from kf_board_ros.doctor.errors import ReportWriteError
 from kf_board_ros.ident.errors import IdentError
-from kf_board_ros.ident.fit import end_state, predict
+from kf_board_ros.ident.fit import heldout_traces, join_traces
 from kf_board_ros.model.errors import ModelError
 from kf_board_ros.model.params import to_ros_yaml
 
 
 def _heldout_traces(result, data):
-    t0, y0 = end_state(result, data)
-    return predict(result, data, t0, y0)
+    return join_traces(heldout_traces(result, data))
 
 
 def plot(diag: Diagnosis, out: Path) -> list[str]:
