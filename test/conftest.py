@@ -70,6 +70,7 @@ def _warm_numba_cache():
         from kf_board_ros.model.simulator import BoardStepper, simulate
         params = BoardParams()
         simulate(params, 0.05)
+        simulate(params.replace(floor_slope=0.01), 0.05)    # the general kernel (an effect on)
         BoardStepper(params).advance(0.01)
         simulate_alt(AltBoard(), 0.05, np.array([0.0, 0.05]),
                      (np.array([0.0]), np.array([0.3])))
