@@ -320,21 +320,21 @@ def accelerations(mode, y, u_cmd, pv):
          F_req [N] friction a stick would need, p_in [W], p_diss [W]).
     """
     if pv[P_MECH] > 0.5:
-        return _accelerations_geom(mode, y, u_cmd, pv, geometry(y[1], pv), False)
+        return _accelerations_geom(mode, y[2], y[3], u_cmd, pv, geometry(y[1], pv), False)
     st, ct, s = _trig(y[1], pv)
-    return _accelerations_geom(mode, y, u_cmd, pv, _geometry_trig(st, ct, s, pv, False), False)
+    return _accelerations_geom(mode, y[2], y[3], u_cmd, pv, _geometry_trig(st, ct, s, pv, False),
+                               False)
 
 
 @njit(nogil=True)
-def _accelerations_geom(mode, y, u_cmd, pv, geom, basic):
-    """accelerations() from the mechanism terms ``geom`` = geometry(y[1], pv).
+def _accelerations_geom(mode, v, w, u_cmd, pv, geom, basic):
+    """accelerations() at board velocity v and crank rate w from the mechanism terms ``geom`` =
+    geometry(theta, pv) (scalars only: no array reference counting in the kernel's calls).
 
     ``basic`` (a compile-time constant; True only when is_basic(pv)): the terms of the
     optional effects, exactly zero then, are left out (the same numbers, fewer operations).
     """
     literally(basic)
-    v = y[2]
-    w = y[3]
     A, B, C, G1, G2, Jm, guide = geom
     mt = pv[P_MT]
     m_in = pv[P_MIN]
@@ -424,8 +424,6 @@ def rhs(mode, y, u_cmd, pv, out):
     Returns (N [N], F_req [N]): the values the mode's guards need, so that the guards at a step's
     end cost no further evaluation.
     """
-    if pv[P_MECH] > 0.5:
-        return _rhs_acc(y, accelerations(mode, y, u_cmd, pv), out)
     return rhs_sc(mode, y, u_cmd, pv, out, math.sin(y[1]), math.cos(y[1]), False)
 
 
@@ -435,27 +433,30 @@ def rhs_sc(mode, y, u_cmd, pv, out, st, ct, basic):
     True (a compile-time constant) only when is_basic(pv) (the same numbers, fewer
     operations)."""
     literally(basic)
-    if basic:
-        s = _trig_exact(st, pv)
-    else:
-        if pv[P_MECH] > 0.5:
-            return _rhs_acc(y, accelerations(mode, y, u_cmd, pv), out)
-        st, ct, s = _trig_sc(st, ct, pv)
-    geom = _geometry_trig(st, ct, s, pv, basic)
-    return _rhs_acc(y, _accelerations_geom(mode, y, u_cmd, pv, geom, basic), out)
+    d = rhs_scalar(mode, y[1], y[2], y[3], u_cmd, pv, st, ct, basic)
+    for i in range(6):
+        out[i] = d[i]
+    return d[6], d[7]
 
 
 @njit(nogil=True)
-def _rhs_acc(y, acc, out):
-    """dy/dt into ``out`` from the values of accelerations(); returns (N, F_req)."""
-    vdot, wdot, n, f, f_req, p_in, p_diss = acc
-    out[0] = y[2]
-    out[1] = y[3]
-    out[2] = vdot
-    out[3] = wdot
-    out[4] = p_in
-    out[5] = p_diss
-    return n, f_req
+def rhs_scalar(mode, theta, v, w, u_cmd, pv, st, ct, basic):
+    """rhs_sc() of a state with crank angle theta (st, ct its sin and cos), board velocity v and
+    crank rate w (the right-hand side does not depend on x1, W_in, W_diss), as scalars:
+    (dx1, dtheta, dv, domega, dW_in, dW_diss, N, F_req). No arrays in or out but pv: the
+    kernel's steps call it without reference counting."""
+    literally(basic)
+    if basic:
+        s = _trig_exact(st, pv)
+        geom = _geometry_trig(st, ct, s, pv, basic)
+    elif pv[P_MECH] > 0.5:
+        geom = geometry(theta, pv)
+    else:
+        st, ct, s = _trig_sc(st, ct, pv)
+        geom = _geometry_trig(st, ct, s, pv, basic)
+    vdot, wdot, n, f, f_req, p_in, p_diss = _accelerations_geom(mode, v, w, u_cmd, pv, geom,
+                                                                basic)
+    return v, w, vdot, wdot, p_in, p_diss, n, f_req
 
 
 @njit(nogil=True)
@@ -483,45 +484,41 @@ def mechanical_energy(y, pv):
 def _energy_trig(y, st, ct, s, pv):
     """mechanical_energy() of the slider-crank from the values of _trig."""
     rod = _rod_terms(st, ct, s, pv[P_K], pv[P_SMALL] > 0.5, pv)
-    return _energy_rod(y, rod, st, ct, s, pv, False)
+    return _energy_rod(y[0], y[2], y[3], rod, st, ct, s, pv, False)
 
 
 @njit(nogil=True)
-def _point_energy(mj, y, terms, gx, gz):
-    """(kinetic, potential) energy [J] of a point mass mj moving with the board and the crank
-    at the position terms ``terms`` (_rod_terms)."""
-    v = y[2]
-    w = y[3]
+def _point_energy(mj, x1, v, w, terms, gx, gz):
+    """(kinetic, potential) energy [J] of a point mass mj moving with the board (x1, v) and the
+    crank (w) at the position terms ``terms`` (_rod_terms)."""
     xi, dxi, ddxi, eta, deta, ddeta = terms
     return (0.5 * mj * ((v + dxi * w) ** 2 + (deta * w) ** 2),
-            mj * (gx * (y[0] + xi) + gz * eta))
+            mj * (gx * (x1 + xi) + gz * eta))
 
 
 @njit(nogil=True)
-def _energy_rod(y, rod, st, ct, s, pv, basic):
-    """mechanical_energy() of the slider-crank from the slider's _rod_terms ``rod`` (the rod
-    point's, if any, from the values of _trig). ``basic``: see is_basic (gx = 0 and no rod
-    mass: the same sums without their zero terms)."""
+def _energy_rod(x1, v, w, rod, st, ct, s, pv, basic):
+    """mechanical_energy() of the slider-crank at x1, v, w from the slider's _rod_terms ``rod``
+    (the rod point's, if any, from the values of _trig). ``basic``: see is_basic (gx = 0 and no
+    rod mass: the same sums without their zero terms)."""
     literally(basic)
-    v = y[2]
-    w = y[3]
     m = pv[P_MS]
     gx = pv[P_GX]
     gz = pv[P_GZ]
     frac = pv[P_RODFRAC]
     kin = 0.5 * (pv[P_M] + pv[P_MWHEEL]) * v * v + 0.5 * pv[P_I] * w * w
     ms = m * (1.0 - frac)
-    k_s, p_s = _point_energy(ms, y, rod, gx, gz)
+    k_s, p_s = _point_energy(ms, x1, v, w, rod, gx, gz)
     if basic:
         return kin + k_s + p_s
-    pot = gx * pv[P_M] * y[0]
+    pot = gx * pv[P_M] * x1
     if ms != 0.0:
         kin += k_s
         pot += p_s
     mr = m * frac
     if mr != 0.0:
-        k_r, p_r = _point_energy(mr, y, _rod_terms(st, ct, s, pv[P_RODK], pv[P_SMALL] > 0.5,
-                                                   pv), gx, gz)
+        k_r, p_r = _point_energy(mr, x1, v, w, _rod_terms(st, ct, s, pv[P_RODK],
+                                                          pv[P_SMALL] > 0.5, pv), gx, gz)
         kin += k_r
         pot += p_r
     return kin + pot
@@ -552,18 +549,27 @@ def sample_sc(mode, y, u_cmd, pv, st, ct, basic):
     """sample() with st = sin(y[1]) and ct = cos(y[1]) given (e.g. from sincos_near); ``basic``
     as for rhs_sc."""
     literally(basic)
+    if not basic and pv[P_MECH] > 0.5:
+        return _sample_ellipse(mode, y, u_cmd, pv)
+    return sample_crank(mode, y[0], y[2], y[3], u_cmd, pv, st, ct, basic)
+
+
+@njit(nogil=True)
+def sample_crank(mode, x1, v, w, u_cmd, pv, st, ct, basic):
+    """sample_sc() of the slider-crank at x1, v, w (scalars: no array reference counting in the
+    kernel's output loop)."""
+    literally(basic)
     # one _trig call and one of the slider's _rod_terms for all of them (the outputs at 1 kHz
     # cost as much as the steps)
     if basic:
         s = _trig_exact(st, pv)
     else:
-        if pv[P_MECH] > 0.5:
-            return _sample_ellipse(mode, y, u_cmd, pv)
         st, ct, s = _trig_sc(st, ct, pv)
     geom, rod = _geometry_rod(st, ct, s, pv, basic)
-    acc = _accelerations_geom(mode, y, u_cmd, pv, geom, basic)
+    acc = _accelerations_geom(mode, v, w, u_cmd, pv, geom, basic)
     # mass_positions(): the slider's xi, eta
-    return acc[2], acc[3], y[0] + rod[0], rod[3], _energy_rod(y, rod, st, ct, s, pv, basic)
+    return (acc[2], acc[3], x1 + rod[0], rod[3],
+            _energy_rod(x1, v, w, rod, st, ct, s, pv, basic))
 
 
 @njit(nogil=True)

@@ -33,7 +33,7 @@ from kf_board_ros.model._jit import literally, njit
 from kf_board_ros.model.dynamics import (
     accelerations, applied_torque, CONTACT_LITERAL, CONTACT_STOP, FLIGHT, friction_coefficients,
     is_basic, mass_positions, MODE_NAMES, P_CONTACT, P_DRIVE, P_SPEED, P_TORQUE, pack, rhs,
-    rhs_sc, sample_sc, sincos_near, SLIP_NEG, SLIP_POS, STICK)
+    rhs_scalar, sample_crank, sample_sc, sincos_near, SLIP_NEG, SLIP_POS, STICK)
 from kf_board_ros.model.errors import ContactLostError, SimulationError
 from kf_board_ros.model.params import BoardParams
 
@@ -255,54 +255,69 @@ def _choose_mode(y, u, pv):
 def _dp_step(mode, t, y, k1, h, u, pv, ynew, k7, err_vec, work, s0, c0, basic):
     """One Dormand-Prince 5(4) step of size h from (t, y) with k1 = f(t, y); fills ynew, k7.
 
-    ``work`` is scratch space of shape (6, NY); s0, c0 = sin, cos of y[1]: the stages take
-    theirs from them (dynamics.sincos_near). Returns (N, F_req) at ynew (from the FSAL stage
-    k7), for the guards at the step's end, and sin, cos of ynew[1] (library calls: no drift
-    from step to step). ``basic``: the specialisation of the right-hand side (rhs_sc).
+    ``work`` is scratch space of shape (6, NY): rows 0..4 get the stages k2..k6, row 5 the stage
+    states (theta, v, omega: the right-hand side reads no other component). s0, c0 = sin,
+    cos of y[1]: the stages take theirs from them (dynamics.sincos_near). Returns (N, F_req) at
+    ynew (from the FSAL stage k7), for the guards at the step's end, and sin, cos of ynew[1]
+    (library calls: no drift from step to step). ``basic``: the specialisation of the
+    right-hand side (dynamics.rhs_scalar).
+
+    Stages go to ``work`` element by element and the right-hand side takes and returns
+    scalars: no array views or array arguments per stage (numba counts references of each,
+    two atomic operations apiece: they were a quarter of the step's time).
     """
     literally(basic)
     th0 = y[1]
-    k2 = work[0]
-    k3 = work[1]
-    k4 = work[2]
-    k5 = work[3]
-    k6 = work[4]
-    yt = work[5]
+    # the stage states' theta, v, omega in row 5 of work
+    for i in range(1, 4):
+        work[5, i] = y[i] + h * (1.0 / 5.0) * k1[i]
+    st, ct = sincos_near(work[5, 1], th0, s0, c0)
+    d = rhs_scalar(mode, work[5, 1], work[5, 2], work[5, 3], u, pv, st, ct, basic)
     for i in range(NY):
-        yt[i] = y[i] + h * (1.0 / 5.0) * k1[i]
-    st, ct = sincos_near(yt[1], th0, s0, c0)
-    rhs_sc(mode, yt, u, pv, k2, st, ct, basic)
+        work[0, i] = d[i]
+    for i in range(1, 4):
+        work[5, i] = y[i] + h * (3.0 / 40.0 * k1[i] + 9.0 / 40.0 * work[0, i])
+    st, ct = sincos_near(work[5, 1], th0, s0, c0)
+    d = rhs_scalar(mode, work[5, 1], work[5, 2], work[5, 3], u, pv, st, ct, basic)
     for i in range(NY):
-        yt[i] = y[i] + h * (3.0 / 40.0 * k1[i] + 9.0 / 40.0 * k2[i])
-    st, ct = sincos_near(yt[1], th0, s0, c0)
-    rhs_sc(mode, yt, u, pv, k3, st, ct, basic)
+        work[1, i] = d[i]
+    for i in range(1, 4):
+        work[5, i] = y[i] + h * (44.0 / 45.0 * k1[i] - 56.0 / 15.0 * work[0, i]
+                                 + 32.0 / 9.0 * work[1, i])
+    st, ct = sincos_near(work[5, 1], th0, s0, c0)
+    d = rhs_scalar(mode, work[5, 1], work[5, 2], work[5, 3], u, pv, st, ct, basic)
     for i in range(NY):
-        yt[i] = y[i] + h * (44.0 / 45.0 * k1[i] - 56.0 / 15.0 * k2[i] + 32.0 / 9.0 * k3[i])
-    st, ct = sincos_near(yt[1], th0, s0, c0)
-    rhs_sc(mode, yt, u, pv, k4, st, ct, basic)
+        work[2, i] = d[i]
+    for i in range(1, 4):
+        work[5, i] = y[i] + h * (19372.0 / 6561.0 * k1[i] - 25360.0 / 2187.0 * work[0, i]
+                                 + 64448.0 / 6561.0 * work[1, i] - 212.0 / 729.0 * work[2, i])
+    st, ct = sincos_near(work[5, 1], th0, s0, c0)
+    d = rhs_scalar(mode, work[5, 1], work[5, 2], work[5, 3], u, pv, st, ct, basic)
     for i in range(NY):
-        yt[i] = y[i] + h * (19372.0 / 6561.0 * k1[i] - 25360.0 / 2187.0 * k2[i]
-                            + 64448.0 / 6561.0 * k3[i] - 212.0 / 729.0 * k4[i])
-    st, ct = sincos_near(yt[1], th0, s0, c0)
-    rhs_sc(mode, yt, u, pv, k5, st, ct, basic)
+        work[3, i] = d[i]
+    for i in range(1, 4):
+        work[5, i] = y[i] + h * (9017.0 / 3168.0 * k1[i] - 355.0 / 33.0 * work[0, i]
+                                 + 46732.0 / 5247.0 * work[1, i] + 49.0 / 176.0 * work[2, i]
+                                 - 5103.0 / 18656.0 * work[3, i])
+    st, ct = sincos_near(work[5, 1], th0, s0, c0)
+    d = rhs_scalar(mode, work[5, 1], work[5, 2], work[5, 3], u, pv, st, ct, basic)
     for i in range(NY):
-        yt[i] = y[i] + h * (9017.0 / 3168.0 * k1[i] - 355.0 / 33.0 * k2[i]
-                            + 46732.0 / 5247.0 * k3[i] + 49.0 / 176.0 * k4[i]
-                            - 5103.0 / 18656.0 * k5[i])
-    st, ct = sincos_near(yt[1], th0, s0, c0)
-    rhs_sc(mode, yt, u, pv, k6, st, ct, basic)
+        work[4, i] = d[i]
+    # the 5th-order solution and its stage (FSAL)
     for i in range(NY):
-        ynew[i] = y[i] + h * (35.0 / 384.0 * k1[i] + 500.0 / 1113.0 * k3[i]
-                              + 125.0 / 192.0 * k4[i] - 2187.0 / 6784.0 * k5[i]
-                              + 11.0 / 84.0 * k6[i])
+        ynew[i] = y[i] + h * (35.0 / 384.0 * k1[i] + 500.0 / 1113.0 * work[1, i]
+                              + 125.0 / 192.0 * work[2, i] - 2187.0 / 6784.0 * work[3, i]
+                              + 11.0 / 84.0 * work[4, i])
     s7 = math.sin(ynew[1])
     c7 = math.cos(ynew[1])
-    n7, fr7 = rhs_sc(mode, ynew, u, pv, k7, s7, c7, basic)
+    d = rhs_scalar(mode, ynew[1], ynew[2], ynew[3], u, pv, s7, c7, basic)
     for i in range(NY):
-        err_vec[i] = h * (71.0 / 57600.0 * k1[i] - 71.0 / 16695.0 * k3[i]
-                          + 71.0 / 1920.0 * k4[i] - 17253.0 / 339200.0 * k5[i]
-                          + 22.0 / 525.0 * k6[i] - 1.0 / 40.0 * k7[i])
-    return n7, fr7, s7, c7
+        k7[i] = d[i]
+    for i in range(NY):
+        err_vec[i] = h * (71.0 / 57600.0 * k1[i] - 71.0 / 16695.0 * work[1, i]
+                          + 71.0 / 1920.0 * work[2, i] - 17253.0 / 339200.0 * work[3, i]
+                          + 22.0 / 525.0 * work[4, i] - 1.0 / 40.0 * k7[i])
+    return d[6], d[7], s7, c7
 
 
 @njit(nogil=True)
@@ -767,7 +782,11 @@ def _integrate_impl(y0, mode0, t0, t_end, h_init, input_jumped, pv, torque, rtol
             if mode == STICK:
                 ytmp[2] = 0.0
             st, ct = sincos_near(ytmp[1], y[1], sy, cy)
-            nn, ff, x2, z2, en = sample_sc(mode, ytmp, u, pv, st, ct, basic)
+            if basic:       # the slider-crank: scalars in (no array reference counting)
+                nn, ff, x2, z2, en = sample_crank(mode, ytmp[0], ytmp[2], ytmp[3], u, pv, st,
+                                                  ct, basic)
+            else:
+                nn, ff, x2, z2, en = sample_sc(mode, ytmp, u, pv, st, ct, basic)
             for i in range(NY):
                 out_y[i, n_out] = ytmp[i]
             out_mode[n_out] = mode
