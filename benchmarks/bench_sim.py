@@ -7,7 +7,8 @@ itself checked against solve_ivp DOP853 rtol 1e-10 with events):
 * the twin at its default settings (simulate(params, 10.0): DEFAULT_RTOL, 1 kHz outputs);
 * scipy's solve_ivp with terminal events on the same model at EQUAL accuracy: the loosest
   rtol (DOP853, then RK45) whose x1 error is within the twin's;
-* a cost bound: fixed-step RK4 compiled with numba, dt 1 ms, on the same right-hand side with
+* a cost bound: fixed-step RK4 compiled with numba, dt 1 ms, on the same right-hand side as
+  the twin's steps (dynamics.rhs_scalar, the basic specialisation the default model runs) with
   the slip direction taken at each step's start (no stick, no event location; not a solution,
   its error is printed to show it);
 
@@ -19,6 +20,7 @@ CI: bench_sim.py --quick --sweep-sets 1000 (budget 240 s on 2 shared cores).
 """
 import argparse
 import functools
+import math
 import os
 import statistics
 import sys
@@ -30,13 +32,21 @@ import numpy as np  # noqa: E402
 from numba import njit  # noqa: E402
 
 from kf_board_ros import engine  # noqa: E402
-from kf_board_ros.model.dynamics import pack, rhs, SLIP_NEG, SLIP_POS  # noqa: E402
+from kf_board_ros.model.dynamics import is_basic, pack, rhs_scalar, SLIP_NEG, SLIP_POS  # noqa: E402,E501
 from kf_board_ros.model.params import BoardParams  # noqa: E402
 from kf_board_ros.model.reference import simulate_reference  # noqa: E402
 from kf_board_ros.model.simulator import _initial_state, DEFAULT_RTOL, simulate  # noqa: E402
 from kf_board_ros.model.sweep import run_one  # noqa: E402
 
 T_END = 10.0
+
+
+@njit(cache=False)
+def _rk4_stage(mode, y, u, pv, k):
+    """k = f(y) by the twin's right-hand side of the basic model (is_basic(pv) must hold)."""
+    d = rhs_scalar(mode, y[1], y[2], y[3], u, pv, math.sin(y[1]), math.cos(y[1]), True)
+    for i in range(6):
+        k[i] = d[i]
 
 
 @njit(cache=False)
@@ -52,16 +62,16 @@ def rk4_fixed(y0, pv, u, dt, n):
     x1[0] = y[0]
     for j in range(n):
         mode = SLIP_POS if y[2] >= 0.0 else SLIP_NEG
-        rhs(mode, y, u, pv, k1)
+        _rk4_stage(mode, y, u, pv, k1)
         for i in range(6):
             yt[i] = y[i] + 0.5 * dt * k1[i]
-        rhs(mode, yt, u, pv, k2)
+        _rk4_stage(mode, yt, u, pv, k2)
         for i in range(6):
             yt[i] = y[i] + 0.5 * dt * k2[i]
-        rhs(mode, yt, u, pv, k3)
+        _rk4_stage(mode, yt, u, pv, k3)
         for i in range(6):
             yt[i] = y[i] + dt * k3[i]
-        rhs(mode, yt, u, pv, k4)
+        _rk4_stage(mode, yt, u, pv, k4)
         for i in range(6):
             y[i] += dt / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
         x1[j + 1] = y[0]
@@ -86,6 +96,9 @@ def main():
     t_start = time.perf_counter()
     p = BoardParams()
     pv = pack(p)
+    if not is_basic(pv):
+        sys.exit('the defaults are no longer the basic model: the RK4 bound would run the wrong '
+                 'right-hand side (rhs_scalar with basic=True)')
     print(f'machine: {os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f} '
           f'(1 min) at start; times are CPU (process_time) and wall (perf_counter)')
     c, w, _ = timed(lambda: simulate(p, 0.1))
@@ -122,7 +135,7 @@ def main():
             lambda: simulate(p, T_END).x1[-1],
         f'solve_ivp {method} rtol {s_rtol:.0e} + events':
             lambda: simulate_reference(p, T_END, rtol=s_rtol, method=method)['x1'][-1],
-        'RK4 fixed dt 1 ms, no events (bound)':
+        'RK4 dt 1 ms, twin rhs, no events (bound)':
             lambda: rk4_fixed(_initial_state(p), pv, p.torque, 1e-3, n_rk)[-1],
     }
     cpu = {k: [] for k in runs}
