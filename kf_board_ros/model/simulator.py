@@ -251,52 +251,60 @@ def _choose_mode(y, u, pv):
     return mode
 
 
-@njit(nogil=True)
-def _dp_step(mode, t, y, k1, h, u, pv, ynew, k7, err_vec, work, s0, c0, basic):
-    """One Dormand-Prince 5(4) step of size h from (t, y) with k1 = f(t, y); fills ynew, k7.
+# rows of the kernel's scratch array ``work`` (shape (_WORK_ROWS, NY)): 0..4 the stages k2..k6
+# of the last step, 5 the stage state, then k1 = f(y), k7 = f(ynew), ynew, the error estimate
+_K1, _K7, _YNEW, _ERR = range(6, 10)
+_WORK_ROWS = 10
 
-    ``work`` is scratch space of shape (6, NY): rows 0..4 get the stages k2..k6, row 5 the stage
-    states (theta, v, omega: the right-hand side reads no other component). s0, c0 = sin,
-    cos of y[1]: the stages take theirs from them (dynamics.sincos_near). Returns (N, F_req) at
-    ynew (from the FSAL stage k7), for the guards at the step's end, and sin, cos of ynew[1]
-    (library calls: no drift from step to step). ``basic``: the specialisation of the
+
+@njit(nogil=True)
+def _dp_step(mode, t, y, h, u, pv, work, s0, c0, basic):
+    """One Dormand-Prince 5(4) step of size h from (t, y) with k1 = f(t, y) in work[_K1]; fills
+    work[_YNEW] (the new state), work[_K7] (its f), work[_ERR] (the error estimate).
+
+    ``work``: the kernel's scratch (rows _K1.. and rows 0..4 for the stages k2..k6, row 5 for
+    the stage states' theta, v, omega: the right-hand side reads no other component). s0, c0 =
+    sin, cos of y[1]: the stages take theirs from them (dynamics.sincos_near). Returns (N,
+    F_req) at ynew (from the FSAL stage k7), for the guards at the step's end, and sin, cos of
+    ynew[1] (library calls: no drift from step to step). ``basic``: the specialisation of the
     right-hand side (dynamics.rhs_scalar).
 
-    Stages go to ``work`` element by element and the right-hand side takes and returns
-    scalars: no array views or array arguments per stage (numba counts references of each,
-    two atomic operations apiece: they were a quarter of the step's time).
+    Everything goes through ``work`` element by element and the right-hand side takes and
+    returns scalars: no array views, and two array arguments besides y (numba counts
+    references of each array argument and view, two atomic operations apiece: they were a
+    quarter of the step's time).
     """
     literally(basic)
     th0 = y[1]
     # the stage states' theta, v, omega in row 5 of work
     for i in range(1, 4):
-        work[5, i] = y[i] + h * (1.0 / 5.0) * k1[i]
+        work[5, i] = y[i] + h * (1.0 / 5.0) * work[_K1, i]
     st, ct = sincos_near(work[5, 1], th0, s0, c0)
     d = rhs_scalar(mode, work[5, 1], work[5, 2], work[5, 3], u, pv, st, ct, basic)
     for i in range(NY):
         work[0, i] = d[i]
     for i in range(1, 4):
-        work[5, i] = y[i] + h * (3.0 / 40.0 * k1[i] + 9.0 / 40.0 * work[0, i])
+        work[5, i] = y[i] + h * (3.0 / 40.0 * work[_K1, i] + 9.0 / 40.0 * work[0, i])
     st, ct = sincos_near(work[5, 1], th0, s0, c0)
     d = rhs_scalar(mode, work[5, 1], work[5, 2], work[5, 3], u, pv, st, ct, basic)
     for i in range(NY):
         work[1, i] = d[i]
     for i in range(1, 4):
-        work[5, i] = y[i] + h * (44.0 / 45.0 * k1[i] - 56.0 / 15.0 * work[0, i]
+        work[5, i] = y[i] + h * (44.0 / 45.0 * work[_K1, i] - 56.0 / 15.0 * work[0, i]
                                  + 32.0 / 9.0 * work[1, i])
     st, ct = sincos_near(work[5, 1], th0, s0, c0)
     d = rhs_scalar(mode, work[5, 1], work[5, 2], work[5, 3], u, pv, st, ct, basic)
     for i in range(NY):
         work[2, i] = d[i]
     for i in range(1, 4):
-        work[5, i] = y[i] + h * (19372.0 / 6561.0 * k1[i] - 25360.0 / 2187.0 * work[0, i]
+        work[5, i] = y[i] + h * (19372.0 / 6561.0 * work[_K1, i] - 25360.0 / 2187.0 * work[0, i]
                                  + 64448.0 / 6561.0 * work[1, i] - 212.0 / 729.0 * work[2, i])
     st, ct = sincos_near(work[5, 1], th0, s0, c0)
     d = rhs_scalar(mode, work[5, 1], work[5, 2], work[5, 3], u, pv, st, ct, basic)
     for i in range(NY):
         work[3, i] = d[i]
     for i in range(1, 4):
-        work[5, i] = y[i] + h * (9017.0 / 3168.0 * k1[i] - 355.0 / 33.0 * work[0, i]
+        work[5, i] = y[i] + h * (9017.0 / 3168.0 * work[_K1, i] - 355.0 / 33.0 * work[0, i]
                                  + 46732.0 / 5247.0 * work[1, i] + 49.0 / 176.0 * work[2, i]
                                  - 5103.0 / 18656.0 * work[3, i])
     st, ct = sincos_near(work[5, 1], th0, s0, c0)
@@ -305,18 +313,18 @@ def _dp_step(mode, t, y, k1, h, u, pv, ynew, k7, err_vec, work, s0, c0, basic):
         work[4, i] = d[i]
     # the 5th-order solution and its stage (FSAL)
     for i in range(NY):
-        ynew[i] = y[i] + h * (35.0 / 384.0 * k1[i] + 500.0 / 1113.0 * work[1, i]
+        work[_YNEW, i] = y[i] + h * (35.0 / 384.0 * work[_K1, i] + 500.0 / 1113.0 * work[1, i]
                               + 125.0 / 192.0 * work[2, i] - 2187.0 / 6784.0 * work[3, i]
                               + 11.0 / 84.0 * work[4, i])
-    s7 = math.sin(ynew[1])
-    c7 = math.cos(ynew[1])
-    d = rhs_scalar(mode, ynew[1], ynew[2], ynew[3], u, pv, s7, c7, basic)
+    s7 = math.sin(work[_YNEW, 1])
+    c7 = math.cos(work[_YNEW, 1])
+    d = rhs_scalar(mode, work[_YNEW, 1], work[_YNEW, 2], work[_YNEW, 3], u, pv, s7, c7, basic)
     for i in range(NY):
-        k7[i] = d[i]
+        work[_K7, i] = d[i]
     for i in range(NY):
-        err_vec[i] = h * (71.0 / 57600.0 * k1[i] - 71.0 / 16695.0 * work[1, i]
+        work[_ERR, i] = h * (71.0 / 57600.0 * work[_K1, i] - 71.0 / 16695.0 * work[1, i]
                           + 71.0 / 1920.0 * work[2, i] - 17253.0 / 339200.0 * work[3, i]
-                          + 22.0 / 525.0 * work[4, i] - 1.0 / 40.0 * k7[i])
+                          + 22.0 / 525.0 * work[4, i] - 1.0 / 40.0 * work[_K7, i])
     return d[6], d[7], s7, c7
 
 
@@ -571,12 +579,11 @@ def _first_event(mode, cross_a, ta, cross_b, tb, t_new):
 
 
 @njit(nogil=True, inline='always')
-def _step_to(mode, t, y, k1, hs, u, pv, ynew, k7, err, work, sy, cy, basic):
-    """Redo the step from (t, y) with size hs >= 0 (to an event): fills ynew and k7 (as
-    _dp_step); returns sin, cos of ynew[1]."""
+def _step_to(mode, t, y, k1, hs, u, pv, ynew, k7, work, sy, cy, basic):
+    """Redo the step from (t, y) with size hs >= 0 (to an event): fills ynew and k7 (views of
+    work's rows, as _dp_step); returns sin, cos of ynew[1]."""
     if hs > 0.0:
-        n7, fr7, s7, c7 = _dp_step(mode, t, y, k1, hs, u, pv, ynew, k7, err, work, sy, cy,
-                                   basic)
+        n7, fr7, s7, c7 = _dp_step(mode, t, y, hs, u, pv, work, sy, cy, basic)
         return s7, c7
     for i in range(NY):
         ynew[i] = y[i]
@@ -683,12 +690,12 @@ def _integrate_impl(y0, mode0, t0, t_end, h_init, input_jumped, pv, torque, rtol
         mode = _choose_mode(y, u, pv)
     if mode == STICK:
         y[2] = 0.0
-    k1 = np.empty(NY)
-    k7 = np.empty(NY)
-    ynew = np.empty(NY)
-    err = np.empty(NY)
+    work = np.empty((_WORK_ROWS, NY))     # scratch of the steps (_dp_step; views of its rows:)
+    k1 = work[_K1]
+    k7 = work[_K7]
+    ynew = work[_YNEW]
+    err = work[_ERR]
     ytmp = np.empty(NY)
-    work = np.empty((6, NY))        # the stages k2..k6 and a stage state (_dp_step)
     rc = np.empty((4, NY))          # dense output coefficients (_dense_coeffs)
     tu = torque.t
     t_out, out_y, out_mode, out_n, out_f, out_x2, out_z2, out_e = out    # Outputs' fields
@@ -732,8 +739,7 @@ def _integrate_impl(y0, mode0, t0, t_end, h_init, input_jumped, pv, torque, rtol
             u = _input(t, torque, pv)
             rhs(mode, y, u, pv, k1)
             continue
-        n7, fr7, s7, c7 = _dp_step(mode, t, y, k1, h_use, u, pv, ynew, k7, err, work, sy, cy,
-                                   basic)
+        n7, fr7, s7, c7 = _dp_step(mode, t, y, h_use, u, pv, work, sy, cy, basic)
         n_steps += 1
         e = _error_norm(err, y, ynew, atol, rtol)
         if e > 1.0 or not math.isfinite(e):
@@ -760,8 +766,7 @@ def _integrate_impl(y0, mode0, t0, t_end, h_init, input_jumped, pv, torque, rtol
         kind, t_ev = _first_event(mode, cross_a, ta, cross_b, tb, t_new)
         if kind >= 0:
             # redo the step exactly to the event
-            s7, c7 = _step_to(mode, t, y, k1, t_ev - t, u, pv, ynew, k7, err, work, sy, cy,
-                              basic)
+            s7, c7 = _step_to(mode, t, y, k1, t_ev - t, u, pv, ynew, k7, work, sy, cy, basic)
             t_new = t_ev
             hit_stop = False
         # outputs within (t, t_new] (here, not in a helper: one taking these 14 arrays made a
