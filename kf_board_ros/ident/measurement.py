@@ -184,7 +184,7 @@ def headings(yaws: Sequence[float], given: Sequence[int | None] | None = None
         elif abs(d) >= 180.0 - HEADING_TOLERANCE_DEG:
             out.append((-1, 'yaw'))
         else:
-            raise DataError(f'take {k}: the board yaw differs from the first take\'s by '
+            raise DataError(f"take {k}: the board yaw differs from the first take's by "
                             f'{d:.0f} deg: neither the same heading nor turned around (give '
                             'the heading explicitly)')
     return out
