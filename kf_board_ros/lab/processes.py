@@ -154,8 +154,10 @@ def _ns_topic(namespace: Any, topic: str) -> str:
 
 def truth_board(truth: Any, *, ev3_port: Any, natnet_command_port: Any, data_port: Any,
                 multicast_group: Any = '239.255.42.99', truth_log: Any = None,
-                pulley_masses: Sequence[float] = (), unicast: bool = False) -> Process:
-    """The virtual rig: the hidden truth board behind an EV3 and a NatNet emulator (loopback).
+                pulley_masses: Sequence[float] = (), unicast: bool = False,
+                heading: int = 1) -> Process:
+    """The virtual rig: the hidden truth board behind an EV3 and a NatNet emulator (loopback);
+    ``heading`` -1: the board turned around (walks along -x of the mocap frame).
 
     Ready once the brick's TCP port accepts (the NatNet sockets are bound before it).
     """
@@ -168,6 +170,8 @@ def truth_board(truth: Any, *, ev3_port: Any, natnet_command_port: Any, data_por
         args += ['--pulley-masses', ','.join(repr(float(w)) for w in pulley_masses)]
     if unicast:
         args.append('--unicast')
+    if heading != 1:
+        args += ['--heading', int(heading)]
     return Process('truth_board', 'truth_board', 'kf_board_ros.lab.truth_board',
                    arguments=tuple(args), ros=False,
                    readiness=(Ready('tcp', port=ev3_port),),
