@@ -395,6 +395,17 @@ def _head_lines(run: Path, virtual: bool) -> list[str]:
         '']
 
 
+def _one_take_lines(result: Any) -> list[str]:
+    """What the one-take diagnosis left tied, when the lab recorded the separating takes."""
+    one = getattr(result, 'doctor_one_take', None)
+    if not one:
+        return []
+    return [f'- The identification take alone: **{one.get("cause")}**, equally explained by '
+            f'{", ".join(one.get("equally_explained_by") or []) or "-"}; the lab then recorded '
+            'the board turned around (bag `turned`) and the doctor named the cause above from '
+            'both takes (RUN/doctor_one_take: the one-take report).']
+
+
 def _verdict_lines(result: Any, doctor: dict[str, Any], outcome: Outcome, take: Take
                    ) -> list[str]:
     """The '## Verdict' section: the take, the cause (and the hidden one), RMSEs and gains."""
@@ -410,6 +421,7 @@ def _verdict_lines(result: Any, doctor: dict[str, Any], outcome: Outcome, take: 
         '## Verdict', '',
         f'- Identification take: {take.describe()}.',
         *cause_lines,
+        *_one_take_lines(result),
         f'- Held-out RMSE of board x (validation run, open loop): before '
         f'{_fmt(s.get("before"), 1e3)} mm, identified {_fmt(s.get("identified"), 1e3)} mm, '
         f'identified + extended {_fmt(s.get("extended"), 1e3)} mm',
@@ -492,6 +504,9 @@ def _summary(result: Any, doctor: dict[str, Any], outcome: Outcome, figures: lis
         'live_rmse_m': result.live_scores,
         'figures': [str(p) for p in figures], 'bags': {k: str(v) for k, v in result.bags.items()},
         'stage_times_s': result.stage_times,
+        'doctor_one_take': ({k: (getattr(result, 'doctor_one_take') or {}).get(k)
+                             for k in ('cause', 'equally_explained_by')}
+                            if getattr(result, 'doctor_one_take', None) else None),
     }
 
 
