@@ -8,6 +8,7 @@
 """
 import importlib.util
 import json
+import math
 import os
 import random
 import re
@@ -257,3 +258,123 @@ def test_whole_lab_run_names_the_hidden_cause(lab_run):
         assert report['match'] and '**MATCH' in md
     else:
         assert report['match'] is False and '**MISSED**' in md
+
+
+# --------------------------------------------------------------------------- separating takes
+def _tie_report(**changes):
+    rep = {'discrepancy_detected': True, 'cause': 'floor_slope',
+           'equally_explained_by': ['direction_dependent_friction'], 'confounded': [],
+           'recommendations': [{'effect': 'floor_slope', 'experiment': 'a take with the board '
+                                'turned around (heading reversed)', 'why': 'nearly equivalent'}]}
+    rep.update(changes)
+    return rep
+
+
+def test_separating_takes_asks_for_the_board_turned_around_on_the_heading_tie():
+    from kf_board_ros.lab.pipeline import separating_takes
+    assert separating_takes(_tie_report()) == ['turned']
+    # one of the pair confounded (with its separating experiment advised) asks as well
+    assert separating_takes(_tie_report(cause='direction_dependent_friction',
+                                        equally_explained_by=[])) == ['turned']
+    # named apart, another tie, nothing found, or both headings already there: nothing
+    assert separating_takes(_tie_report(equally_explained_by=[], recommendations=[])) == []
+    assert separating_takes(_tie_report(cause='viscous_friction',
+                                        equally_explained_by=['rod_mass'],
+                                        recommendations=[])) == []
+    assert separating_takes(_tie_report(discrepancy_detected=False)) == []
+    assert separating_takes(_tie_report(takes=[{'heading': 1}, {'heading': -1}])) == []
+    assert separating_takes({}) == []
+
+
+def _drive(board, now, seconds):
+    out = board.brick.outputs[0]
+    out.running, out.power = True, 60
+    for _ in range(int(seconds / 0.01)):
+        now[0] += 0.01
+        board.brick.advance_to(now[0])
+
+
+def test_truth_board_turned_around_mirrors_the_poses_and_meets_the_opposite_slope():
+    """truth_board --heading -1: the same board on the same floor turned around: the plant
+    meets the floor slope with the opposite sign in its frame, the mocap sees the board
+    mirrored along x with yaw pi (what the doctor's heading comes from)."""
+    pytest.importorskip('kf_board_ros.ev3.emulator')
+    pytest.importorskip('kf_board_ros.mocap.emulator')
+    from kf_board_ros.ident.measurement import board_yaw
+    from kf_board_ros.lab.truth import LabHardware, draw_truth
+    from kf_board_ros.lab.truth_board import TruthBoard
+    from kf_board_ros.model.params import BoardParams
+    truth = draw_truth('floor_slope', 3, BoardParams.paper_experiment())
+    assert truth.params.floor_slope != 0
+    x_end = {}
+    for heading in (1, -1):
+        now = [50.0]
+        board = TruthBoard(truth, clock=lambda: now[0], ev3_port=0, natnet_command_port=0,
+                           data_port=0, multicast=False, heading=heading)
+        try:
+            assert board.board_params.floor_slope == pytest.approx(
+                heading * truth.params.floor_slope)
+            _drive(board, now, 2.0)
+            x_end[heading] = board.plant.stepper.x1
+            board.source.hw = LabHardware(mocap_noise=1e-12)
+            poses = board.source(now[0] - board.source.origin)
+            x1 = board.plant.pose_at(now[0] - truth.params.sensor_latency)[0]
+            assert poses['board'].position[0] == pytest.approx(heading * (x1 + 0.04), abs=1e-9)
+            yaw = board_yaw(np.array([poses['board'].orientation]))
+            assert math.cos(yaw) == pytest.approx(heading)
+        finally:
+            board.close()
+    # the board walks forward either way, up the slope one way and down it the other
+    assert x_end[1] > 0.005 and x_end[-1] > 0.005
+    assert abs(x_end[1] - x_end[-1]) > 1e-4
+
+
+def test_lab_records_the_turned_take_and_diagnoses_both_on_a_tie(tmp_path):
+    """stage_doctor: a tie of the heading pair -> the one-take diagnosis kept, the lab
+    restarted with the board turned around, the identification profile recorded again, the
+    doctor on both bags; no tie -> nothing more."""
+    from kf_board_ros.lab.pipeline import LabOptions, LabPipeline
+    calls = []
+
+    class FakeTruth:
+        class params:   # noqa: N801
+            M, m = 0.1, 0.05
+
+    def make(first_report, name):
+        pipe = LabPipeline(LabOptions(run_dir=tmp_path / name), supervisor=None,
+                           say=lambda s: None)
+        pipe.result.truth = FakeTruth
+        pipe.result.bags['identification'] = tmp_path / 'identification'
+
+        def doctor(bags, out):
+            calls.append(('doctor', [Path(b).name for b in bags]))
+            out.mkdir(parents=True)
+            rep = first_report if len(bags) == 1 else {
+                'discrepancy_detected': True, 'cause': 'floor_slope',
+                'equally_explained_by': [], 'takes': [{'heading': 1}, {'heading': -1}]}
+            (out / 'report.json').write_text(json.dumps(rep))
+            return rep
+        pipe._doctor = doctor
+        pipe._start_lab = lambda heading=1: calls.append(('lab', heading))
+        pipe.stop_lab = lambda: calls.append(('stop',))
+
+        def experiment(name, source):
+            calls.append(('record', name))
+            pipe.result.bags[name] = tmp_path / name
+        pipe.run_experiment = experiment
+        pipe._write_extended = lambda report: None
+        return pipe
+    pipe = make(_tie_report(), 'tie')
+    pipe.stage_doctor()
+    assert calls == [('doctor', ['identification']), ('lab', -1), ('record', 'turned'),
+                     ('stop',), ('doctor', ['identification', 'turned'])]
+    assert pipe.result.doctor_one_take['equally_explained_by'] == \
+        ['direction_dependent_friction']
+    assert pipe.result.doctor_report['cause'] == 'floor_slope'
+    assert (pipe.o.run_dir / 'doctor_one_take' / 'report.json').exists()
+    assert (pipe.o.run_dir / 'doctor' / 'report.json').exists()
+    calls.clear()
+    pipe = make(_tie_report(cause='viscous_friction', equally_explained_by=[],
+                            recommendations=[]), 'apart')
+    pipe.stage_doctor()
+    assert calls == [('doctor', ['identification'])] and pipe.result.doctor_one_take is None

@@ -94,6 +94,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help="multiply the profiles' times (e.g. 0.5 for a short run)")
     ap.add_argument('--no-replay', action='store_true',
                     help='skip the twins beside the replayed experiment (ROS stage)')
+    ap.add_argument('--no-separating-takes', action='store_true',
+                    help='never record the takes a tie asks for (by default, when the doctor '
+                         'reports floor_slope and direction_dependent_friction tied, the lab '
+                         'records the board turned around and runs the doctor on both takes)')
     ap.add_argument('--until', choices=STAGES, default='report',
                     help='stop after this stage (default: the whole pipeline)')
     ap.add_argument('--domain-id', type=int, help='ROS_DOMAIN_ID (default: a free one, leased)')
@@ -121,7 +125,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         run_dir=run_dir, truth_file=Path(args.truth), effect=args.effect, seed=args.seed,
         experiment=Path(args.experiment), validation=Path(args.validation),
         twin_params=Path(args.twin_params), time_scale=args.time_scale,
-        replay=not args.no_replay, until=args.until)
+        replay=not args.no_replay, until=args.until,
+        separating_takes=not args.no_separating_takes)
     if args.effect is not None:
         print(f'virtual_lab: hidden truth drawn with --effect {args.effect} --seed {args.seed}')
     echo = (lambda name, line: print(f'    {name}: {line}', flush=True)) if args.verbose else None

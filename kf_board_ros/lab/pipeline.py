@@ -13,6 +13,12 @@ Stages (each checks that it produced its output):
                   -> RUN/bags/<name> (the validation run is held out from identify and doctor);
   4. identify:    identify BAG --total-mass (the board weighed) -> RUN/identify/identified.yaml;
   5. doctor:      doctor BAG --total-mass -> RUN/doctor/report.json (cause, extended params);
+                  when it reports floor_slope and direction_dependent_friction tied (or one
+                  confounded, the board turned around advised), the lab records the takes that
+                  separate them (:func:`separating_takes`): the board turned around (truth_board
+                  --heading -1), the identification profile again -> RUN/bags/turned, and the
+                  doctor on both takes jointly -> RUN/doctor (the one-take diagnosis kept in
+                  RUN/doctor_one_take);
   6. replay:      replayer(validation bag) beside three sim_node twins (before = the twin's own
                   parameters, identified, identified + extended), recorded -> RUN/bags/replay;
   7. report:      RUN/report.md + PNGs: measured vs twins, the named cause vs the hidden one,
@@ -23,6 +29,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import shutil
 import signal
 import time
 from collections.abc import Callable
@@ -58,6 +65,7 @@ class LabOptions:
     settle: float = 1.5                   # [s] board at rest before each experiment
     until: str = 'report'                 # stop after this stage (STAGES)
     pulley_masses: tuple[float, ...] = (0.05, 0.08)   # [kg] calibration takes (() : none)
+    separating_takes: bool = True         # record the takes a tie asks for (turned around)
 
 
 STAGES = ('truth', 'lab', 'experiments', 'calibration', 'identify', 'doctor', 'score', 'replay',
@@ -76,6 +84,8 @@ class LabResult:
     identify_report: dict[str, Any] | None = None
     takes: list[tuple[Path, float]] = dataclasses.field(default_factory=list)
     doctor_report: dict[str, Any] | None = None
+    #: the one-take diagnosis when the lab recorded separating takes and ran the doctor again
+    doctor_one_take: dict[str, Any] | None = None
     extended_yaml: Path | None = None
     scores: dict[str, float] = dataclasses.field(default_factory=dict)
     cycle_scores: dict[str, float] = dataclasses.field(default_factory=dict)
@@ -177,6 +187,12 @@ class LabPipeline:
         """Stage 2: truth_board, then motor_driver_node and mocap_node against it."""
         t = self._begin('virtual lab: truth_board (EV3 + NatNet emulators), motor_driver_node, '
                         'mocap_node')
+        self._start_lab()
+        self._end('lab', t)
+
+    def _start_lab(self, heading: int = 1) -> None:
+        """truth_board (the board turned around for ``heading`` -1), motor_driver_node and
+        mocap_node against it."""
         from kf_board_ros.lab.netutil import free_tcp_port, free_udp_port
         truth = self.result.truth
         assert truth is not None
@@ -187,8 +203,9 @@ class LabPipeline:
             self.o.run_dir / 'truth' / 'truth.yaml', ev3_port=self.ports['ev3'],
             natnet_command_port=self.ports['natnet_command'],
             data_port=self.ports['natnet_data'], multicast_group=group,
-            truth_log=self.o.run_dir / 'truth' / 'state.csv',
-            pulley_masses=self.o.pulley_masses)
+            truth_log=self.o.run_dir / 'truth' / ('state.csv' if heading == 1 else
+                                                  'state_turned.csv'),
+            pulley_masses=self.o.pulley_masses if heading == 1 else (), heading=heading)
         self.sup.start_process(rig)
         self.sup.wait_ready(rig, 120, 'starting the truth board')
         self._progress(f'  EV3 brick on tcp 127.0.0.1:{self.ports["ev3"]}, Motive on udp '
@@ -205,7 +222,6 @@ class LabPipeline:
             command_port=self.ports['natnet_command'], data_port=self.ports['natnet_data'],
             multicast=True, multicast_group=group)
         self._start_driver_and_mocap(driver, mocap, 'the EV3 emulator', 'the NatNet emulator')
-        self._end('lab', t)
 
     def _start_driver_and_mocap(self, driver: processes.Process, mocap: processes.Process,
                                 brick: str, motive: str) -> None:
@@ -397,11 +413,23 @@ class LabPipeline:
         t = self._begin('doctor (what does the twin get wrong?) on the identification run')
         out = self.o.run_dir / 'doctor'
         bag = self.result.bags['identification']
-        self._run_tool('doctor', 'kf_board_ros.doctor.cli', [
-            bag, '--total-mass', repr(self._weighed_mass()), '--params', self.known_params(),
-            *self._calibration_args(), '--command-at-effort', '--out', out],
-            self.o.doctor_timeout)
-        report = json.loads(self._need(out / 'report.json', 'doctor').read_text())
+        report = self._doctor([bag], out)
+        wanted = separating_takes(report) if self.o.separating_takes else []
+        if 'turned' in wanted:
+            self._progress('  doctor: floor_slope and direction_dependent_friction not told '
+                           'apart by this take: recording the board turned around')
+            self.result.doctor_one_take = report
+            one = self.o.run_dir / 'doctor_one_take'
+            if one.exists():
+                shutil.rmtree(one)
+            out.rename(one)
+            self._start_lab(heading=-1)
+            self.run_experiment('turned', self.o.experiment)
+            self.stop_lab()
+            report = self._doctor([bag, self.result.bags['turned']], out)
+            self._progress(f'  doctor on both takes: cause {report.get("cause")!r} (one take: '
+                           f'{self.result.doctor_one_take.get("cause")!r}, tied with '
+                           f'{self.result.doctor_one_take.get("equally_explained_by")})')
         self.result.doctor_report = report
         why = extension_rejected(report)
         self.result.extended_yaml = self._write_extended(report if why is None else {})
@@ -410,6 +438,14 @@ class LabPipeline:
                        + ("the doctor's extension" if why is None else
                           f'the identified model ({why})'))
         self._end('doctor', t)
+
+    def _doctor(self, bags: list[Path], out: Path) -> dict[str, Any]:
+        """The doctor on ``bags`` (one take, or several jointly) -> ``out``; its report."""
+        self._run_tool('doctor', 'kf_board_ros.doctor.cli', [
+            *bags, '--total-mass', repr(self._weighed_mass()), '--params', self.known_params(),
+            *self._calibration_args(), '--command-at-effort', '--out', out],
+            self.o.doctor_timeout)
+        return json.loads(self._need(out / 'report.json', 'doctor').read_text())
 
     def _run_tool(self, name: str, module: str, args: list[Any], timeout: float) -> None:
         last = [self.clock()]
@@ -519,6 +555,30 @@ class LabPipeline:
         self._progress('  live (ROS) RMSE of board x beside the replay: ' + ', '.join(
             f'{k} {v * 1e3:.2f} mm' for k, v in self.result.live_scores.items()))
         self._end('replay', t)
+
+
+#: the pair a take with the board turned around separates (a floor slope turns with the
+#: floor, a friction asymmetry with the board)
+HEADING_PAIR = frozenset({'floor_slope', 'direction_dependent_friction'})
+
+
+def separating_takes(report: dict[str, Any]) -> list[str]:
+    """The takes the lab can record that separate what the doctor's report left tied or
+    confounded: ``'turned'`` (the board turned around) when floor_slope and
+    direction_dependent_friction are the cause and a tie, or one of them is confounded or
+    their separating experiment (the board turned around) is recommended, unless the report
+    already comes from takes with both headings. Empty: nothing to record."""
+    if not report or not report.get('discrepancy_detected'):
+        return []
+    if {t.get('heading') for t in report.get('takes') or []} >= {1, -1}:
+        return []
+    named = {report.get('cause')} | set(report.get('equally_explained_by') or [])
+    confounded = {c.get('effect') for c in report.get('confounded') or []}
+    advised = any('turned around' in str(r.get('experiment', ''))
+                  for r in report.get('recommendations') or [])
+    if HEADING_PAIR <= named or (HEADING_PAIR & (named | confounded) and advised):
+        return ['turned']
+    return []
 
 
 def extension_rejected(report: dict[str, Any]) -> str | None:

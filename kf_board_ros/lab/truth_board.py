@@ -19,6 +19,14 @@ Pulley calibration takes (paper Eq. 20-21, ``--pulley-masses``): each SIGUSR1 lo
 and lets the next hanging mass pull the board along +x (:class:`PulleyTake`); the mocap then
 shows the pulled board, ``pulley take N: W kg`` and ``pulley take N done`` are printed.
 
+A board turned around (``--heading -1``, the take that separates a floor slope from a
+direction-dependent friction): the same board on the same floor, walking along -x of the
+mocap frame. The plant runs with the floor slope as the turned board meets it (the truth's
+``floor_slope`` is along the lab's +x: in the turned board's frame it has the opposite sign;
+a friction asymmetry is the board's own and stays), and the mocap shows the board and slider
+rotated by pi about z (x, y mirrored, yaw pi). Pulley takes pull along the board's forward
+direction either way.
+
 Output lines (for the lab supervisor): ``ev3 tcp HOST:PORT``, ``natnet command port N data
 port P group G``, then ``ready``. Runs until SIGINT/SIGTERM.
 """
@@ -172,7 +180,11 @@ class TruthPoseSource:
     """
 
     def __init__(self, plant: TruthPlant, advance: Callable[[float], None], latency: float,
-                 hardware: LabHardware, rng: random.Random, origin: float = 0.0) -> None:
+                 hardware: LabHardware, rng: random.Random, origin: float = 0.0,
+                 heading: int = 1) -> None:
+        if heading not in (1, -1):
+            raise TruthError(f'heading must be +1 or -1, got {heading!r}')
+        self.heading = heading
         self.plant = plant
         self.advance = advance
         self.latency = latency
@@ -212,8 +224,13 @@ class TruthPoseSource:
                 return (float(p[0]), float(p[1]), float(p[2]))
             x, y, z = (float(v) + self.rng.gauss(0.0, n) for v in p)
             return (x, y, z)
-        return {'board': BodyPose(noisy((x1 + bo[0], bo[1], bo[2]))),
-                'slider': BodyPose(noisy((x2 + so[0], so[1], z2 + so[2])))}
+        if self.heading > 0:
+            return {'board': BodyPose(noisy((x1 + bo[0], bo[1], bo[2]))),
+                    'slider': BodyPose(noisy((x2 + so[0], so[1], z2 + so[2])))}
+        # turned around: the board frame rotated by pi about z in the mocap frame
+        turned = (0.0, 0.0, 1.0, 0.0)
+        return {'board': BodyPose(noisy((-(x1 + bo[0]), -bo[1], bo[2])), turned),
+                'slider': BodyPose(noisy((-(x2 + so[0]), -so[1], z2 + so[2])), turned)}
 
 
 class TruthBoard:
@@ -226,12 +243,13 @@ class TruthBoard:
         ev3_port: TCP port of the brick (0 = pick a free one).
         natnet_command_port: UDP command port of the fake Motive (0 = pick).
         data_port: NatNet multicast data port; multicast / multicast_group as Motive's.
+        heading: +1, or -1 for the board turned around (see module doc).
     """
 
     def __init__(self, truth: Truth, clock: Clock = time.monotonic, host: str = '127.0.0.1',
                  ev3_port: int = 0, natnet_command_port: int = 0, data_port: int = 1511,
                  multicast: bool = True, multicast_group: str = '239.255.42.99',
-                 serial_number: str = '0016533F0C1E') -> None:
+                 serial_number: str = '0016533F0C1E', heading: int = 1) -> None:
         from kf_board_ros.ev3.emulator import TcpEndpoint, VirtualBrick
         from kf_board_ros.ev3.motor import DcMotorModel
         # what a pulley take and a mocap frame import, imported before serving (not while the
@@ -242,11 +260,16 @@ class TruthBoard:
         from kf_board_ros.model.simulator import BoardStepper
         hw = truth.hardware
         self.truth = truth
+        self.heading = heading
+        if heading not in (1, -1):
+            raise TruthError(f'heading must be +1 or -1, got {heading!r}')
+        #: the truth in the board's frame (the floor slope as this heading meets it)
+        self.board_params = truth.params.replace(floor_slope=heading * truth.params.floor_slope)
         self.clock = clock
         self.motor = DcMotorModel(hw.motor_stall_torque, hw.motor_no_load_speed, 1.0)
         # The plant carries the motor's back-EMF slope (VirtualBrick's contract) plus the
         # truth's own motor_torque_speed effect (what the driver's motor model does not know).
-        plant_params = truth.params.replace(
+        plant_params = self.board_params.replace(
             motor_torque_speed=self.motor.crank_damping() + truth.params.motor_torque_speed,
             sensor_latency=0.0)
         BoardStepper(plant_params).advance(1e-4, 0.0)   # compile (numba) before serving
@@ -256,7 +279,7 @@ class TruthBoard:
         self.brick.time = origin
         self.source = TruthPoseSource(self.plant, self.brick.advance_to,
                                       truth.params.sensor_latency, hw,
-                                      random.Random(hw.noise_seed))
+                                      random.Random(hw.noise_seed), heading=heading)
         config = EmulatorConfig(
             version=natnet.parse_version('4.1'), rate=hw.mocap_rate, address=host,
             command_port=natnet_command_port, data_port=data_port, multicast=multicast,
@@ -295,7 +318,7 @@ class TruthBoard:
         # and under the lock that stalled every EV3 reply and every mocap frame meanwhile
         # (a 0.2-1.2 s gap in the first take of each lab run, fallen exactly on the pull).
         now = self.clock()
-        take = PulleyTake(self.truth.params, hanging_mass, now + release, pull)
+        take = PulleyTake(self.board_params, hanging_mass, now + release, pull)
         with self.brick.lock:
             self.brick.advance_to(now)
             # from where the board is now (after an earlier take: where that one left it)
@@ -364,6 +387,8 @@ def build_parser() -> argparse.ArgumentParser:
                          'pulley calibration take (crank locked, board pulled along +x)')
     ap.add_argument('--pulley-pull', type=float, default=0.4,
                     help='seconds the hanging mass pulls before it lands')
+    ap.add_argument('--heading', type=int, choices=(1, -1), default=1,
+                    help='+1, or -1: the board turned around (walks along -x of the mocap frame)')
     ap.add_argument('--status-period', type=float, default=2.0,
                     help='print a status line every S seconds (0: never)')
     return ap
@@ -391,7 +416,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         board = TruthBoard(truth, host='127.0.0.1', ev3_port=args.ev3_port,
                            natnet_command_port=args.natnet_command_port,
                            data_port=args.data_port, multicast=not args.unicast,
-                           multicast_group=args.multicast_group)
+                           multicast_group=args.multicast_group, heading=args.heading)
     except (TruthError, ValueError) as err:
         print(f'truth_board: {err}', file=sys.stderr)
         return 2
