@@ -28,32 +28,37 @@ from kf_board_ros.model import registry
 from kf_board_ros.model.params import BoardParams
 
 
+def _spec_field(name: str, doc: str) -> property:
+    """A read-only view of the registry entry's field ``name``."""
+    return property(lambda self: getattr(self.spec, name), doc=doc)
+
+
 @dataclasses.dataclass(frozen=True)
 class Effect:
-    """One candidate effect (see the module docstring for the fields)."""
+    """One candidate effect: the doctor's view of its registry entry (``spec``, held, not
+    copied; see the module docstring for the fields it shows)."""
 
-    id: str
-    param: str
-    unit: str
-    bounds: tuple[float, float]
-    plausible: tuple[float, float]
-    one_sided: bool
-    meaning: str
-    absorbed_by: str
-    experiment: str
-    needs: tuple[str, ...] = ()
-    transform: registry.Identity | registry.RelativeExcess = registry.Identity()
-    #: the interfaces.md id the doctor reports this candidate under (its own id when None)
-    reported_as: str | None = None
-    #: which law of the reported effect (None: the effect has one law)
-    form: str | None = None
+    spec: registry.EffectSpec
+
+    id = _spec_field('id', 'The candidate id (an interfaces.md effect id, or a law of one).')
+    param = _spec_field('param', 'The BoardParams field freed when the effect is fitted.')
+    unit = _spec_field('unit', "Unit of the magnitude ('-' for a relative one).")
+    plausible = _spec_field('plausible', 'Magnitudes of a physically plausible instance.')
+    one_sided = _spec_field('one_sided', 'Only increases from the null value are physical.')
+    meaning = _spec_field('meaning', 'The physics.')
+    absorbed_by = _spec_field('absorbed_by', 'The base change that imitates it at one point.')
+    experiment = _spec_field('experiment', 'The experiment that separates it.')
+    needs = _spec_field('needs', "Inputs its separating experiment needs ('staircase', ...).")
+    transform = _spec_field('transform', 'Magnitude <-> parameter value (registry).')
+    reported_as = _spec_field('reported_as', 'The interfaces.md id it is reported under '
+                                             '(its own id when None).')
+    form = _spec_field('form', 'Which law of the reported effect (None: it has one law).')
+    bounds = _spec_field('magnitude_bounds', 'Magnitudes the effect may take.')
 
     @classmethod
     def from_spec(cls, spec: registry.EffectSpec) -> Effect:
         """The doctor's view of a registry entry."""
-        return cls(spec.id, spec.param, spec.unit, spec.magnitude_bounds, spec.plausible,
-                   spec.one_sided, spec.meaning, spec.absorbed_by, spec.experiment, spec.needs,
-                   spec.transform, spec.reported_as, spec.form)
+        return cls(spec)
 
     @property
     def reported_id(self) -> str:
