@@ -130,6 +130,7 @@ def run_two_headings(tmp_path, name: str, seed: int) -> tuple[dict, list]:
     out = tmp_path / f'{name}_out'
     assert main(argv + ['--params', str(params), '--out', str(out), '--quiet',
                         '--no-plots']) == 0
+    assert '## Takes (fitted jointly)' in (out / 'report.md').read_text()
     return json.loads((out / 'report.json').read_text()), takes
 
 

@@ -98,6 +98,20 @@ def markdown(diag: Diagnosis, rep: dict, images: list[str]) -> str:
                       f'sensor noise. {rep.get("remaining_description") or ""}', '']
         else:
             lines += ['The extended model explains the recording to the sensor noise.', '']
+    if rep.get('takes'):
+        def mm_(part, key):
+            v = (part or {}).get(key)
+            return f'{v * 1e3:.3f}' if v is not None else '-'
+        lines += ['## Takes (fitted jointly)', '',
+                  '| take | heading | yaw [deg] | fit RMSE x1 base / ext [mm] | held-out RMSE '
+                  'x1 base / ext [mm] |', '| --- | --- | --- | --- | --- |']
+        for t in rep['takes']:
+            fit, ho = t['fit_rmse'], t['heldout_rmse']
+            yaw = f'{t["yaw_deg"]:.0f}' if t['yaw_deg'] is not None else '-'
+            lines.append(f'| {t["source"]} | {t["heading"]:+d} ({t["heading_from"]}) | {yaw} | '
+                         f'{mm_(fit["baseline"], "x1")} / {mm_(fit["extended"], "x1")} | '
+                         f'{mm_(ho["baseline"], "x1")} / {mm_(ho["extended"], "x1")} |')
+        lines.append('')
     lines += ['## Evidence', ''] + [f'- {r}' for r in rep['reasons']] + ['']
     lines += ['## Residual statistics (base fit, training span)', '',
               f'- chi-square excess {d.chi2_excess:.1f} sd (RSS {d.rss:.0f}, {d.dof} dof)',
