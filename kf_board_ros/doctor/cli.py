@@ -60,7 +60,8 @@ def build_parser() -> argparse.ArgumentParser:
                          'takes of one board, fitted jointly')
     ap.add_argument('--heading', type=headings_arg, default=None, metavar='H[,H...]',
                     help='per BAG +1 (as the first take), -1 (board turned around) or auto '
-                         '(from the board yaw in the mocap frame; the default)')
+                         '(from the board yaw in the mocap frame; the default); a list that '
+                         'begins with -1 needs the = form: --heading=-1,+1')
     ap.add_argument('--calibration', action='append', type=calibration_arg, default=[],
                     metavar='TAKE:HANGING_MASS_KG',
                     help='a pulley calibration take (bag) and its hanging mass [kg]; repeat')
