@@ -41,6 +41,10 @@ if [ ! -f "$pkg_stamp" ] || [ "$(cat "$pkg_stamp")" != "$pkg_want" ]; then
   (cd "$root" && tar -cf - --exclude=__pycache__ --exclude='*.pyc' kf_board_ros resource \
     config setup.py setup.cfg package.xml README.md) | tar -xf - -C "$build"
   "$venv/bin/python" -m pip install -q --no-deps --force-reinstall "$build" >&2
+  # compile the installed copy's numba kernels now (its cache is its own, not the checkout's):
+  # otherwise the first sim_node or doctor compiles them for ~23 s CPU and ignores Ctrl-C
+  # meanwhile. From / so that the installed package is imported, not the checkout.
+  (cd / && "$venv/bin/python" -m kf_board_ros.warm) >&2
   echo "$pkg_want" > "$pkg_stamp"
 fi
 echo "$venv"

@@ -45,35 +45,15 @@ os.environ.setdefault('AMENT_PREFIX_PATH', sys.prefix)
 
 
 def _warm_numba_cache():
-    """Compile the numba kernels once, before any test, under a lock the xdist workers share.
-
-    CI starts from a fresh clone with an empty cache: the first test to touch the simulator
-    compiled it (about 23 s CPU, 210 s wall at load 18) inside its own 60 s start-up wait or
-    the 300 s test timeout, and two workers compiled it at once. Session start is outside any
-    test's timeout; the first process here compiles and writes the cache, the others wait on
-    the lock and then load it.
-    """
-    import fcntl
+    """Compile the checkout's numba kernels once, before any test, under a lock the xdist
+    workers share (kf_board_ros.warm): a test that compiled them itself ran past its own
+    start-up wait or timeout on a cold, busy CI machine. Session start is outside any test's
+    timeout. The installed console scripts have their own cache: the bootstrap warms it."""
     try:
-        from kf_board_ros.model import _jit
+        from kf_board_ros.warm import warm
     except ImportError:   # pragma: no cover - the package itself is broken: tests will say
         return
-    if not _jit.HAVE_NUMBA:
-        return
-    import numpy as np
-    from numba.core import config as numba_config
-    os.makedirs(numba_config.CACHE_DIR, exist_ok=True)
-    with open(os.path.join(numba_config.CACHE_DIR, 'warm.lock'), 'a') as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)
-        from kf_board_ros.doctor.alt_truth import AltBoard, simulate_alt
-        from kf_board_ros.model.params import BoardParams
-        from kf_board_ros.model.simulator import BoardStepper, simulate
-        params = BoardParams()
-        simulate(params, 0.05)
-        simulate(params.replace(floor_slope=0.01), 0.05)    # the general kernel (an effect on)
-        BoardStepper(params).advance(0.01)
-        simulate_alt(AltBoard(), 0.05, np.array([0.0, 0.05]),
-                     (np.array([0.0]), np.array([0.3])))
+    warm()
 
 
 def pytest_sessionstart(session):
