@@ -63,3 +63,17 @@ def test_a_gap_in_the_coast_is_harmless_one_in_the_pull_is_not():
     # one across the pull's onset (the board moves from 0.8 s) is named, with its time
     problem = pulley_take_problem(summarize_stream(*_take(gap=(0.85, 1.0))))
     assert problem is not None and 'during the pull' in problem and 'gap of 0.15 s' in problem
+
+
+def test_only_a_stream_gap_makes_a_take_worth_repeating():
+    """The lab repeats a pulley take the recording spoilt (a gap around the pull, or a pull
+    lost in a gap), never one whose board did not move in a complete stream."""
+    from kf_board_ros.lab.checks import stream_gap_spoilt
+    spoilt = [_take(gap=(0.85, 1.0)), _take(gap=(0.7, 1.89))]
+    fine_or_board = [_take(), _take(gap=(1.5, 1.65)), _take(pull=0.0), _take(seconds=0.2)]
+    for t, x in spoilt:
+        s = summarize_stream(t, x)
+        assert pulley_take_problem(s) is not None and stream_gap_spoilt(s)
+    for t, x in fine_or_board:
+        assert not stream_gap_spoilt(summarize_stream(t, x))
+    assert not stream_gap_spoilt(summarize_stream(np.array([]), np.array([])))

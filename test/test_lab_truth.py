@@ -370,3 +370,49 @@ def test_a_pulley_take_is_built_without_the_bricks_lock(monkeypatch):
         take = board.start_pulley(0.06)
         assert held == [False]
         assert take.end > now[0]
+
+
+def test_truth_board_repeats_the_last_mass_on_sigusr2():
+    """SIGUSR1 takes the next mass, SIGUSR2 the last take's again (a take the recording spoilt
+    is repeated with its own mass, not the next one); nothing to repeat or none left: said."""
+    import select
+    import signal
+    proc = subprocess.Popen(
+        [sys.executable, '-u', '-m', 'kf_board_ros.lab.truth_board', '--truth',
+         'config/lab_truth.yaml', '--pulley-masses', '0.05,0.08', '--unicast',
+         '--data-port', '0', '--status-period', '0'],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    lines = []
+
+    def wait_for(text, timeout=60.0):
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            ready, _, _ = select.select([proc.stdout], [], [], 0.5)
+            if ready:
+                line = proc.stdout.readline()
+                if not line:
+                    break
+                lines.append(line.rstrip())
+                if text in line:
+                    return
+        raise AssertionError(f'no {text!r} in {lines}')
+    try:
+        wait_for('ready')
+        proc.send_signal(signal.SIGUSR2)
+        wait_for('no take to repeat for take 1')
+        for sig, said in ((signal.SIGUSR1, 'pulley take 1: 0.05 kg'),
+                          (signal.SIGUSR2, 'pulley take 2: 0.05 kg (repeated)'),
+                          (signal.SIGUSR1, 'pulley take 3: 0.08 kg'),
+                          (signal.SIGUSR2, 'pulley take 4: 0.08 kg (repeated)')):
+            proc.send_signal(sig)
+            wait_for(said)
+            wait_for(said.split(':')[0] + ' done')
+        proc.send_signal(signal.SIGUSR1)
+        wait_for('no pulley mass left for take 5')
+    finally:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()

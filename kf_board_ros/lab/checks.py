@@ -69,13 +69,17 @@ def summarize_stream(stamps: np.ndarray, x: np.ndarray) -> StreamSummary:
                          pull_start)
 
 
+#: [m] a pulley take's board that moved less did not move
+MIN_MOVED = 5e-3
+
+
 def gap_limit(summary: StreamSummary) -> float:
     """The largest stamp interval [s] a healthy stream shows: 5 frames, at least 50 ms."""
     return max(0.05, 5.0 * summary.interval) if summary.count >= 2 else 0.05
 
 
 def pulley_take_problem(summary: StreamSummary, min_poses: int = 50,
-                        min_moved: float = 5e-3) -> str | None:
+                        min_moved: float = MIN_MOVED) -> str | None:
     """What is wrong with a pulley take's board stream, in measured terms (None: nothing).
 
     Checked in this order: too few poses; a board that did not move although the stream has a
@@ -101,6 +105,17 @@ def pulley_take_problem(summary: StreamSummary, min_poses: int = 50,
                 'the pull is not fully recorded; check the mocap link and the CPU load, then '
                 'repeat the take')
     return None
+
+
+def stream_gap_spoilt(summary: StreamSummary) -> bool:
+    """Whether a pulley take's problem is a gap in the recording (the pull may be in it, or is
+    cut by it), which a repeat of the take can mend, rather than the board or too few poses."""
+    limit = gap_limit(summary)
+    if summary.count < 2:
+        return False
+    if summary.moved < MIN_MOVED:
+        return summary.gap > limit
+    return summary.pull_gap > limit
 
 
 def motion_settled(stamps: Sequence[float], x: Sequence[float], *, moved: float = 5e-3,

@@ -37,7 +37,12 @@ from pathlib import Path
 from typing import Any
 
 from kf_board_ros.lab import processes
-from kf_board_ros.lab.checks import pulley_take_problem, summarize_stream
+from kf_board_ros.lab.checks import (
+    StreamSummary,
+    pulley_take_problem,
+    stream_gap_spoilt,
+    summarize_stream,
+)
 from kf_board_ros.lab.errors import StageError
 from kf_board_ros.model.profile import TorqueProfile
 from kf_board_ros.lab.supervisor import Child, Supervisor
@@ -45,6 +50,8 @@ from kf_board_ros.lab.truth import Truth, draw_truth, load_truth, truth_yaml
 
 NAMESPACE = processes.NAMESPACE
 TWINS = ('before', 'identified', 'extended')
+#: recordings of one pulley take at most (the first and two repeats when a stream gap spoils it)
+PULLEY_ATTEMPTS = 3
 
 
 @dataclasses.dataclass
@@ -295,30 +302,45 @@ class LabPipeline:
         mass M + m + wheels, which the weighed mass alone does not (wheel inertia)."""
         t = self._begin('calibration: pulley takes (crank locked, a hanging mass pulls the board)')
         for i, mass in enumerate(self.o.pulley_masses, start=1):
-            name = f'pulley_{i}'
-            bag, recorder = self._start_recorder(name, f'the recorder of pulley take {i}')
-            motion = self.sup.probe.watch_motion(f'{NAMESPACE}/board/pose')
-            try:
-                self.sup.watch(0.5, f'recording the rest before pulley take {i}',
-                               until=self.sup.probe.poll)
-                self.sup.children['truth_board'].signal_group(signal.SIGUSR1)
-                # the take is over when the poses show the board pulled and at rest again (as
-                # an experimenter judges it); a board that never moves is named by the checks
-                # below after the wait
-                self.sup.watch(20.0, f'pulley take {i} ({mass:g} kg)',
-                               until=lambda: self.sup.probe.poll(0.02) or motion.settled())
-            finally:
-                motion.close()
-            self.sup.watch(0.3, f'recording the end of pulley take {i}')
-            self._stop_recorder(recorder, name, bag, f'pulley take {i}')
-            poses = self._read_bag(bag, f'pulley take {i}').series('board/pose')
-            summary = summarize_stream(poses.stamp, poses.position[:, 0])
-            problem = pulley_take_problem(summary)
-            if problem is not None:
-                raise StageError(f'pulley take {i} ({mass:g} kg, {bag}): {problem}')
+            for attempt in range(1, PULLEY_ATTEMPTS + 1):
+                name = f'pulley_{i}' if attempt == 1 else f'pulley_{i}_repeat{attempt - 1}'
+                # the first attempt takes the next mass, a repeat the same one again
+                signum = signal.SIGUSR1 if attempt == 1 else signal.SIGUSR2
+                bag, summary = self._pulley_take(i, mass, name, signum)
+                problem = pulley_take_problem(summary)
+                if problem is None:
+                    break
+                if not stream_gap_spoilt(summary) or attempt == PULLEY_ATTEMPTS:
+                    raise StageError(f'pulley take {i} ({mass:g} kg, {bag}): {problem}')
+                # a gap in the recording (a busy machine), not the board: as an experimenter
+                # would, repeat the take; the spoilt bag stays where it is
+                self._progress(f'  pulley take {i}: {problem}; repeating it '
+                               f'({attempt}/{PULLEY_ATTEMPTS - 1})')
             self.result.takes.append((bag, mass))
             self._progress(f'  pulley take {i}: {mass * 1e3:.0f} g, {bag}: {summary.describe()}')
         self._end('calibration', t)
+
+    def _pulley_take(self, i: int, mass: float, name: str, signum: int
+                     ) -> tuple[Path, StreamSummary]:
+        """Record one pulley take into RUN/bags/NAME (``signum`` asks the truth board for the
+        next mass or the last one again); returns the bag and its board stream's summary."""
+        bag, recorder = self._start_recorder(name, f'the recorder of pulley take {i}')
+        motion = self.sup.probe.watch_motion(f'{NAMESPACE}/board/pose')
+        try:
+            self.sup.watch(0.5, f'recording the rest before pulley take {i}',
+                           until=self.sup.probe.poll)
+            self.sup.children['truth_board'].signal_group(signum)
+            # the take is over when the poses show the board pulled and at rest again (as
+            # an experimenter judges it); a board that never moves is named by the checks
+            # after the wait
+            self.sup.watch(20.0, f'pulley take {i} ({mass:g} kg)',
+                           until=lambda: self.sup.probe.poll(0.02) or motion.settled())
+        finally:
+            motion.close()
+        self.sup.watch(0.3, f'recording the end of pulley take {i}')
+        self._stop_recorder(recorder, name, bag, f'pulley take {i}')
+        poses = self._read_bag(bag, f'pulley take {i}').series('board/pose')
+        return bag, summarize_stream(poses.stamp, poses.position[:, 0])
 
     def _start_recorder(self, name: str, role: str, topics: tuple[str, ...] = (),
                         wait_for: tuple[str, ...] = ('board/pose', 'joint_states')

@@ -17,7 +17,8 @@ history so the mocap can report the pose at its capture time, with the truth's
 
 Pulley calibration takes (paper Eq. 20-21, ``--pulley-masses``): each SIGUSR1 locks the crank
 and lets the next hanging mass pull the board along +x (:class:`PulleyTake`); the mocap then
-shows the pulled board, ``pulley take N: W kg`` and ``pulley take N done`` are printed.
+shows the pulled board, ``pulley take N: W kg`` and ``pulley take N done`` are printed. SIGUSR2
+repeats the last take's mass (an experimenter repeating a take the recording spoilt).
 
 A board turned around (``--heading -1``, the take that separates a floor slope from a
 direction-dependent friction): the same board on the same floor, walking along -x of the
@@ -48,6 +49,10 @@ from kf_board_ros.lab.errors import LabError, TruthError
 from kf_board_ros.lab.truth import LabHardware, Truth, load_truth
 
 Clock = Callable[[], float]
+
+
+#: pulley take requests (SIGUSR1: the next mass; SIGUSR2: the last take's mass again)
+NEXT_MASS, SAME_MASS = 1, 2
 
 
 class TruthPlant:
@@ -427,7 +432,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     take_requests: collections.deque[int] = collections.deque()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: done.set())
-    signal.signal(signal.SIGUSR1, lambda *_: take_requests.append(1))
+    signal.signal(signal.SIGUSR1, lambda *_: take_requests.append(NEXT_MASS))
+    signal.signal(signal.SIGUSR2, lambda *_: take_requests.append(SAME_MASS))
     board.start()
     logger = None
     if args.truth_log:
@@ -446,7 +452,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         period = args.status_period if args.status_period > 0 else 3600.0
         last = time.monotonic()
-        takes_done = 0
+        takes_done = 0            # takes started (repeats included)
+        masses_used = 0           # masses of --pulley-masses taken so far
         running: PulleyTake | None = None
         while not done.wait(0.05):
             with board.brick.lock:
@@ -455,19 +462,23 @@ def main(argv: Sequence[str] | None = None) -> int:
                 print(f'pulley take {takes_done} done', flush=True)
                 running = None
             if take_requests and running is None:
-                take_requests.popleft()
-                if takes_done >= len(masses):
-                    print(f'truth_board: no pulley mass left for take {takes_done + 1} '
+                repeat = take_requests.popleft() == SAME_MASS
+                index = masses_used - 1 if repeat else masses_used
+                if not 0 <= index < len(masses):
+                    what = 'no take to repeat' if repeat else 'no pulley mass left'
+                    print(f'truth_board: {what} for take {takes_done + 1} '
                           f'(--pulley-masses {args.pulley_masses!r})', file=sys.stderr, flush=True)
                 else:
                     try:
-                        running = board.start_pulley(masses[takes_done], pull=args.pulley_pull)
+                        running = board.start_pulley(masses[index], pull=args.pulley_pull)
                     except TruthError as err:
                         print(f'truth_board: {err}', file=sys.stderr, flush=True)
                         code = 1
                         break
                     takes_done += 1
-                    print(f'pulley take {takes_done}: {masses[takes_done - 1]:g} kg', flush=True)
+                    masses_used = index + 1
+                    print(f'pulley take {takes_done}: {masses[index]:g} kg'
+                          f'{" (repeated)" if repeat else ""}', flush=True)
             if board.brick.plant_error:
                 print(f'truth_board: {board.brick.plant_error}', file=sys.stderr, flush=True)
                 code = 1
