@@ -946,10 +946,10 @@ def base_stage(data: FitData, params0: BoardParams, calibration, total_mass: flo
         train = data.segment(t_lo, t_split)
         tail_spans = [(t_split, data.t_end + 1.0)]
     else:
-        train = mm.select(data, [(lo, cut) for lo, cut, _ in splits])
+        train = data.select([(lo, cut) for lo, cut, _ in splits])
         tail_spans = [(cut, hi + 1e-9) for _, cut, hi in splits]
     try:
-        tail = mm.select(data, tail_spans)
+        tail = data.select(tail_spans)
     except IdentError:
         tail = None     # the windowed held-out test cannot run (_heldout_windowed)
     sigma = _sigma(data)

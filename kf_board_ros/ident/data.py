@@ -21,6 +21,7 @@ to the first sample whose effort shows it (:func:`applied_times`,
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -111,12 +112,25 @@ class FitData:
 
     def segment(self, t_lo: float, t_hi: float) -> FitData:
         """The samples with t_lo <= t < t_hi (the command table is kept whole)."""
-        b = (self.tb >= t_lo) & (self.tb < t_hi)
-        s = (self.ts >= t_lo) & (self.ts < t_hi)
-        e = (self.te >= t_lo) & (self.te < t_hi)
+        return self.select([(t_lo, t_hi)], f'segment [{t_lo:.3f}, {t_hi:.3f}) s holds')
+
+    def select(self, spans: Sequence[tuple[float, float]], what: str | None = None
+               ) -> FitData:
+        """The samples with t_lo <= t < t_hi for any (t_lo, t_hi) of ``spans`` (the command
+        table and the takes kept whole); too few samples: DataError (``what``: how the error
+        names the spans)."""
+        spans = list(spans)
+
+        def mask(t: np.ndarray) -> np.ndarray:
+            m = np.zeros(t.size, dtype=bool)
+            for lo, hi in spans:
+                m |= (t >= lo) & (t < hi)
+            return m
+        b, s, e = mask(self.tb), mask(self.ts), mask(self.te)
         if b.sum() < 10 or e.sum() < 10:
-            raise DataError(f'{self.source}: segment [{t_lo:.3f}, {t_hi:.3f}) s holds too few '
-                            'samples (need >= 10 board and encoder samples)')
+            what = what or f'spans {spans} hold'
+            raise DataError(f'{self.source}: {what} too few samples (need >= 10 board and '
+                            'encoder samples)')
         return dataclasses.replace(self, tb=self.tb[b], x1=self.x1[b], ts=self.ts[s],
                                    sx=self.sx[s], sz=self.sz[s], te=self.te[e],
                                    theta=self.theta[e])

@@ -284,23 +284,6 @@ def take_spans(data: FitData) -> list[tuple[float, float]]:
             for i in range(len(data.takes)) if np.any(which == i)]
 
 
-def select(data: FitData, spans: Sequence[tuple[float, float]]) -> FitData:
-    """The samples with t_lo <= t < t_hi for any (t_lo, t_hi) of ``spans`` (the command
-    table and the takes kept whole); too few samples: DataError."""
-    def mask(t):
-        m = np.zeros(t.size, dtype=bool)
-        for lo, hi in spans:
-            m |= (t >= lo) & (t < hi)
-        return m
-    b, s, e = mask(data.tb), mask(data.ts), mask(data.te)
-    if b.sum() < 10 or e.sum() < 10:
-        raise DataError(f'{data.source}: spans {list(spans)} hold too few samples (need >= 10 '
-                        'board and encoder samples)')
-    return dataclasses.replace(data, tb=data.tb[b], x1=data.x1[b], ts=data.ts[s],
-                               sx=data.sx[s], sz=data.sz[s], te=data.te[e],
-                               theta=data.theta[e])
-
-
 def torque_table(data: FitData, t0: float) -> tuple[np.ndarray, np.ndarray] | None:
     """The data's command table (times from t0 [s], torque [N m]) for the simulator, None for
     a constant command (the simulator then holds ``params.torque``)."""
