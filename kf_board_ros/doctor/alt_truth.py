@@ -607,18 +607,23 @@ def draw_truth(spec: AltSpec, rng: np.random.Generator) -> tuple[AltBoard, AltSe
     return AltBoard(**kw), AltSensors(**sk), drawn
 
 
+def _command(spec: AltSpec, duration: float, staircase: bool | None
+             ) -> tuple[np.ndarray, np.ndarray]:
+    """The take's command table (times [s], torque [N m]): the staircase over ``duration``
+    or the constant command, as ``staircase`` says (None: as the spec's protocol says)."""
+    if spec.staircase if staircase is None else staircase:
+        levels = np.asarray(STAIRCASE_COMMANDS)
+        return duration / levels.size * np.arange(levels.size), levels
+    return np.array([0.0]), np.array([CONSTANT_COMMAND])
+
+
 def make_alt_trial(spec: AltSpec | str, rng: np.random.Generator, *, duration: float = 10.0,
                    staircase: bool | None = None) -> AltTrial:
     """Draw a truth of ``spec`` and record it (pulley takes and the weighed mass where the
     spec's protocol has them)."""
     spec = ALT_TRUTHS[spec] if isinstance(spec, str) else spec
     board, sensors, drawn = draw_truth(spec, rng)
-    stair = spec.staircase if staircase is None else staircase
-    if stair:
-        levels = np.asarray(STAIRCASE_COMMANDS)
-        command = (duration / levels.size * np.arange(levels.size), levels)
-    else:
-        command = (np.array([0.0]), np.array([CONSTANT_COMMAND]))
+    command = _command(spec, duration, staircase)
     t0 = 100.0 + 10.0 * rng.random()
     exp, _ = sample(board, sensors, duration, command, rng, t0=t0)
     takes, total = [], None
@@ -662,12 +667,7 @@ def make_alt_takes(spec: AltSpec | str, rng: np.random.Generator, *, duration: f
     weighed mass (if the spec has them) come with the first."""
     spec = HEADING_TRUTHS.get(spec, ALT_TRUTHS.get(spec)) if isinstance(spec, str) else spec
     board, sensors, drawn = draw_truth(spec, rng)
-    stair = spec.staircase if staircase is None else staircase
-    if stair:
-        levels = np.asarray(STAIRCASE_COMMANDS)
-        command = (duration / levels.size * np.arange(levels.size), levels)
-    else:
-        command = (np.array([0.0]), np.array([CONSTANT_COMMAND]))
+    command = _command(spec, duration, staircase)
     out = []
     for k, turn in enumerate(turned):
         b = dataclasses.replace(board, beta0=-board.beta0) if turn else board
