@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Sequence
+from typing import NamedTuple
 
 import numpy as np
 
@@ -78,8 +79,17 @@ def gap_limit(summary: StreamSummary) -> float:
     return max(0.05, 5.0 * summary.interval) if summary.count >= 2 else 0.05
 
 
-def pulley_take_problem(summary: StreamSummary, min_poses: int = 50,
-                        min_moved: float = MIN_MOVED) -> str | None:
+class PulleyIssue(NamedTuple):
+    """What is wrong with a pulley take: the measured description, and whether it is a gap in
+    the recording (the pull may be in it, or is cut by it) that a repeat of the take can mend,
+    rather than the board or too few poses."""
+
+    problem: str
+    stream_gap: bool
+
+
+def pulley_take_issue(summary: StreamSummary, min_poses: int = 50,
+                      min_moved: float = MIN_MOVED) -> PulleyIssue | None:
     """What is wrong with a pulley take's board stream, in measured terms (None: nothing).
 
     Checked in this order: too few poses; a board that did not move although the stream has a
@@ -89,33 +99,38 @@ def pulley_take_problem(summary: StreamSummary, min_poses: int = 50,
     """
     limit = gap_limit(summary)
     if summary.count < min_poses:
-        return f'{summary.describe()}: too few board poses (need >= {min_poses})'
+        return PulleyIssue(f'{summary.describe()}: too few board poses (need >= {min_poses})',
+                           False)
     if summary.moved < min_moved:
         if summary.gap > limit:
-            return (f'the mocap stream has a gap of {summary.gap:.2f} s at t = '
-                    f'{summary.gap_start:.2f} s ({summary.describe()}): the pull may have '
-                    'fallen into it; check the mocap link and the CPU load, then repeat the '
-                    'take')
-        return (f'{summary.describe()}, no gap: the board did not move >= '
-                f'{min_moved * 1e3:.0f} mm although the stream is complete (mass too light '
-                'for the static friction, string slack or caught?)')
+            return PulleyIssue(
+                f'the mocap stream has a gap of {summary.gap:.2f} s at t = '
+                f'{summary.gap_start:.2f} s ({summary.describe()}): the pull may have fallen '
+                'into it; check the mocap link and the CPU load, then repeat the take', True)
+        return PulleyIssue(
+            f'{summary.describe()}, no gap: the board did not move >= {min_moved * 1e3:.0f} mm '
+            'although the stream is complete (mass too light for the static friction, string '
+            'slack or caught?)', False)
     if summary.pull_gap > limit:
-        return (f'the mocap stream has a gap of {summary.pull_gap:.2f} s at t = '
-                f'{summary.pull_gap_start:.2f} s, during the pull ({summary.describe()}): '
-                'the pull is not fully recorded; check the mocap link and the CPU load, then '
-                'repeat the take')
+        return PulleyIssue(
+            f'the mocap stream has a gap of {summary.pull_gap:.2f} s at t = '
+            f'{summary.pull_gap_start:.2f} s, during the pull ({summary.describe()}): the pull '
+            'is not fully recorded; check the mocap link and the CPU load, then repeat the '
+            'take', True)
     return None
 
 
+def pulley_take_problem(summary: StreamSummary, min_poses: int = 50,
+                        min_moved: float = MIN_MOVED) -> str | None:
+    """The description of :func:`pulley_take_issue` (None: nothing wrong)."""
+    issue = pulley_take_issue(summary, min_poses, min_moved)
+    return None if issue is None else issue.problem
+
+
 def stream_gap_spoilt(summary: StreamSummary) -> bool:
-    """Whether a pulley take's problem is a gap in the recording (the pull may be in it, or is
-    cut by it), which a repeat of the take can mend, rather than the board or too few poses."""
-    limit = gap_limit(summary)
-    if summary.count < 2:
-        return False
-    if summary.moved < MIN_MOVED:
-        return summary.gap > limit
-    return summary.pull_gap > limit
+    """Whether the take's issue (:func:`pulley_take_issue`) is a gap a repeat can mend."""
+    issue = pulley_take_issue(summary)
+    return issue is not None and issue.stream_gap
 
 
 def motion_settled(stamps: Sequence[float], x: Sequence[float], *, moved: float = 5e-3,

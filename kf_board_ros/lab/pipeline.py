@@ -39,8 +39,7 @@ from typing import Any
 from kf_board_ros.lab import processes
 from kf_board_ros.lab.checks import (
     StreamSummary,
-    pulley_take_problem,
-    stream_gap_spoilt,
+    pulley_take_issue,
     summarize_stream,
 )
 from kf_board_ros.lab.errors import StageError
@@ -307,10 +306,11 @@ class LabPipeline:
                 # the first attempt takes the next mass, a repeat the same one again
                 signum = signal.SIGUSR1 if attempt == 1 else signal.SIGUSR2
                 bag, summary = self._pulley_take(i, mass, name, signum)
-                problem = pulley_take_problem(summary)
-                if problem is None:
+                issue = pulley_take_issue(summary)
+                if issue is None:
                     break
-                if not stream_gap_spoilt(summary) or attempt == PULLEY_ATTEMPTS:
+                problem = issue.problem
+                if not issue.stream_gap or attempt == PULLEY_ATTEMPTS:
                     raise StageError(f'pulley take {i} ({mass:g} kg, {bag}): {problem}')
                 # a gap in the recording (a busy machine), not the board: as an experimenter
                 # would, repeat the take; the spoilt bag stays where it is
