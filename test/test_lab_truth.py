@@ -375,26 +375,33 @@ def test_a_pulley_take_is_built_without_the_bricks_lock(monkeypatch):
 def test_truth_board_repeats_the_last_mass_on_sigusr2():
     """SIGUSR1 takes the next mass, SIGUSR2 the last take's again (a take the recording spoilt
     is repeated with its own mass, not the next one); nothing to repeat or none left: said."""
-    import select
+    import queue
     import signal
+    import threading
     proc = subprocess.Popen(
         [sys.executable, '-u', '-m', 'kf_board_ros.lab.truth_board', '--truth',
          'config/lab_truth.yaml', '--pulley-masses', '0.05,0.08', '--unicast',
          '--data-port', '0', '--status-period', '0'],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     lines = []
+    # a reader thread, not select() on the pipe: the three start-up lines often arrive in one
+    # chunk, the first readline() buffers all of them and select() then waits on an empty
+    # pipe (how this test failed on a busy machine)
+    inbox: queue.Queue = queue.Queue()
+    reader = threading.Thread(target=lambda: [inbox.put(line) for line in proc.stdout],
+                              daemon=True)
+    reader.start()
 
     def wait_for(text, timeout=60.0):
         end = time.monotonic() + timeout
         while time.monotonic() < end:
-            ready, _, _ = select.select([proc.stdout], [], [], 0.5)
-            if ready:
-                line = proc.stdout.readline()
-                if not line:
-                    break
-                lines.append(line.rstrip())
-                if text in line:
-                    return
+            try:
+                line = inbox.get(timeout=0.5)
+            except queue.Empty:
+                continue
+            lines.append(line.rstrip())
+            if text in line:
+                return
         raise AssertionError(f'no {text!r} in {lines}')
     try:
         wait_for('ready')
