@@ -163,7 +163,12 @@ def test_compare_heldout_beyond_noise():
     assert compare_heldout(base, broken, sigma, cfg)['x1']['worsened']
 
 
-def run_blind(tmp_path, name: str, seed: int) -> tuple[dict, object]:
+#: a Stribeck truth's draw (v_s 5.6 mm/s, mu_s 1.55 mu_k) whose step-law refit is not
+#: credible on the held-out tail (the bench's seed 13)
+STRIBECK_SEED = (13, 1, 0)
+
+
+def run_blind(tmp_path, name: str, seed) -> tuple[dict, object]:
     trial = make_alt_trial(name, np.random.default_rng(seed))
     argv = write_trial(trial, tmp_path, name)
     params = tmp_path / 'start.yaml'
@@ -198,6 +203,53 @@ def test_blind_fast_decay_motor_is_named_with_its_form(tmp_path):
     assert rep['remaining_discrepancy'] is False
     drop = rep['extended']['params']['motor_speed_drop']
     assert drop == pytest.approx(1.0 / trial.board.omega0, rel=0.1)
+    assert rep['gain'] > 0.5
+
+
+def test_the_stribeck_law_refines_the_step_law():
+    """Static friction's two laws: the Stribeck law is a candidate reported as
+    static_friction, never screened on its own (no effect without mu_s > mu), refitted with
+    mu_s free, from the step law's friction and the parameters file's masses."""
+    from types import SimpleNamespace  # noqa: PLC0415
+
+    from kf_board_ros.doctor.doctor import _effect_free, _refinement_starts  # noqa: PLC0415
+    from kf_board_ros.doctor.effects import CANDIDATES, EFFECT_IDS  # noqa: PLC0415
+    e = CANDIDATES['stribeck_friction']
+    assert 'stribeck_friction' not in EFFECT_IDS
+    assert (e.reported_id, e.form, e.refines) == ('static_friction', 'stribeck',
+                                                  'static_friction')
+    assert CANDIDATES['static_friction'].form == 'step'
+    p = START.replace(mu=0.15)
+    free = _effect_free(e, p)
+    assert set(free) == {'mu_s', 'stribeck_velocity'}
+    assert free['stribeck_velocity'][0] > 0.0      # fitted in log scale
+    step = START.replace(M=0.13, m=0.07, mu=0.14, mu_s=0.22)
+    parent = SimpleNamespace(params=step, result=SimpleNamespace(values={
+        'M': 0.13, 'm': 0.07, 'torque_gain': 1.1, 'mu': 0.14, 'mu_s': 0.22,
+        'slider_offset_x': 0.003}))
+    starts = _refinement_starts(e, parent, START, {'M': None, 'm': None, 'torque_gain': None,
+                                                  'mu': None})
+    assert [s['stribeck_velocity'] for s in starts] == pytest.approx([0.003, 0.006])
+    for s in starts:
+        assert (s['M'], s['m'], s['torque_gain']) == (START.M, START.m, START.torque_gain)
+        assert (s['mu'], s['mu_s']) == (0.14, 0.22)
+        assert 'slider_offset_x' not in s
+
+
+@pytest.mark.slow
+def test_blind_stribeck_friction_is_named_with_its_form(tmp_path):
+    """mu(v) = mu_k + (mu_s - mu_k) exp(-(v / v_s)^2): the step law's refit predicts the
+    held-out tail worse on the board channels, the Stribeck law's explains the whole misfit:
+    static_friction, form stribeck, v_s and mu_s recovered."""
+    rep, trial = run_blind(tmp_path, 'stribeck', STRIBECK_SEED)
+    _check_rule(rep, trial)
+    info = (trial.drawn, rep['reasons'])
+    assert rep['cause'] == 'static_friction', info
+    assert rep['extended']['form'] == 'stribeck', info
+    assert rep['remaining_discrepancy'] is False, info
+    params = rep['extended']['params']
+    assert params['stribeck_velocity'] == pytest.approx(trial.board.v_s, rel=0.25)
+    assert params['mu_s'] == pytest.approx(trial.board.mu_s, rel=0.05)
     assert rep['gain'] > 0.5
 
 

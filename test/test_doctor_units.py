@@ -48,12 +48,15 @@ def test_null_value_is_the_base_model_and_an_instance_changes_it(effect_id):
 
 def test_every_candidate_is_reported_under_an_interface_id():
     """The doctor tries both motor laws and names either motor_torque_speed, with its form;
-    every other candidate is its own interface id."""
+    both static friction laws likewise (static_friction); every other candidate is its own
+    interface id."""
     assert {e.reported_id for e in CANDIDATES.values()} == set(INTERFACE_IDS)
     motor = {e.form: i for i, e in CANDIDATES.items() if e.reported_id == 'motor_torque_speed'}
     assert motor == {'command_independent': 'motor_torque_speed',
                      'command_proportional': 'motor_torque_speed_proportional'}
     assert CANDIDATES['motor_torque_speed_proportional'].param == 'motor_speed_drop'
+    friction = {e.form: i for i, e in CANDIDATES.items() if e.reported_id == 'static_friction'}
+    assert friction == {'step': 'static_friction', 'stribeck': 'stribeck_friction'}
 
 
 def test_hopeless_gate_names_only_an_extension_that_explains_everything():

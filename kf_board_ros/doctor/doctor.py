@@ -112,6 +112,10 @@ class DoctorConfig:
     sd of its chi-square (sqrt(2 n)); see :func:`compare_heldout`;
     second_k: other refitted effects tried jointly with the cause when the extended model
     still misfits beyond noise (the second stage);
+    refine_warmup: the first pass of a refinement's refit (the Stribeck law) with windows this
+    short [s] over the whole training span: the likelihood of a slow static-to-kinetic
+    transition is rugged over 1.5 s windows (the start that reaches the truth's cost with the
+    pass ended at 33 times it without).
     restart_ratio: a base fit whose RSS exceeds this many times the number of residuals is
     redone with the identification fit's warm-up pass (robust start).
     hopeless_ratio: a base fit whose RSS still exceeds this many times the number of residuals
@@ -140,6 +144,7 @@ class DoctorConfig:
     heldout_decides: float = 0.1
     heldout_tolerance: float = 0.25
     restart_ratio: float = 25.0
+    refine_warmup: float = 0.4
     hopeless_ratio: float = 1000.0
     bic_min: float = 10.0
     gain_min: float = 0.02
@@ -421,6 +426,9 @@ def _report_params(p: BoardParams, result, effect: str | None) -> dict[str, floa
            'mu': p.mu, 'torque': p.torque, 'torque_gain': p.torque_gain}
     if effect is not None:
         e = CANDIDATES[effect]
+        if e.refines is not None:
+            parent = CANDIDATES[e.refines]
+            out[parent.param] = parent.value(p)
         out[e.param] = e.value(p)
     return out
 
@@ -633,8 +641,16 @@ def screen(lin: Linearization, params: BoardParams, base_names: Sequence[str],
     return out
 
 
-def _effect_free(e: Effect, params: BoardParams) -> tuple[str, tuple[float, float]]:
-    return e.param, e.fit_bounds(params)
+def _effect_free(e: Effect, params: BoardParams) -> dict[str, tuple[float, float]]:
+    """The parameters a refit of ``e`` frees beside the base ones, with their bounds (a
+    refinement frees the parameter of the candidate it refines too: the Stribeck law needs
+    mu_s > mu)."""
+    out = {}
+    if e.refines is not None:
+        parent = CANDIDATES[e.refines]
+        out[parent.param] = parent.fit_bounds(params)
+    out[e.param] = e.fit_bounds(params)
+    return out
 
 
 def _line_search(e: Effect, base, s: Screen, train: FitData, wset: WindowSet,
@@ -779,6 +795,32 @@ def _params_file_start(e: Effect, base, params0: BoardParams, base_free: Mapping
     return st
 
 
+#: where in its plausible range a refinement's refit starts (fractions from its low end)
+REFINE_STARTS = (0.125, 0.5)
+
+
+def _refinement_starts(e: Effect, parent: Refit, params0: BoardParams, base_free: Mapping
+                       ) -> list[dict[str, float]]:
+    """Refit starts of a refinement ``e`` (the Stribeck law): the parameter of the effect it
+    refines (mu_s) and mu from that effect's refit, the masses and torque from the parameters
+    file, the offsets at their defaults (the step law's refit bends the masses and offsets to
+    imitate the slower transition), ``e`` at REFINE_STARTS of its plausible range. On a
+    Stribeck truth (alt_truth 'stribeck', v_s 5.6 mm/s) the start at 6 mm/s reached the truth's
+    cost (1736; the truth's own parameters 1737, delta BIC -92935); started with the step
+    law's masses and offsets it ended at delta BIC -56159."""
+    lo, hi = e.plausible
+    b_lo, b_hi = e.fit_bounds(parent.params)
+    parent_param = CANDIDATES[e.refines].param
+    out = []
+    for f in REFINE_STARTS:
+        st = {name: float(getattr(params0, name)) for name in base_free}
+        st['mu'] = float(parent.result.values.get('mu', parent.params.mu))
+        st[parent_param] = float(parent.result.values[parent_param])
+        st[e.param] = min(max(lo + f * (hi - lo), b_lo), b_hi)
+        out.append(st)
+    return out
+
+
 def _start_for(e: Effect, base, value: float, mu: float) -> dict[str, float]:
     start = dict(base.values)
     lo, hi = e.fit_bounds(base.params)
@@ -837,8 +879,7 @@ def _second_stage(best: Refit, refits: Sequence[Refit], base_free: Mapping, cand
         e2 = cands[other.effect]
         free = dict(base_free)
         for e in (e1, e2):
-            name, bounds = _effect_free(e, best.params)
-            free[name] = bounds
+            free.update(_effect_free(e, best.params))
         start = dict(best.result.values)
         start[e2.param] = e2.value(other.params)
         if e2.param == 'mu_s':
@@ -983,6 +1024,8 @@ def screen_stage(st: BaseStage, cands: Mapping[str, Effect], cfg: DoctorConfig,
     and predict the held-out tail with the base model (free run)."""
     base = st.base
     wset = WindowSet.from_fit(base)
+    # a refinement has no effect at the base fit (it is refitted after what it refines)
+    cands = {k: e for k, e in cands.items() if e.refines is None}
     try:
         lin = linearize(st.train, base, st.priors, list(st.base_free),
                         {k: (e.param, e.probe(base.params)) for k, e in cands.items()})
@@ -1018,15 +1061,20 @@ class Refitter:
         self.cfg = cfg
         self.say = say
 
-    def __call__(self, effect_ids: tuple[str, ...], starts: list[dict], free: dict
-                 ) -> Refit | None:
-        """Fit from each start, keep the lowest cost, test it on the held-out tail."""
+    def __call__(self, effect_ids: tuple[str, ...], starts: list[dict], free: dict,
+                 warmup: float | None = None) -> Refit | None:
+        """Fit from each start, keep the lowest cost, test it on the held-out tail
+        (``warmup``: a first pass with windows that short [s] over the whole training span)."""
         st, cfg, say = self.st, self.cfg, self.say
+        kw = dict(st.fit_kw)
+        if warmup is not None:
+            kw.update(warmup_window=warmup,
+                      warmup_span=st.train.t_end - st.train.t_start + 1.0)
         res = None
         for start in starts:
             try:
                 trial = fit(st.train, st.params0, free=free, start=start,
-                            max_nfev=cfg.refit_nfev, **st.fit_kw)
+                            max_nfev=cfg.refit_nfev, **kw)
             except (IdentError, ModelError) as err:
                 say(f'  refit of {"+".join(effect_ids)} failed: {err}')
                 continue
@@ -1073,9 +1121,8 @@ def refit_stage(st: BaseStage, sc: ScreenStage, refitter: Refitter,
     refits = []
     for s in ranked:
         e = cands[s.effect]
-        name, bounds = _effect_free(e, st.base.params)
         free = dict(st.base_free)
-        free[name] = bounds
+        free.update(_effect_free(e, st.base.params))
         v0, rss0, mu0 = _line_search(e, st.base, s, st.train, sc.wset, st.priors, cfg.rtol)
         say(f'refit {s.effect} (LM {s.lm:.0f}; start {e.param} = {v0:.4g}, RSS {rss0:.0f})')
         starts = [_start_for(e, st.base, v, mu) for v, mu in _starts(e, st.base.params, v0, mu0)]
@@ -1087,6 +1134,20 @@ def refit_stage(st: BaseStage, sc: ScreenStage, refitter: Refitter,
                 f'base model {sc.diag.stick["model_fraction_same_estimator"]:.2f}): '
                 f'{len(starts)} starts')
         rf = refitter((s.effect,), starts, free)
+        if rf is not None:
+            refits.append(rf)
+    # the other law of an effect that refines it (static friction's Stribeck law): from the
+    # refit of the effect it refines, when that one fitted significantly
+    for e in cands.values():
+        parent = next((rf for rf in refits if e.refines is not None and rf.effect == e.refines
+                       and rf.delta_bic < -cfg.bic_min), None)
+        if parent is None:
+            continue
+        say(f'refit {e.id} (the {e.form} law of {e.refines}, from its refit)')
+        free = dict(st.base_free)
+        free.update(_effect_free(e, st.base.params))
+        rf = refitter((e.id,), _refinement_starts(e, parent, st.params0, st.base_free), free,
+                      warmup=cfg.refine_warmup)
         if rf is not None:
             refits.append(rf)
     return refits

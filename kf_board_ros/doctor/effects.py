@@ -53,6 +53,7 @@ class Effect:
     reported_as = _spec_field('reported_as', 'The interfaces.md id it is reported under '
                                              '(its own id when None).')
     form = _spec_field('form', 'Which law of the reported effect (None: it has one law).')
+    refines = _spec_field('refines', 'The candidate it refines (None: screened on its own).')
     bounds = _spec_field('magnitude_bounds', 'Magnitudes the effect may take.')
 
     @classmethod
@@ -129,7 +130,8 @@ EFFECTS: Mapping[str, Effect] = {i: Effect.from_spec(registry.EFFECT[i])
 EFFECT_IDS: tuple[str, ...] = tuple(EFFECTS)
 
 #: what the doctor tries: the catalogue plus the other laws of catalogued effects (the motor's
-#: command-proportional law, reported as motor_torque_speed with its ``form``)
+#: command-proportional law, reported as motor_torque_speed with its ``form``; static
+#: friction's Stribeck law, a refinement of the step law)
 CANDIDATES: Mapping[str, Effect] = {i: Effect.from_spec(registry.EFFECT[i])
                                     for i in registry.CANDIDATE_IDS}
 

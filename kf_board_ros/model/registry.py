@@ -26,7 +26,8 @@ doctor's prose. ``catalogued``: the effect is in interfaces.md's vocabulary (the
 the lab hides it); a model-form effect outside it (e.g. one that refines another) reaches
 BoardParams, the nodes, the fit, the report and the truth files, but no diagnosis yet -- unless
 it is another law of a catalogued effect (``reported_as``, ``form``): then the doctor tries it
-and names it under the catalogued id (the motor's command-proportional law).
+and names it under the catalogued id (the motor's command-proportional law; static friction's
+Stribeck law, which ``refines`` the step law: refitted after it, not screened on its own).
 Static friction's magnitude is the relative excess (mu_s - mu) / mu:
 ``transform=RelativeExcess('mu')``, declared here and nowhere special-cased.
 """
@@ -298,6 +299,10 @@ class EffectSpec:
     #: and reports it under ``reported_as`` with ``form`` (interfaces.md: one id, several laws)
     reported_as: str | None = None
     form: str | None = None
+    #: a refinement of another candidate (its id): no effect without that one's (stribeck: no
+    #: transition without mu_s > mu), so it is not screened at the base fit but refitted, with
+    #: that candidate's parameter freed too, after that candidate's refit fitted significantly
+    refines: str | None = None
 
     @property
     def parameter(self) -> Parameter:
@@ -325,7 +330,7 @@ EFFECT_SPECS: tuple[EffectSpec, ...] = (
         'velocity reverses and breaks away later',
         'mu (a larger kinetic coefficient imitates the longer stick phases only on average)',
         'the constant-torque take already separates it (stick phases, breakaway instants)',
-        transform=RelativeExcess('mu'), bounds=(0.0, 3.0)),
+        transform=RelativeExcess('mu'), bounds=(0.0, 3.0), form='step'),
     EffectSpec(
         'viscous_friction', 'viscous_friction', (0.2, 0.6), (0.3, 0.6), True,
         'board-floor friction proportional to the board velocity, -c x1dot (rolling '
@@ -396,15 +401,17 @@ EFFECT_SPECS: tuple[EffectSpec, ...] = (
         '(motor_torque_speed), together with ' + _PULLEY,
         needs=('staircase', 'calibration', 'total_mass'), catalogued=False,
         reported_as='motor_torque_speed', form='command_proportional'),
-    # a refinement of static_friction (no effect without mu_s > mu): not in the doctor's
-    # vocabulary until its refit frees v_s with mu_s
+    # the other law of static friction (interfaces.md: static_friction covers both): a
+    # refinement (no effect without mu_s > mu), refitted with mu_s after a significant
+    # static_friction refit, reported as static_friction with form 'stribeck'
     EffectSpec(
         'stribeck_friction', 'stribeck_velocity', (0.002, 0.01), (0.003, 0.01), True,
         'the friction coefficient falls from the static mu_s at rest to the kinetic mu over '
         'a slip speed v_s (Stribeck), instead of jumping at breakaway',
         'static_friction (a smaller excess mu_s - mu imitates the slower fall on average)',
         'the constant-torque take (the board accelerates slowly out of each stick phase)',
-        catalogued=False),
+        bounds=(5e-4, 0.05), catalogued=False, reported_as='static_friction', form='stribeck',
+        refines='static_friction'),
 )
 
 EFFECT: Mapping[str, EffectSpec] = {e.id: e for e in EFFECT_SPECS}
