@@ -312,7 +312,8 @@ class Diagnosis:
                    'form': CANDIDATES[self.extended.effect].form,
                    'candidate': self.extended.effect,
                    'params': _report_params(self.extended.params, self.extended.result,
-                                            self.extended.effect),
+                                            *(self.extended.effects
+                                              or (self.extended.effect,))),
                    'heldout_rmse_m': self.extended.heldout_rmse_m}
         ranking = [{'effect': _reported(rf.effect), 'form': CANDIDATES[rf.effect].form,
                     'candidate': rf.effect,
@@ -331,7 +332,7 @@ class Diagnosis:
         return _jsonable({
             'discrepancy_detected': self.discrepancy_detected,
             'cause': self.cause,
-            'baseline': {'params': _report_params(self.base_params, self.base, None),
+            'baseline': {'params': _report_params(self.base_params, self.base),
                          'heldout_rmse_m': self.base_heldout_rmse_m},
             'extended': ext,
             'gain': self.gain,
@@ -421,10 +422,10 @@ def _take_fit_rmse(result, data: FitData, k: int) -> dict[str, float | None]:
     return out
 
 
-def _report_params(p: BoardParams, result, effect: str | None) -> dict[str, float]:
+def _report_params(p: BoardParams, result, *effects: str) -> dict[str, float]:
     out = {'M': p.M, 'm': p.m, 'u': float(getattr(result, 'u', p.torque_gain * p.torque)),
            'mu': p.mu, 'torque': p.torque, 'torque_gain': p.torque_gain}
-    if effect is not None:
+    for effect in effects:
         e = CANDIDATES[effect]
         if e.refines is not None:
             parent = CANDIDATES[e.refines]
@@ -863,16 +864,18 @@ def _remaining(rf: Refit, train: FitData, priors: Sequence[Prior], cfg: DoctorCo
 
 
 def _second_stage(best: Refit, refits: Sequence[Refit], base_free: Mapping, cands, cfg,
-                  refit, say, train: FitData, priors: Sequence[Prior]) -> dict | None:
+                  refit, say, train: FitData, priors: Sequence[Prior]
+                  ) -> tuple[dict | None, Refit | None]:
     """Refit the cause jointly with each of the next ``second_k`` refitted effects (by BIC);
     the pair is kept when it fits the training span better than the cause alone (by bic_min)
     and predicts the held-out data better beyond noise on a channel than the cause alone,
-    worse on none."""
+    worse on none, and passes the held-out rule against the base model. Returns (the report's
+    second_stage, the kept pair's refit or None)."""
     others = [rf for rf in sorted(refits, key=lambda x: x.delta_bic)
               if _reported(rf.effect) != _reported(best.effect)
               and rf.delta_bic < -cfg.bic_min][:cfg.second_k]
     if not others:
-        return None
+        return None, None
     e1 = cands[best.effect]
     tried = []
     for other in others:
@@ -884,6 +887,14 @@ def _second_stage(best: Refit, refits: Sequence[Refit], base_free: Mapping, cand
         start[e2.param] = e2.value(other.params)
         if e2.param == 'mu_s':
             start[e2.param] = max(start[e2.param], start.get('mu', best.params.mu))
+        else:
+            try:        # the other's value with the cause's base parameters (its mu, ...)
+                best.params.replace(**{e2.param: start[e2.param]})
+            except ModelError:      # out of the model's range there: mid-plausible, same side
+                lo, hi = e2.plausible
+                null = e2.null_value(best.params)
+                side = -1.0 if (not e2.one_sided and start[e2.param] < null) else 1.0
+                start[e2.param] = null + side * 0.5 * (lo + hi)
         say(f'second stage: {best.effect} + {other.effect}')
         rf = refit((best.effect, other.effect), [start], free)
         if rf is None:
@@ -894,7 +905,7 @@ def _second_stage(best: Refit, refits: Sequence[Refit], base_free: Mapping, cand
             not any(v['worsened'] for v in vs_single.values()) and rf.credible_heldout
         tried.append((ok, rf, vs_single))
     if not tried:
-        return None
+        return None, None
     tried.sort(key=lambda x: (not x[0], x[1].delta_bic))
     ok, rf, vs_single = tried[0]
     out = {'effects': list(rf.effects), 'accepted': bool(ok),
@@ -905,7 +916,7 @@ def _second_stage(best: Refit, refits: Sequence[Refit], base_free: Mapping, cand
     if ok:
         out['remaining_discrepancy'], out['remaining_description'], out['remaining_tests'] = \
             _remaining(rf, train, priors, cfg)
-    return out
+    return out, (rf if ok else None)
 
 
 @dataclasses.dataclass
@@ -1202,13 +1213,33 @@ def select_stage(st: BaseStage, refits: list[Refit], refitter: Refitter,
         if remaining:
             # the next stage: the cause jointly with a second effect
             t3 = time.perf_counter()
-            second = _second_stage(best, refits, st.base_free, cands, cfg, refitter, say,
-                                   st.train, st.priors)
+            second, _ = _second_stage(best, refits, st.base_free, cands, cfg, refitter, say,
+                                      st.train, st.priors)
             if second is not None and second['accepted']:
                 remaining = second['remaining_discrepancy']
                 remaining_description = second.get('remaining_description')
                 remaining_tests = second.get('remaining_tests')
             timings['second_stage'] = time.perf_counter() - t3
+    elif refits:
+        # no single effect passes the held-out rule: two at once (the next stage before
+        # stopping): the best in-sample refit jointly with the next; the pair is named only if
+        # it passes the rule itself (a hidden effect pair: each alone leaves the other's
+        # misfit, which the held-out tail can show as worse)
+        fitted = sorted((rf for rf in refits if rf.delta_bic < -cfg.bic_min),
+                        key=lambda x: x.delta_bic)
+        if fitted:
+            t3 = time.perf_counter()
+            second, pair = _second_stage(fitted[0], refits, st.base_free, cands, cfg,
+                                         refitter, say, st.train, st.priors)
+            timings['second_stage'] = time.perf_counter() - t3
+            if pair is not None:
+                best = pair
+                remaining = second['remaining_discrepancy']
+                remaining_description = second.get('remaining_description')
+                remaining_tests = second.get('remaining_tests')
+                reasons.append(f'no single effect predicts the held-out data better beyond '
+                               f'noise without worsening a channel; {" and ".join(pair.effects)} '
+                               'together do: ' + _channel_text(pair.channels))
     ties = []
     if best is None:
         reasons.append('no candidate effect gives a significant BIC gain and a held-out '
