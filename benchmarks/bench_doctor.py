@@ -9,6 +9,7 @@
     python benchmarks/bench_doctor.py [--quick] [--trials N] [--duration S]
         [--protocol staircase|constant] [--seed K]
     python benchmarks/bench_doctor.py --alt [--trials N] [--truths a,b,...] [--seed K]
+    python benchmarks/bench_doctor.py --heading [--trials N] [--duration S] [--seed K]
 
 ``--alt``: the confusion table over the second truth generator (kf_board_ros.doctor.alt_truth:
 other friction and motor laws, effects outside the vocabulary, its own integrator and sensor
@@ -16,6 +17,14 @@ model), with the verdicts of alt_truth.verdict: right (or a tie including it), n
 unexplained, partial (a cause not there, with remaining_discrepancy) and **false** (a cause not
 there, presented as the whole story).
 
+``--heading``: the heading pair (floor_slope, direction_dependent_friction) drawn from the
+alternative truths, two takes of one board, the second turned around; each diagnosed on its
+first take alone and on both jointly. Per trial the one-take and joint answers; separated =
+the truth's effect named jointly and the other of the pair not tied to it.
+
+``--timing-truth NAME``: the 20 s timing also on an alternative truth (a 20 s staircase take;
+default strong_static, the slowest kind the issue measured; 'none' skips it; with ``--quick``
+only when named).
 ``--quick`` (CI): the 20 s timing with a constant take (``--busy``: also with one core kept busy,
 as the full run always does), then one trial each of three effects.
 Protocol 'staircase' is the doctor's recommended take: a 4-level torque staircase, with pulley
@@ -35,7 +44,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from kf_board_ros.doctor.alt_truth import alt_trial_task, ALT_TRUTHS  # noqa: E402
+from kf_board_ros.doctor.alt_truth import (  # noqa: E402
+    alt_trial_task, ALT_TRUTHS, HEADING_TRUTHS, make_alt_takes, make_alt_trial, verdict)
 from kf_board_ros.doctor.doctor import diagnose  # noqa: E402
 from kf_board_ros.doctor.effects import EFFECT_IDS  # noqa: E402
 from kf_board_ros.doctor.trials import (  # noqa: E402
@@ -58,6 +68,53 @@ def one(rng, effect: str | None, duration: float, protocol: str):
     one.cpu = time.process_time() - c      # CPU seconds of the last diagnosis (all threads)
     named = d.cause if d.discrepancy_detected else 'none'
     return named, d.gain, wall, [s.effect for s in d.confounded], trial.effects
+
+
+def one_alt(rng, name: str, duration: float):
+    """One diagnosis of an alternative truth's take (staircase, pulley takes where the truth's
+    protocol has them); returns (verdict, named cause, gain, wall time) and sets one.cpu."""
+    trial = make_alt_trial(name, rng, duration=duration)
+    cal = calibrate(trial.takes) if trial.takes else None
+    t = time.perf_counter()
+    c = time.process_time()
+    d = diagnose(trial.experiment, START, calibration=cal, total_mass=trial.total_mass)
+    wall = time.perf_counter() - t
+    one.cpu = time.process_time() - c
+    return verdict(trial.spec, d.report()), d.cause, d.gain, wall
+
+
+def _pair_text(rep: dict) -> str:
+    ties = rep.get('equally_explained_by') or []
+    return f'{rep["cause"] if rep["discrepancy_detected"] else "none"}' + (
+        f' (tie {"+".join(ties)})' if ties else '')
+
+
+def heading_table(trials: int, seed: int, duration: float) -> None:
+    """Print the heading pair's runs: one take vs both takes (the second turned around)."""
+    pair = {'floor_slope', 'direction_dependent_friction'}
+    separated = n = 0
+    cpu = []
+    for row, (name, spec) in enumerate(HEADING_TRUTHS.items()):
+        for k in range(trials):
+            takes = make_alt_takes(spec, np.random.default_rng([seed, row, k]),
+                                   duration=duration)
+            reps = []
+            for exps in ([takes[0].experiment], [t.experiment for t in takes]):
+                c = time.process_time()
+                reps.append(diagnose(exps if len(exps) > 1 else exps[0], START).report())
+                cpu.append(time.process_time() - c)
+            joint = reps[1]
+            right = spec.right[0]
+            ok = (joint['discrepancy_detected'] and joint['cause'] == right
+                  and not (pair - {right}) & set(joint.get('equally_explained_by') or []))
+            separated += ok
+            n += 1
+            print(f'  [{seed},{row},{k}] {name:20s} one take -> {_pair_text(reps[0]):48s} '
+                  f'[{verdict(spec, reps[0])}, {cpu[-2]:.0f} s CPU]  both headings -> '
+                  f'{_pair_text(joint):40s} [{verdict(spec, joint)}, {cpu[-1]:.0f} s CPU]'
+                  f'{"  separated" if ok else ""}', flush=True)
+    print(f'heading pair ({duration:g} s staircase takes, the second turned around): separated '
+          f'in {separated} of {n} joint runs; mean CPU per diagnosis {np.mean(cpu):.1f} s')
 
 
 def _busy_core() -> subprocess.Popen:
@@ -124,6 +181,11 @@ def main(argv=None) -> int:
     ap.add_argument('--seed', type=int, default=12345)
     ap.add_argument('--alt', action='store_true',
                     help='confusion table over the alternative truths (alt_truth)')
+    ap.add_argument('--heading', action='store_true',
+                    help='the heading pair: one take vs two takes, the second turned around')
+    ap.add_argument('--timing-truth', default=None,
+                    help='alternative truth also timed on a 20 s staircase take (default '
+                         "strong_static; with --quick none; 'none': skip)")
     ap.add_argument('--truths', default=','.join(ALT_TRUTHS),
                     help='comma-separated alternative truths (with --alt)')
     ap.add_argument('--scheduler', default='local',
@@ -143,6 +205,14 @@ def main(argv=None) -> int:
         alt_table(names, args.trials, args.seed, args.duration, args.scheduler,
                   args.workers)
         return 0
+    if args.timing_truth is None:
+        args.timing_truth = 'none' if args.quick else 'strong_static'
+    if args.timing_truth not in ('none', *ALT_TRUTHS):
+        ap.error(f'unknown --timing-truth {args.timing_truth}; known: none, '
+                 f'{", ".join(ALT_TRUTHS)}')
+    if args.heading:
+        heading_table(args.trials, args.seed, args.duration)
+        return 0
     # 1. timing of a 20 s diagnosis: as the machine is, then with one core kept busy by
     # another process (issue 11: < 60 s on 2 cores while another process loads one)
     for busy in (False, True) if (args.busy or not args.quick) else (False,):
@@ -161,6 +231,21 @@ def main(argv=None) -> int:
               f'(goal < 60 s wall); named {named}, gain '
               f'{gain if gain is None else round(gain, 3)}; '
               f'generation + diagnosis {time.perf_counter() - t:.1f} s', flush=True)
+        if args.timing_truth == 'none':
+            continue
+        hog = _busy_core() if busy else None
+        try:
+            v, named, gain, wall = one_alt(np.random.default_rng(args.seed), args.timing_truth,
+                                           20.0)
+        finally:
+            if hog is not None:
+                hog.kill()
+                hog.wait()
+        print(f'full diagnosis of a 20 s staircase take of the alternative truth '
+              f'{args.timing_truth}, '
+              f'{"one core kept busy by another process" if busy else "as the machine is"} '
+              f'(load {os.getloadavg()[0]:.1f}): {wall:.1f} s wall, {one.cpu:.1f} s CPU '
+              f'(goal < 60 s wall); named {named} ({v})', flush=True)
 
     # 2. confusion table
     effects = (['sensor_latency', 'rod_mass', 'viscous_friction'] if args.quick
