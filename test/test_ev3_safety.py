@@ -202,12 +202,15 @@ def test_sim_node_refuses_1e9_and_drops_a_stale_torque(twin_rig):
     # held while fed (20 Hz for 1 s, twice the timeout) ...
     for _ in range(20):
         rig.applied.publish(Float64(data=0.1))
+        last = time.monotonic()
         time.sleep(0.05)
     assert rig.torque == 0.1 and rig.sim._twin.stale_inputs == 0
-    # ... zero once nothing comes for the timeout (slack for a busy machine)
-    stopped = time.monotonic()
+    # ... zero once nothing comes for the timeout, counted from the last input: the twin
+    # receives it after it was sent, so the zero comes >= 0.5 s after `last` (50 ms slack for
+    # the clocks). Counted from after the sleep, as before, a busy machine's overrunning sleep
+    # ate the slack: CI saw the zero 0.425 s after it
     assert wait_for(lambda: rig.torque == 0.0, 0.5 + 5.0)
-    assert time.monotonic() - stopped >= 0.45
+    assert time.monotonic() - last >= 0.45
     assert rig.sim._twin.torque_source == 'topic (stale)'
 
 
