@@ -738,12 +738,7 @@ def _starts(e: Effect, p: BoardParams, value: float, mu: float) -> list[tuple[fl
     where the effect changes the motion qualitatively (static friction: stick phases the base
     model has not) its best value there can lie far from the refit's basin."""
     lo, hi = e.plausible
-    null = e.null_value(p)
-    if e.param == 'mu_s':
-        mid = p.mu * (1.0 + 0.5 * (lo + hi))
-    else:
-        sign = -1.0 if (not e.one_sided and value < null) else 1.0
-        mid = null + sign * 0.5 * (lo + hi)
+    mid = p.mu * (1.0 + 0.5 * (lo + hi)) if e.param == 'mu_s' else _mid_plausible(e, p, value)
     starts = [(value, mu)]
     if abs(mid - value) > 0.25 * (hi - lo) * (p.mu if e.param == 'mu_s' else 1.0):
         starts.append((mid, p.mu))
@@ -789,11 +784,17 @@ def _params_file_start(e: Effect, base, params0: BoardParams, base_free: Mapping
     st = dict(base.values)
     for name in base_free:
         st[name] = float(getattr(params0, name))
-    lo, hi = e.plausible
-    null = e.null_value(base.params)
-    sign = -1.0 if (not e.one_sided and value < null) else 1.0
-    st[e.param] = null + sign * 0.5 * (lo + hi)
+    st[e.param] = _mid_plausible(e, base.params, value)
     return st
+
+
+def _mid_plausible(e: Effect, params: BoardParams, value: float) -> float:
+    """The middle of ``e``'s plausible range from its null value at ``params``, on the side
+    of ``value`` (always above the null value for a one-sided effect)."""
+    lo, hi = e.plausible
+    null = e.null_value(params)
+    sign = -1.0 if (not e.one_sided and value < null) else 1.0
+    return null + sign * 0.5 * (lo + hi)
 
 
 #: where in its plausible range a refinement's refit starts (fractions from its low end)
@@ -891,10 +892,7 @@ def _second_stage(best: Refit, refits: Sequence[Refit], base_free: Mapping, cand
             try:        # the other's value with the cause's base parameters (its mu, ...)
                 best.params.replace(**{e2.param: start[e2.param]})
             except ModelError:      # out of the model's range there: mid-plausible, same side
-                lo, hi = e2.plausible
-                null = e2.null_value(best.params)
-                side = -1.0 if (not e2.one_sided and start[e2.param] < null) else 1.0
-                start[e2.param] = null + side * 0.5 * (lo + hi)
+                start[e2.param] = _mid_plausible(e2, best.params, start[e2.param])
         say(f'second stage: {best.effect} + {other.effect}')
         rf = refit((best.effect, other.effect), [start], free)
         if rf is None:
@@ -1150,8 +1148,10 @@ def refit_stage(st: BaseStage, sc: ScreenStage, refitter: Refitter,
     # the other law of an effect that refines it (static friction's Stribeck law): from the
     # refit of the effect it refines, when that one fitted significantly
     for e in cands.values():
-        parent = next((rf for rf in refits if e.refines is not None and rf.effect == e.refines
-                       and rf.delta_bic < -cfg.bic_min), None)
+        if e.refines is None:
+            continue
+        parent = next((rf for rf in refits
+                       if rf.effect == e.refines and rf.delta_bic < -cfg.bic_min), None)
         if parent is None:
             continue
         say(f'refit {e.id} (the {e.form} law of {e.refines}, from its refit)')
