@@ -12,7 +12,8 @@ board position to a parabola starting at rest at the release instant
 x(t) = x0 + a/2 max(0, t - t_r)^2 (a general parabola if the release precedes the take).
 
 :func:`pulley_take` generates a take from the model (the friction mu (M + m) g cos(slope) plus
-the slope's weight component, viscous friction c v, static friction mu_s to break away), sampled
+the slope's weight component, viscous friction c v and quadratic drag c2 v |v|, static friction
+mu_s to break away), sampled
 like the motion capture of :mod:`kf_board_ros.ident.synthetic`.
 """
 from __future__ import annotations
@@ -22,6 +23,7 @@ import math
 from collections.abc import Sequence
 
 import numpy as np
+from scipy.integrate import solve_ivp
 from scipy.optimize import least_squares
 
 from kf_board_ros.bag.experiment import Experiment, PoseSeries
@@ -70,7 +72,8 @@ class TakeFit:
         if w * g <= pull_friction(params, static=True):
             return 0.0
         exact = (w * g - pull_friction(params)) / (params.M + params.m + params.wheel_inertia + w)
-        if params.viscous_friction == 0.0 or not math.isfinite(self.t_end):
+        if (params.viscous_friction == 0.0 and params.quadratic_drag == 0.0) \
+                or not math.isfinite(self.t_end):
             return exact
         t = np.linspace(0.0, self.t_end, max(self.n, 10))
         x = pulley_motion(params, w, t - self.t_release)
@@ -135,7 +138,9 @@ def pull_friction(params: BoardParams, static: bool = False) -> float:
 def pulley_motion(params: BoardParams, hanging_mass: float, t: np.ndarray) -> np.ndarray:
     """Board displacement [m] at times t [s] after release from rest (t < 0: at rest).
 
-    (M + m + wheel_inertia + W) xdd = W g - (M + m) g (mu cos(slope) + sin(slope)) - c xd.
+    (M + m + wheel_inertia + W) xdd = W g - (M + m) g (mu cos(slope) + sin(slope)) - c xd
+    - c2 xd^2 (xd >= 0 throughout: the pull never reverses). Closed form without the quadratic
+    drag, integrated (rtol 1e-10) with it.
     Raises CalibrationError if W cannot break the static friction.
     """
     if not (math.isfinite(hanging_mass) and hanging_mass > 0):
@@ -149,6 +154,14 @@ def pulley_motion(params: BoardParams, hanging_mass: float, t: np.ndarray) -> np
     m_tot = params.M + params.m + params.wheel_inertia + hanging_mass
     f0 = hanging_mass * g - pull_friction(params)
     tt = np.maximum(np.asarray(t, dtype=float), 0.0)
+    c2 = params.quadratic_drag
+    if c2 > 0.0:
+        t_hi = float(np.max(tt)) if tt.size else 0.0
+        if t_hi == 0.0:
+            return np.zeros_like(tt)
+        sol = solve_ivp(lambda _t, y: (y[1], (f0 - (c + c2 * y[1]) * y[1]) / m_tot),
+                        (0.0, t_hi), (0.0, 0.0), rtol=1e-10, atol=1e-12, dense_output=True)
+        return sol.sol(tt.ravel())[0].reshape(tt.shape)
     if c == 0.0:
         return 0.5 * f0 / m_tot * tt * tt
     tau = m_tot / c

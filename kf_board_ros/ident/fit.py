@@ -517,7 +517,9 @@ def scale_anchors(names: Sequence[str], params0: BoardParams, priors: Sequence[s
     non-zero members of the scale group. Empty: the scale is exactly free (a null direction).
     """
     anchors = list(priors)
-    for n in ('M', 'm', 'I', 'd_c', 'wheel_inertia', 'viscous_friction', 'motor_torque_speed'):
+    for n in SCALE_GROUP:
+        if n in ('torque', 'torque_gain'):     # the applied torque: below
+            continue
         if n not in names and getattr(params0, n) > 0:
             anchors.append(f'assumed {n} = {getattr(params0, n):g}')
     torque_free = 'torque_gain' in names or ('torque' in names and constant_torque)

@@ -14,7 +14,7 @@ vertical positions relative to the crank axis (kinematics.rod_point), Lagrange's
     N = M_t g_z + G1 omegadot + G2 omega^2          (normal force, Eq. 7)
 
 with A = sum m_j xi_j', Jm = sum m_j (xi_j'^2 + eta_j'^2), G1 = sum m_j eta_j',
-G2 = sum m_j eta_j'', Qx = -sum m_j xi_j'' omega^2 - c v - M_t g_x,
+G2 = sum m_j eta_j'', Qx = -sum m_j xi_j'' omega^2 - (c + c2 |v|) v - M_t g_x,
 Qtheta = u_app - d_c omega - tau_guide - g_z G1 - g_x A - sum m_j (xi_j' xi_j'' + eta_j' eta_j'')
 omega^2, M_t = M + m (weight), M_in = M_t + wheel_inertia, (g_x, g_z) = g (sin, cos) of the
 floor slope, u_app = k u - (k_w + k u k_c) omega the motor's torque (:func:`applied_torque`: gain
@@ -55,7 +55,8 @@ P_M, P_MS, P_R, P_L, P_I, P_DC, P_G, P_MU, P_MUS, P_PHI = range(10)
 (P_CPHI, P_SPHI, P_GX, P_GZ, P_LAM, P_MT, P_MIN, P_TGUIDE, P_DAMP, P_INVLAM) = range(30, 40)
 P_VSTRIBECK = 40
 P_KCMD = 41
-N_PARAMS = 42
+P_QUAD = 42
+N_PARAMS = 43
 
 CONTACT_FREE = 0
 CONTACT_LITERAL = 1
@@ -111,14 +112,15 @@ def pack(params: BoardParams) -> np.ndarray:
     pv[P_DAMP] = params.motor_torque_speed + params.d_c
     pv[P_VSTRIBECK] = params.stribeck_velocity
     pv[P_KCMD] = params.motor_speed_drop
+    pv[P_QUAD] = params.quadratic_drag
     return pv
 
 
 def is_basic(pv: np.ndarray) -> bool:
     """True when the packed parameters ``pv`` are the paper's model with every optional effect
     at its null value: the slider-crank at exact kinematics driven by a torque, no rod mass, no
-    guide, viscous or direction-dependent friction, level floor, no motor damping proportional
-    to the command, Coulomb slip (no Stribeck), the gravity sign corrected.
+    guide, viscous, quadratic or direction-dependent friction, level floor, no motor damping
+    proportional to the command, Coulomb slip (no Stribeck), the gravity sign corrected.
 
     Decided once per run: the kernels' ``basic`` specialisation (``basic=True``) then leaves out
     those terms, which are exactly zero, and so gives the same numbers as the general code.
@@ -126,7 +128,7 @@ def is_basic(pv: np.ndarray) -> bool:
     return bool(pv[P_MECH] == 0.0 and pv[P_SMALL] == 0.0 and pv[P_DRIVE] == 0.0
                 and pv[P_ERRATUM] == 0.0 and pv[P_RODFRAC] == 0.0 and pv[P_MUGUIDE] == 0.0
                 and pv[P_KCMD] == 0.0 and pv[P_VSTRIBECK] == 0.0 and pv[P_VISC] == 0.0
-                and pv[P_MUBACK] == 0.0 and pv[P_SLOPE] == 0.0)
+                and pv[P_QUAD] == 0.0 and pv[P_MUBACK] == 0.0 and pv[P_SLOPE] == 0.0)
 
 
 def applied_torque(params: BoardParams, command: float, omega: float) -> float:
@@ -349,6 +351,7 @@ def _accelerations_geom(mode, v, w, u_cmd, pv, geom, basic):
         # those of the general case term by term, without the zeros
         speed_drive = False
         tau_guide = 0.0
+        drag = 0.0
         q_theta = u_in - damp * w - gz * G1 - C * w * w
         q_x = -B * w * w
     else:
@@ -366,7 +369,9 @@ def _accelerations_geom(mode, v, w, u_cmd, pv, geom, basic):
             damp += u_in * pv[P_KCMD]
         q_theta = u_in - damp * w - tau_guide + grav_theta - gx * A \
             - C * w * w
-        q_x = -B * w * w - pv[P_VISC] * v - mt * gx
+        # floor drag: viscous c v and quadratic c2 v |v| (zero at rest: no effect on sticking)
+        drag = (pv[P_VISC] + pv[P_QUAD] * abs(v)) * v
+        q_x = -B * w * w - drag - mt * gx
     if mode == STICK:
         vdot = 0.0
         wdot = 0.0 if speed_drive else q_theta / ieff
@@ -405,15 +410,15 @@ def _accelerations_geom(mode, v, w, u_cmd, pv, geom, basic):
         n = mt * gz + G1 * wdot + G2 * w * w
         f = -s * muk * n
         f_req = A * wdot - q_x
-    if speed_drive:
-        p_in = 0.0
-        p_diss = pv[P_VISC] * v * v - f * v
-    elif basic:
+    if basic:
         p_in = u_in * w
         p_diss = damp * w * w - f * v
+    elif speed_drive:
+        p_in = 0.0
+        p_diss = drag * v - f * v
     else:
         p_in = u_in * w
-        p_diss = damp * w * w + tau_guide * w + pv[P_VISC] * v * v - f * v
+        p_diss = damp * w * w + tau_guide * w + drag * v - f * v
     return vdot, wdot, n, f, f_req, p_in, p_diss
 
 
