@@ -236,6 +236,41 @@ def test_the_stribeck_law_refines_the_step_law():
         assert 'slider_offset_x' not in s
 
 
+def test_the_quadratic_drag_refines_the_linear_one():
+    """Floor drag's two laws: c v (viscous_friction, form linear) and c v + c2 v|v| (the
+    candidate quadratic_drag, reported as viscous_friction, form quadratic), refitted with c
+    free, after a significant linear refit that still misfits; no short-window pass (that is
+    for the rugged laws of a threshold effect)."""
+    from kf_board_ros.doctor.doctor import DoctorConfig, _effect_free  # noqa: PLC0415
+    from kf_board_ros.doctor.effects import CANDIDATES, EFFECT_IDS  # noqa: PLC0415
+    e = CANDIDATES['quadratic_drag']
+    assert 'quadratic_drag' not in EFFECT_IDS
+    assert (e.reported_id, e.form, e.refines) == ('viscous_friction', 'quadratic',
+                                                  'viscous_friction')
+    assert CANDIDATES['viscous_friction'].form == 'linear'
+    assert set(_effect_free(e, START)) == {'viscous_friction', 'quadratic_drag'}
+    assert e.refines not in DoctorConfig().always_refit
+
+
+QUADRATIC_SEED = (13, 4, 0)
+
+
+@pytest.mark.slow
+def test_blind_quadratic_drag_is_named_with_its_form(tmp_path):
+    """F = -c2 v|v| on the floor: the linear drag's refit predicts slider_x on the held-out
+    tail (the staircase's last, fastest level) worse; the quadratic law explains the misfit:
+    viscous_friction, form quadratic, c2 recovered."""
+    rep, trial = run_blind(tmp_path, 'quadratic_drag', QUADRATIC_SEED)
+    _check_rule(rep, trial)
+    info = (trial.drawn, rep['reasons'])
+    assert rep['cause'] == 'viscous_friction', info
+    assert rep['extended']['form'] == 'quadratic', info
+    assert rep['remaining_discrepancy'] is False, info
+    assert rep['extended']['params']['quadratic_drag'] == pytest.approx(trial.board.c_quad,
+                                                                        rel=0.2)
+    assert rep['gain'] > 0.5
+
+
 @pytest.mark.slow
 def test_blind_stribeck_friction_is_named_with_its_form(tmp_path):
     """mu(v) = mu_k + (mu_s - mu_k) exp(-(v / v_s)^2): the step law's refit predicts the

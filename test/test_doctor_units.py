@@ -48,8 +48,8 @@ def test_null_value_is_the_base_model_and_an_instance_changes_it(effect_id):
 
 def test_every_candidate_is_reported_under_an_interface_id():
     """The doctor tries both motor laws and names either motor_torque_speed, with its form;
-    both static friction laws likewise (static_friction); every other candidate is its own
-    interface id."""
+    both static friction laws likewise (static_friction), both drag laws (viscous_friction);
+    every other candidate is its own interface id."""
     assert {e.reported_id for e in CANDIDATES.values()} == set(INTERFACE_IDS)
     motor = {e.form: i for i, e in CANDIDATES.items() if e.reported_id == 'motor_torque_speed'}
     assert motor == {'command_independent': 'motor_torque_speed',
@@ -57,6 +57,9 @@ def test_every_candidate_is_reported_under_an_interface_id():
     assert CANDIDATES['motor_torque_speed_proportional'].param == 'motor_speed_drop'
     friction = {e.form: i for i, e in CANDIDATES.items() if e.reported_id == 'static_friction'}
     assert friction == {'step': 'static_friction', 'stribeck': 'stribeck_friction'}
+    drag = {e.form: i for i, e in CANDIDATES.items() if e.reported_id == 'viscous_friction'}
+    assert drag == {'linear': 'viscous_friction', 'quadratic': 'quadratic_drag'}
+    assert CANDIDATES['quadratic_drag'].refines == 'viscous_friction'
 
 
 def test_hopeless_gate_names_only_an_extension_that_explains_everything():

@@ -112,7 +112,8 @@ class DoctorConfig:
     sd of its chi-square (sqrt(2 n)); see :func:`compare_heldout`;
     second_k: other refitted effects tried jointly with the cause when the extended model
     still misfits beyond noise (the second stage);
-    refine_warmup: the first pass of a refinement's refit (the Stribeck law) with windows this
+    refine_warmup: the first pass of the refit of a threshold effect's refinement (static
+    friction's Stribeck law; not the quadratic drag) with windows this
     short [s] over the whole training span: the likelihood of a slow static-to-kinetic
     transition is rugged over 1.5 s windows (the start that reaches the truth's cost with the
     pass ended at 33 times it without).
@@ -803,10 +804,11 @@ REFINE_STARTS = (0.125, 0.5)
 
 def _refinement_starts(e: Effect, parent: Refit, params0: BoardParams, base_free: Mapping
                        ) -> list[dict[str, float]]:
-    """Refit starts of a refinement ``e`` (the Stribeck law): the parameter of the effect it
-    refines (mu_s) and mu from that effect's refit, the masses and torque from the parameters
-    file, the offsets at their defaults (the step law's refit bends the masses and offsets to
-    imitate the slower transition), ``e`` at REFINE_STARTS of its plausible range. On a
+    """Refit starts of a refinement ``e`` (the Stribeck law, the quadratic drag): the parameter
+    of the effect it refines (mu_s, c) and mu from that effect's refit, the masses and torque
+    from the parameters file, the offsets at their defaults (the step law's refit bends the
+    masses and offsets to imitate the slower transition), ``e`` at REFINE_STARTS of its
+    plausible range. On a
     Stribeck truth (alt_truth 'stribeck', v_s 5.6 mm/s) the start at 6 mm/s reached the truth's
     cost (1736; the truth's own parameters 1737, delta BIC -92935); started with the step
     law's masses and offsets it ended at delta BIC -56159."""
@@ -1145,7 +1147,8 @@ def refit_stage(st: BaseStage, sc: ScreenStage, refitter: Refitter,
         rf = refitter((s.effect,), starts, free)
         if rf is not None:
             refits.append(rf)
-    # the other law of an effect that refines it (static friction's Stribeck law): from the
+    # the other law of an effect that refines it (static friction's Stribeck law, viscous
+    # friction's quadratic drag): from the
     # refit of the effect it refines, when that one fitted significantly
     for e in cands.values():
         if e.refines is None:
@@ -1157,8 +1160,10 @@ def refit_stage(st: BaseStage, sc: ScreenStage, refitter: Refitter,
         say(f'refit {e.id} (the {e.form} law of {e.refines}, from its refit)')
         free = dict(st.base_free)
         free.update(_effect_free(e, st.base.params))
+        # the laws of a threshold effect (stick-slip): rugged over the shooting windows
+        rugged = e.refines in cfg.always_refit
         rf = refitter((e.id,), _refinement_starts(e, parent, st.params0, st.base_free), free,
-                      warmup=cfg.refine_warmup)
+                      warmup=cfg.refine_warmup if rugged else None)
         if rf is not None:
             refits.append(rf)
     return refits

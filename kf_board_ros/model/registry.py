@@ -340,7 +340,7 @@ EFFECT_SPECS: tuple[EffectSpec, ...] = (
         'resistance, lubricated contact)',
         'mu (a larger Coulomb coefficient takes the mean dissipation)',
         'the constant-torque take separates it through the velocity dependence within a '
-        'cycle; a staircase (several speeds) makes it certain'),
+        'cycle; a staircase (several speeds) makes it certain', form='linear'),
     EffectSpec(
         'direction_dependent_friction', 'mu_backward_delta', (0.015, 0.04), (0.01, 0.03), False,
         'friction larger (or smaller) when the board moves backward (wheel ratchet, pile '
@@ -415,6 +415,17 @@ EFFECT_SPECS: tuple[EffectSpec, ...] = (
         'the constant-torque take (the board accelerates slowly out of each stick phase)',
         bounds=(5e-4, 0.05), catalogued=False, reported_as='static_friction', form='stribeck',
         refines='static_friction'),
+    # the other law of floor drag (interfaces.md: viscous_friction covers both): the drag
+    # c v + c2 v |v| (air, a fluid film at higher speed), refitted with c after a significant
+    # viscous_friction refit that still misfits, reported as viscous_friction, form 'quadratic'
+    EffectSpec(
+        'quadratic_drag', 'quadratic_drag', (2.0, 8.0), (3.0, 6.0), True,
+        'board-floor drag growing with the square of the board velocity, -c2 x1dot |x1dot| '
+        'beside the viscous -c x1dot',
+        'viscous_friction and mu (a linear drag takes the mean dissipation at one speed)',
+        'a staircase (several speeds: the drag grows faster than the speed)',
+        catalogued=False, reported_as='viscous_friction', form='quadratic',
+        refines='viscous_friction'),
 )
 
 EFFECT: Mapping[str, EffectSpec] = {e.id: e for e in EFFECT_SPECS}
