@@ -252,6 +252,25 @@ def test_the_quadratic_drag_refines_the_linear_one():
     assert e.refines not in DoctorConfig().always_refit
 
 
+def test_stuck_starts_spread_around_the_files_mu_when_the_base_fit_dropped_the_friction():
+    """A base fit can imitate long stick phases with the masses and window states and drop mu
+    to its bound (strong static truth, seed (12, 2, 0): base mu 1e-4): the spread starts then
+    lie around the parameters file's mu, else around the base fit's."""
+    from types import SimpleNamespace  # noqa: PLC0415
+
+    from kf_board_ros.doctor.doctor import STUCK_STARTS, _stuck_starts  # noqa: PLC0415
+    base_free = {'M': None, 'm': None, 'torque_gain': None, 'mu': None}
+    values = {'M': 0.137, 'm': 0.057, 'torque_gain': 1.2, 'slider_offset_x': 0.002}
+    for base_mu, ref in ((1e-4, START.mu), (0.2, 0.2)):
+        base = SimpleNamespace(params=START.replace(mu=base_mu), values=dict(values, mu=base_mu))
+        starts = _stuck_starts(base, START, base_free)
+        got = [v for s in starts for v in (s['mu'], s['mu_s'])]
+        assert got == pytest.approx([v * ref for ab in STUCK_STARTS for v in ab])
+        for s in starts:
+            assert (s['M'], s['m'], s['torque_gain']) == (START.M, START.m, START.torque_gain)
+            assert s['slider_offset_x'] == 0.002
+
+
 QUADRATIC_SEED = (13, 4, 0)
 
 
@@ -296,15 +315,17 @@ def test_blind_every_alternative_truth(tmp_path, name):
 
 
 @pytest.mark.slow
-def test_strong_static_refit_reaches_the_truths_likelihood():
+@pytest.mark.parametrize('seed', [7, (12, 2, 0)], ids=['seed7', 'base_mu_dropped'])
+def test_strong_static_refit_reaches_the_truths_likelihood(seed):
     """Issue 11.1: with mu_s = 2.8 mu_k the board is stuck ~43 % of every cycle; the doctor's
     static-friction refit must end at least as low as a fit started at the truth's own
     parameters (its likelihood compared with the truth's), and be named. (Before the spread
     starts of doctor._stuck_starts the refit ended at cost 2.6e5, mu 0.143, mu_s 0.271; the
-    truth gives 1.6e3.)"""
+    truth gives 1.6e3.) The draw (12, 2, 0) makes the base fit drop mu to its bound; the
+    refit from spread starts around it stayed at the base fit's cost (delta BIC +9)."""
     from kf_board_ros.doctor.doctor import diagnose  # noqa: PLC0415
     from kf_board_ros.ident.fit import default_free, fit  # noqa: PLC0415
-    trial = make_alt_trial('strong_static', np.random.default_rng(7))
+    trial = make_alt_trial('strong_static', np.random.default_rng(seed))
     d = diagnose(trial.experiment, START)
     refit = {rf.effect: rf for rf in d.refits}['static_friction']
     b = trial.board

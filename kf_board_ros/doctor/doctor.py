@@ -117,6 +117,10 @@ class DoctorConfig:
     short [s] over the whole training span: the likelihood of a slow static-to-kinetic
     transition is rugged over 1.5 s windows (the start that reaches the truth's cost with the
     pass ended at 33 times it without).
+    floor_ratio: static friction's spread starts (stick phases dominating) end at the first
+    fit whose RSS is within this many times its number of residuals: the noise floor (on a
+    strong static truth the truth's own parameters gave 1.10; the starts that missed the basin
+    stayed at the base fit's 62).
     restart_ratio: a base fit whose RSS exceeds this many times the number of residuals is
     redone with the identification fit's warm-up pass (robust start).
     hopeless_ratio: a base fit whose RSS still exceeds this many times the number of residuals
@@ -145,6 +149,7 @@ class DoctorConfig:
     heldout_decides: float = 0.1
     heldout_tolerance: float = 0.25
     restart_ratio: float = 25.0
+    floor_ratio: float = 1.2
     refine_warmup: float = 0.4
     hopeless_ratio: float = 1000.0
     bic_min: float = 10.0
@@ -757,15 +762,28 @@ STUCK_STARTS = ((1 / 2.5, 0.9), (1 / 1.8, 1.1), (1 / 3.0, 1.0), (1 / 2.0, 1.2),
                 (0.85, 1.5), (1.0, 1.4), (0.95, 1.7))
 
 
+#: a base fit whose mu is below this fraction of the parameters file's has dropped the friction
+#: (it imitates the stick phases with the masses and the window states instead)
+MU_COLLAPSED = 0.25
+
+
 def _stuck_starts(base, params0: BoardParams, base_free: Mapping) -> list[dict[str, float]]:
     """Static-friction refit starts spread over the plausible range where stick phases
     dominate: (mu_k, mu_s) = (a, b) x the base mu for (a, b) in STUCK_STARTS (the base fit
     raises mu to near mu_s to imitate long stick phases), masses and torque from the
     parameters file (the base fit bends them too), offsets from the base fit. On a strong
     static truth (mu_s = 2.8 mu_k) the refit's basin is narrow: from the base fit's values it
-    ended at 160 times the truth's cost, from two of four such starts at the truth's."""
+    ended at 160 times the truth's cost, from two of four such starts at the truth's.
+
+    A base fit can also drop the friction (mu at its bound, the stick phases imitated by the
+    masses and the window states: mu < MU_COLLAPSED x the parameters file's): the spread is
+    then around the parameters file's mu. On a strong static truth (alt_truth strong_static,
+    mu_k 0.074, mu_s 2.8 mu_k, base mu 1e-4) all seven starts around the base mu stayed at the
+    base fit's cost, four of seven around the file's mu (0.15) reached the truth's."""
     out = []
     mu_b = base.params.mu
+    if mu_b < MU_COLLAPSED * params0.mu:
+        mu_b = params0.mu
     for a, b in STUCK_STARTS:
         st = dict(base.values)
         for name in base_free:
@@ -1073,9 +1091,11 @@ class Refitter:
         self.say = say
 
     def __call__(self, effect_ids: tuple[str, ...], starts: list[dict], free: dict,
-                 warmup: float | None = None) -> Refit | None:
+                 warmup: float | None = None, at_floor: bool = False) -> Refit | None:
         """Fit from each start, keep the lowest cost, test it on the held-out tail
-        (``warmup``: a first pass with windows that short [s] over the whole training span)."""
+        (``warmup``: a first pass with windows that short [s] over the whole training span;
+        ``at_floor``: the starts end at the first fit whose RSS is at the noise floor,
+        ``floor_ratio`` x its residuals: another start could not gain a misfit there is not)."""
         st, cfg, say = self.st, self.cfg, self.say
         kw = dict(st.fit_kw)
         if warmup is not None:
@@ -1091,6 +1111,8 @@ class Refitter:
                 continue
             if res is None or trial.cost < res.cost:
                 res = trial
+            if at_floor and 2.0 * res.cost <= cfg.floor_ratio * res.n_residuals:
+                break
         if res is None:
             return None
         p_ext = _with_latency(res)
@@ -1139,23 +1161,29 @@ def refit_stage(st: BaseStage, sc: ScreenStage, refitter: Refitter,
         starts = [_start_for(e, st.base, v, mu) for v, mu in _starts(e, st.base.params, v0, mu0)]
         if both and s.effect in _HEADING_PAIR:
             starts.append(_params_file_start(e, st.base, st.params0, st.base_free, v0))
-        if e.param == 'mu_s' and stick_dominated:
+        spread = e.param == 'mu_s' and stick_dominated
+        if spread:
             starts += _stuck_starts(st.base, st.params0, st.base_free)
             say(f'  stick phases dominate (measured {sc.diag.stick["measured_fraction"]:.2f}, '
                 f'base model {sc.diag.stick["model_fraction_same_estimator"]:.2f}): '
-                f'{len(starts)} starts')
-        rf = refitter((s.effect,), starts, free)
+                f'up to {len(starts)} starts')
+        rf = refitter((s.effect,), starts, free, at_floor=spread)
         if rf is not None:
             refits.append(rf)
     # the other law of an effect that refines it (static friction's Stribeck law, viscous
     # friction's quadratic drag): from the
-    # refit of the effect it refines, when that one fitted significantly
+    # refit of the effect it refines, when that one fitted significantly and still misfits
     for e in cands.values():
         if e.refines is None:
             continue
         parent = next((rf for rf in refits
                        if rf.effect == e.refines and rf.delta_bic < -cfg.bic_min), None)
         if parent is None:
+            continue
+        # a parent's extension already at the noise: no finer law of it can show
+        if not _remaining(parent, st.train, st.priors, cfg)[0]:
+            say(f'{e.id} (the {e.form} law of {e.refines}) not refitted: the {e.refines} '
+                'refit leaves no misfit beyond noise')
             continue
         say(f'refit {e.id} (the {e.form} law of {e.refines}, from its refit)')
         free = dict(st.base_free)
