@@ -117,10 +117,14 @@ class DoctorConfig:
     short [s] over the whole training span: the likelihood of a slow static-to-kinetic
     transition is rugged over 1.5 s windows (the start that reaches the truth's cost with the
     pass ended at 33 times it without).
-    floor_ratio: static friction's spread starts (stick phases dominating) end at the first
-    fit whose RSS is within this many times its number of residuals: the noise floor (on a
-    strong static truth the truth's own parameters gave 1.10; the starts that missed the basin
-    stayed at the base fit's 62).
+    floor_ratio, probe_nfev: static friction's spread starts (stick phases dominating) are
+    probed with probe_nfev evaluations each, the best fitted again in full, and they end at
+    the first fit at the noise: RSS within floor_ratio times its number of residuals and the
+    misfit test passed (on a strong static truth the truth's own parameters gave RSS 1.10 n;
+    the starts that missed the basin stayed at the base fit's 62 n; at 10 evaluations the
+    starts that reached it ranked 6th and 7th of 7, at 20 first and second, but in the
+    reverse order of their full fits: probe_keep, the probes within this factor of the best
+    one are fitted in full; the others were 14 times the best or more).
     restart_ratio: a base fit whose RSS exceeds this many times the number of residuals is
     redone with the identification fit's warm-up pass (robust start).
     hopeless_ratio: a base fit whose RSS still exceeds this many times the number of residuals
@@ -150,6 +154,8 @@ class DoctorConfig:
     heldout_tolerance: float = 0.25
     restart_ratio: float = 25.0
     floor_ratio: float = 1.2
+    probe_nfev: int = 20
+    probe_keep: float = 2.0
     refine_warmup: float = 0.4
     hopeless_ratio: float = 1000.0
     bic_min: float = 10.0
@@ -1091,11 +1097,15 @@ class Refitter:
         self.say = say
 
     def __call__(self, effect_ids: tuple[str, ...], starts: list[dict], free: dict,
-                 warmup: float | None = None, at_floor: bool = False) -> Refit | None:
+                 warmup: float | None = None, spread: Sequence[dict] = ()) -> Refit | None:
         """Fit from each start, keep the lowest cost, test it on the held-out tail
-        (``warmup``: a first pass with windows that short [s] over the whole training span;
-        ``at_floor``: the starts end at the first fit whose RSS is at the noise floor,
-        ``floor_ratio`` x its residuals: another start could not gain a misfit there is not)."""
+        (``warmup``: a first pass with windows that short [s] over the whole training span).
+
+        ``spread``: further starts, each probed with ``probe_nfev`` evaluations only, unless
+        a fit is already at the noise (:meth:`_at_noise`: no start could gain a misfit there
+        is not); the probes within ``probe_keep`` times the best one's cost, if better than
+        the full fits, are fitted again to ``refit_nfev``. A probe at the noise ends the
+        probing."""
         st, cfg, say = self.st, self.cfg, self.say
         kw = dict(st.fit_kw)
         if warmup is not None:
@@ -1103,16 +1113,23 @@ class Refitter:
                       warmup_span=st.train.t_end - st.train.t_start + 1.0)
         res = None
         for start in starts:
-            try:
-                trial = fit(st.train, st.params0, free=free, start=start,
-                            max_nfev=cfg.refit_nfev, **kw)
-            except (IdentError, ModelError) as err:
-                say(f'  refit of {"+".join(effect_ids)} failed: {err}')
-                continue
-            if res is None or trial.cost < res.cost:
-                res = trial
-            if at_floor and 2.0 * res.cost <= cfg.floor_ratio * res.n_residuals:
+            res = _lower(res, self._fit(effect_ids, free, start, cfg.refit_nfev, kw))
+        probes = []
+        for start in spread:
+            if self._at_noise(res) or any(self._at_noise(r) for r, _ in probes[-1:]):
                 break
+            trial = self._fit(effect_ids, free, start, cfg.probe_nfev, kw)
+            if trial is not None:
+                probes.append((trial, start))
+        best = min((r.cost for r, _ in probes), default=math.inf)
+        for trial, start in probes:
+            if trial.cost > cfg.probe_keep * best or (res is not None and trial.cost >= res.cost):
+                continue
+            res = _lower(res, trial)
+            if trial.nfev >= cfg.probe_nfev:
+                # stopped by the limit: that start again to the minimum (from the probe's
+                # values the window states start afresh, and the fit can lose the basin)
+                res = _lower(res, self._fit(effect_ids, free, start, cfg.refit_nfev, kw))
         if res is None:
             return None
         p_ext = _with_latency(res)
@@ -1132,6 +1149,30 @@ class Refitter:
             f'{[c for c, v in rf.channels.items() if v["improved"]]}, worse on '
             f'{[c for c, v in rf.channels.items() if v["worsened"]]}')
         return rf
+
+    def _at_noise(self, res) -> bool:
+        """A fit whose misfit is not beyond noise (RSS <= floor_ratio x its residuals, and the
+        base fit's misfit test passes on it): no other start could show more."""
+        if res is None or 2.0 * res.cost > self.cfg.floor_ratio * res.n_residuals:
+            return False
+        return not residual_tests(res, _with_latency(res), self.st.train, self.st.priors,
+                                  self.cfg)[1]
+
+    def _fit(self, effect_ids, free: dict, start: dict, max_nfev: int, kw: dict):
+        """One fit of the training span (None, said, when it fails)."""
+        try:
+            return fit(self.st.train, self.st.params0, free=free, start=start,
+                       max_nfev=max_nfev, **kw)
+        except (IdentError, ModelError) as err:
+            self.say(f'  refit of {"+".join(effect_ids)} failed: {err}')
+            return None
+
+
+def _lower(a, b):
+    """The fit of lower cost of two (either may be None)."""
+    if a is None or (b is not None and b.cost < a.cost):
+        return b
+    return a
 
 
 def refit_stage(st: BaseStage, sc: ScreenStage, refitter: Refitter,
@@ -1161,13 +1202,13 @@ def refit_stage(st: BaseStage, sc: ScreenStage, refitter: Refitter,
         starts = [_start_for(e, st.base, v, mu) for v, mu in _starts(e, st.base.params, v0, mu0)]
         if both and s.effect in _HEADING_PAIR:
             starts.append(_params_file_start(e, st.base, st.params0, st.base_free, v0))
-        spread = e.param == 'mu_s' and stick_dominated
-        if spread:
-            starts += _stuck_starts(st.base, st.params0, st.base_free)
+        spread = []
+        if e.param == 'mu_s' and stick_dominated:
+            spread = _stuck_starts(st.base, st.params0, st.base_free)
             say(f'  stick phases dominate (measured {sc.diag.stick["measured_fraction"]:.2f}, '
                 f'base model {sc.diag.stick["model_fraction_same_estimator"]:.2f}): '
-                f'up to {len(starts)} starts')
-        rf = refitter((s.effect,), starts, free, at_floor=spread)
+                f'{len(starts)} starts and up to {len(spread)} spread ones probed')
+        rf = refitter((s.effect,), starts, free, spread=spread)
         if rf is not None:
             refits.append(rf)
     # the other law of an effect that refines it (static friction's Stribeck law, viscous
