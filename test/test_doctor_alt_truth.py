@@ -182,6 +182,19 @@ def run_blind(tmp_path, name: str, seed) -> tuple[dict, object]:
     return rep, trial
 
 
+def run_blind_named(tmp_path, name: str, seed, cause: str, form: str) -> tuple[dict, object]:
+    """A blind run that must name ``cause`` with ``form``, the whole misfit explained and a
+    held-out gain above 0.5; returns (the extended model's params, the trial)."""
+    rep, trial = run_blind(tmp_path, name, seed)
+    _check_rule(rep, trial)
+    info = (trial.drawn, rep['reasons'])
+    assert rep['cause'] == cause, info
+    assert rep['extended']['form'] == form, info
+    assert rep['remaining_discrepancy'] is False, info
+    assert rep['gain'] > 0.5
+    return rep['extended']['params'], trial
+
+
 def _check_rule(rep: dict, trial) -> None:
     v = verdict(trial.spec, rep)
     assert v != 'false', (f'{trial.spec.name} ({trial.drawn}): named {rep["cause"]} with no '
@@ -196,14 +209,9 @@ def _check_rule(rep: dict, trial) -> None:
 def test_blind_fast_decay_motor_is_named_with_its_form(tmp_path):
     """tau = k c (1 - omega / omega0): named motor_torque_speed, form command_proportional,
     the drop 1/omega0 recovered, the whole misfit explained."""
-    rep, trial = run_blind(tmp_path, 'motor_proportional', 22)
-    _check_rule(rep, trial)
-    assert rep['cause'] == 'motor_torque_speed', rep['reasons']
-    assert rep['extended']['form'] == 'command_proportional'
-    assert rep['remaining_discrepancy'] is False
-    drop = rep['extended']['params']['motor_speed_drop']
-    assert drop == pytest.approx(1.0 / trial.board.omega0, rel=0.1)
-    assert rep['gain'] > 0.5
+    params, trial = run_blind_named(tmp_path, 'motor_proportional', 22, 'motor_torque_speed',
+                                    'command_proportional')
+    assert params['motor_speed_drop'] == pytest.approx(1.0 / trial.board.omega0, rel=0.1)
 
 
 def test_the_stribeck_law_refines_the_step_law():
@@ -279,15 +287,9 @@ def test_blind_quadratic_drag_is_named_with_its_form(tmp_path):
     """F = -c2 v|v| on the floor: the linear drag's refit predicts slider_x on the held-out
     tail (the staircase's last, fastest level) worse; the quadratic law explains the misfit:
     viscous_friction, form quadratic, c2 recovered."""
-    rep, trial = run_blind(tmp_path, 'quadratic_drag', QUADRATIC_SEED)
-    _check_rule(rep, trial)
-    info = (trial.drawn, rep['reasons'])
-    assert rep['cause'] == 'viscous_friction', info
-    assert rep['extended']['form'] == 'quadratic', info
-    assert rep['remaining_discrepancy'] is False, info
-    assert rep['extended']['params']['quadratic_drag'] == pytest.approx(trial.board.c_quad,
-                                                                        rel=0.2)
-    assert rep['gain'] > 0.5
+    params, trial = run_blind_named(tmp_path, 'quadratic_drag', QUADRATIC_SEED,
+                                    'viscous_friction', 'quadratic')
+    assert params['quadratic_drag'] == pytest.approx(trial.board.c_quad, rel=0.2)
 
 
 @pytest.mark.slow
@@ -295,16 +297,10 @@ def test_blind_stribeck_friction_is_named_with_its_form(tmp_path):
     """mu(v) = mu_k + (mu_s - mu_k) exp(-(v / v_s)^2): the step law's refit predicts the
     held-out tail worse on the board channels, the Stribeck law's explains the whole misfit:
     static_friction, form stribeck, v_s and mu_s recovered."""
-    rep, trial = run_blind(tmp_path, 'stribeck', STRIBECK_SEED)
-    _check_rule(rep, trial)
-    info = (trial.drawn, rep['reasons'])
-    assert rep['cause'] == 'static_friction', info
-    assert rep['extended']['form'] == 'stribeck', info
-    assert rep['remaining_discrepancy'] is False, info
-    params = rep['extended']['params']
+    params, trial = run_blind_named(tmp_path, 'stribeck', STRIBECK_SEED, 'static_friction',
+                                    'stribeck')
     assert params['stribeck_velocity'] == pytest.approx(trial.board.v_s, rel=0.25)
     assert params['mu_s'] == pytest.approx(trial.board.mu_s, rel=0.05)
-    assert rep['gain'] > 0.5
 
 
 @pytest.mark.slow

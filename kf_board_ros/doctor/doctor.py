@@ -1115,12 +1115,14 @@ class Refitter:
         for start in starts:
             res = _lower(res, self._fit(effect_ids, free, start, cfg.refit_nfev, kw))
         probes = []
-        for start in spread:
-            if self._at_noise(res) or any(self._at_noise(r) for r, _ in probes[-1:]):
-                break
-            trial = self._fit(effect_ids, free, start, cfg.probe_nfev, kw)
-            if trial is not None:
+        if spread and not self._at_noise(res):
+            for start in spread:
+                trial = self._fit(effect_ids, free, start, cfg.probe_nfev, kw)
+                if trial is None:
+                    continue
                 probes.append((trial, start))
+                if self._at_noise(trial):
+                    break
         best = min((r.cost for r, _ in probes), default=math.inf)
         for trial, start in probes:
             if trial.cost > cfg.probe_keep * best or (res is not None and trial.cost >= res.cost):
