@@ -150,17 +150,24 @@ def test_record_replay_record_reproduces_messages_and_timing(ros_context, spawn,
     np.testing.assert_allclose(again.board.position, src.board.position[idx])
     # timing: the receive times reproduce the recorded ones up to a constant offset, within
     # what the machine allowed: the replayer reports how late it published at worst (a busy
-    # machine delays it by tens or hundreds of ms); delivery adds a few ms. A replay that
-    # ignored the timing or the rate would be off by up to the bag's length (1.5 s).
+    # machine delays it by tens or hundreds of ms); delivery adds a few ms. The offset is the
+    # median one, not the first message's: the replayer starts once its writers have matched
+    # the recorder's readers, and a reader that has not yet matched the writer back gets the
+    # first reliable samples only by repair, all at once tens of ms later (seen in CI: the
+    # first three crank messages 28, 18, 8 ms late, the rest on time). A replay that ignored
+    # the timing or the rate would be off by up to the bag's length (1.5 s).
     late = replay_lateness(out.decode())
     for a, b in [(again.crank.recv, src.crank.recv),
                  (again.torque_command.recv, src.torque_command.recv)]:
-        err = (a - a[0]) - (b - b[0])
+        err = (a - b) - np.median(a - b)
         assert np.median(np.abs(err)) < 0.010 + late, (np.median(np.abs(err)), late)
         assert np.percentile(np.abs(err), 95) < 0.050 + late, (
             np.flatnonzero(np.abs(err) > 0.05 + late), late, out.decode())
-        span = (a[-1] - a[0]) / (b[-1] - b[0])
-        assert abs(span - 1.0) < (0.05 + 2 * late) / (b[-1] - b[0]), (span, late)
+        # the rate: the offset at the end is the offset at the start (a replay at another
+        # rate drifts by (rate - 1) x the bag's length between the first and last quarter)
+        quarter = len(err) // 4
+        drift = np.median(err[-quarter:]) - np.median(err[:quarter])
+        assert abs(drift) < 0.02 + 2 * late, (drift, late)
     raw = read_raw(tmp_path / 'again')
     assert raw.qos['/kf_board/board/pose'][0].reliability.name == 'BEST_EFFORT'
 
