@@ -304,6 +304,24 @@ def test_blind_stribeck_friction_is_named_with_its_form(tmp_path):
 
 
 @pytest.mark.slow
+def test_blind_pair_whose_first_effect_alone_fits_the_training_span_worse(tmp_path):
+    """Static friction (mu_s 1.65 mu_k) and a floor slope of 0.017 rad (the bench's seed 16):
+    the static-friction refit alone fits the training span worse than the base model (delta
+    BIC +32383: the slope's misfit bends it) while it predicts the held-out windows three times
+    better; every effect that fits the span better predicts the tail worse. The pair from the
+    static-friction refit is named (before: 'unexplained', the only pair tried being the
+    confounded heading pair), with the whole misfit explained."""
+    rep, trial = run_blind(tmp_path, 'static_and_slope', (16, 10, 0))
+    _check_rule(rep, trial)
+    info = (trial.drawn, rep['reasons'], rep['second_stage'])
+    assert rep['cause'] == 'static_friction', info
+    assert rep['second_cause'] in ('floor_slope', 'direction_dependent_friction'), info
+    assert rep['remaining_discrepancy'] is False, info
+    assert rep['channel_gains']['x1'] > 0.5, info
+    assert rep['extended']['params']['mu_s'] == pytest.approx(trial.board.mu_s, rel=0.15)
+
+
+@pytest.mark.slow
 @pytest.mark.parametrize('name', list(ALT_TRUTHS))
 def test_blind_every_alternative_truth(tmp_path, name):
     rep, trial = run_blind(tmp_path, name, 100 + list(ALT_TRUTHS).index(name))

@@ -1303,19 +1303,34 @@ def select_stage(st: BaseStage, refits: list[Refit], refitter: Refitter,
         # misfit, which the held-out tail can show as worse)
         fitted = sorted((rf for rf in refits if rf.delta_bic < -cfg.bic_min),
                         key=lambda x: x.delta_bic)
-        if fitted:
-            t3 = time.perf_counter()
-            second, pair = _second_stage(fitted[0], refits, st.base_free, cands, cfg,
-                                         refitter, say, st.train, st.priors)
-            timings['second_stage'] = time.perf_counter() - t3
+        firsts = fitted[:1]
+        # a refit in the basin of a hidden pair's first effect can fit the training span
+        # worse than the base model and still predict the held-out windows far better (the
+        # second effect's misfit bends the training fit): that one is tried with the next too
+        ho_best = min(refits, key=lambda x: x.heldout_windowed)
+        if fitted and ho_best is not fitted[0] and ho_best.heldout_windowed < \
+                (1.0 - cfg.heldout_decides) * min(refitter.base_h.windowed_total,
+                                                  fitted[0].heldout_windowed):
+            firsts.append(ho_best)
+        t3 = time.perf_counter()
+        pair = None
+        for first in firsts:
+            got, pair = _second_stage(first, refits, st.base_free, cands, cfg,
+                                      refitter, say, st.train, st.priors)
+            if got is not None and (second is None or pair is not None):
+                second = got    # the pair named, else the in-sample best's attempt
             if pair is not None:
-                best = pair
-                remaining = second['remaining_discrepancy']
-                remaining_description = second.get('remaining_description')
-                remaining_tests = second.get('remaining_tests')
-                reasons.append(f'no single effect predicts the held-out data better beyond '
-                               f'noise without worsening a channel; {" and ".join(pair.effects)} '
-                               'together do: ' + _channel_text(pair.channels))
+                break
+        if firsts:
+            timings['second_stage'] = time.perf_counter() - t3
+        if pair is not None:
+            best = pair
+            remaining = second['remaining_discrepancy']
+            remaining_description = second.get('remaining_description')
+            remaining_tests = second.get('remaining_tests')
+            reasons.append(f'no single effect predicts the held-out data better beyond '
+                           f'noise without worsening a channel; {" and ".join(pair.effects)} '
+                           'together do: ' + _channel_text(pair.channels))
     ties = []
     if best is None:
         reasons.append('no candidate effect gives a significant BIC gain and a held-out '
